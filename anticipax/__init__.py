@@ -1,0 +1,26 @@
+"""anticipax: motion-captured characters that anticipate impacts, in JAX.
+
+Conventions: Y up, metres, seconds, radians; quaternions wxyz. See DESIGN in the README.
+"""
+
+from . import quaternion
+from .body import Body
+from .character import Character, JointLimits, make_character
+from .data import default_clips, load_default
+from .io import (BVHError, DeepMimicError, load_bvh, load_deepmimic_character, load_deepmimic_motion,
+                 load_humanoid_urdf, save_bvh)
+from .kinematics import (SupportPolygon, com, com_ground, end_site_positions, fk, fk_transforms,
+                         foot_contact_points, segment_coms, signed_distance_to_support, support_polygon)
+from .motion import Motion, Pose
+from .rig import Rig, RigError, detect_rig
+from .skeleton import Skeleton, make_skeleton
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Body", "BVHError", "Character", "DeepMimicError", "JointLimits", "Motion", "Pose", "Rig", "RigError",
+    "Skeleton", "SupportPolygon", "com", "com_ground", "default_clips", "detect_rig", "end_site_positions", "fk",
+    "fk_transforms", "foot_contact_points", "load_bvh", "load_deepmimic_character", "load_deepmimic_motion",
+    "load_default", "load_humanoid_urdf", "make_character", "make_skeleton", "quaternion", "save_bvh",
+    "segment_coms", "signed_distance_to_support", "support_polygon",
+]

@@ -1,0 +1,284 @@
+"""Body: segment masses, centres of mass, inertias, sole contact points, stature.
+
+Two sources. A character file with masses (DeepMimic ``humanoid3d``, its URDF) gives masses, COM
+offsets and collision shapes, from which inertias follow for uniform solids. Any other skeleton gets
+de Leva (1996) segment parameters, scaled to a body-mass argument, on the segments its rig names.
+
+Every array is in the frame of the joint that carries the segment (the segment moves with it).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import numpy as np
+from jaxtyping import Array, Float
+
+__all__ = ["Body", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "shape_inertia", "rest_frame"]
+
+
+class Body(eqx.Module):
+    """Mass properties per joint (``J`` entries; zero mass for massless joints such as fingers).
+
+    ``masses_kg (J,)``; ``com_local_m (J, 3)`` segment COM in its joint's frame;
+    ``inertia_local (J, 3, 3)`` kg m^2 about the segment COM in the joint frame;
+    ``foot_contacts_local_m (2, P, 3)`` sole points of the (left, right) foot in the foot joint's
+    frame; ``stature_m`` standing height; ``head_radius_m``; ``source`` where the numbers came from.
+    """
+
+    masses_kg: Float[Array, " J"]
+    com_local_m: Float[Array, "J 3"]
+    inertia_local: Float[Array, "J 3 3"]
+    foot_contacts_local_m: Float[Array, "2 P 3"]
+    stature_m: float = eqx.field(static=True)
+    head_radius_m: float = eqx.field(static=True)
+    source: str = eqx.field(static=True)
+
+    @property
+    def total_mass_kg(self) -> float:
+        return float(np.sum(np.asarray(self.masses_kg)))
+
+
+#: de Leva (1996), "Adjustments to Zatsiorsky-Seluyanov's segment inertia parameters",
+#: J. Biomech. 29(9):1223-1230, Table 4 (males): mass as % of body mass, longitudinal COM position
+#: as % of segment length from the proximal end point, radii of gyration as % of segment length
+#: (sagittal, transverse, longitudinal). Head is measured from the vertex, trunk from C7 (CERV).
+DE_LEVA_MALE = {
+    #            mass%   com%    r_sag  r_trans r_long
+    "head":      (6.94, 50.02, 30.3, 31.5, 26.1),
+    "trunk":     (43.46, 51.38, 32.8, 30.6, 16.9),
+    "upper_arm": (2.71, 57.72, 28.5, 26.9, 15.8),
+    "forearm":   (1.62, 45.74, 27.6, 26.5, 12.1),
+    "hand":      (0.61, 79.00, 62.8, 51.3, 40.1),
+    "thigh":     (14.16, 40.95, 32.9, 32.9, 14.9),
+    "shank":     (4.33, 44.59, 25.5, 24.9, 10.3),
+    "foot":      (1.37, 44.15, 25.7, 24.5, 12.4),
+}
+
+#: Drillis and Contini (1966) body-segment proportions as fractions of stature H (via Winter,
+#: "Biomechanics and Motor Control of Human Movement", Fig. 4.1): ankle height 0.039 H,
+#: foot breadth 0.055 H, foot length 0.152 H, chin to vertex 0.130 H.
+ANKLE_HEIGHT_H = 0.039
+FOOT_BREADTH_OVER_LENGTH = 0.055 / 0.152
+HEAD_HEIGHT_H = 0.130
+#: Height of a rig's head joint (skull base, C1, level with the ear canal) as a fraction of stature:
+#: half the chin-to-vertex height below the vertex, plus the C1 offset, about 0.91 H.
+HEAD_JOINT_H = 0.91
+
+
+def _axisym_inertia(mass: float, axis: np.ndarray, r_trans: float, r_long: float) -> np.ndarray:
+    """Inertia of a segment symmetric about ``axis`` with radii of gyration ``r_trans, r_long`` (m)."""
+    n = np.linalg.norm(axis)
+    u = axis / n if n > 0 else np.array([0.0, 1.0, 0.0])
+    uu = np.outer(u, u)
+    return mass * (r_trans**2 * (np.eye(3) - uu) + r_long**2 * uu)
+
+
+def shape_inertia(shape: str, mass: float, size: np.ndarray) -> np.ndarray:
+    """Inertia about the centre of a uniform solid, in the shape's frame (axis along local Y).
+
+    ``sphere``: size[0] = radius; ``capsule``: (radius, cylinder length); ``box``: full extents.
+    """
+    size = np.asarray(size, float)
+    if shape == "sphere":
+        return np.eye(3) * 0.4 * mass * size[0] ** 2
+    if shape == "box":
+        x, y, z = size
+        return np.diag([y * y + z * z, x * x + z * z, x * x + y * y]) * mass / 12.0
+    if shape == "capsule":
+        r, h = size[0], size[1]
+        v_cyl, v_hemi = np.pi * r * r * h, 2.0 / 3.0 * np.pi * r**3
+        m_cyl = mass * v_cyl / (v_cyl + 2 * v_hemi)
+        m_hemi = mass * v_hemi / (v_cyl + 2 * v_hemi)
+        i_long = m_cyl * r * r / 2 + 2 * m_hemi * 0.4 * r * r
+        d = h / 2 + 3 * r / 8  # hemisphere COM distance from the centre
+        i_hemi_own = m_hemi * (0.4 * r * r - (3 * r / 8) ** 2)
+        i_trans = m_cyl * (3 * r * r + h * h) / 12 + 2 * (i_hemi_own + m_hemi * d * d)
+        return np.diag([i_trans, i_long, i_trans])
+    raise ValueError(f"unknown shape {shape!r}; expected sphere, capsule or box")
+
+
+def rest_frame(positions: np.ndarray, rig, up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit ``up``, ``forward`` and ``right`` of a reference pose given its joint positions.
+
+    Up is the world's (``up``) when known, else from the feet to the head; right from the left
+    thigh to the right one, made horizontal; forward = up x right, so (forward, up, right) is
+    right-handed like (X, Y, Z).
+    """
+    pos = positions
+    if up is None:
+        up = pos[rig.head] - 0.5 * (pos[rig.feet[0]] + pos[rig.feet[1]])
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    right = pos[rig.thighs[1]] - pos[rig.thighs[0]]
+    right = right - up * (right @ up)
+    right = right / np.linalg.norm(right)
+    fwd = np.cross(up, right)
+    return up, fwd, right
+
+
+class Reference:
+    """A pose the body is measured in (standing, flat feet): world rotations ``q (J, 4)``,
+    joint positions ``p (J, 3)``, End Site positions ``e (E, 3)``, numpy float64."""
+
+    def __init__(self, skeleton, rotations=None, root_position=None, translations=None, up=None):
+        self.skeleton = skeleton
+        self.up = up  # the world's up in this pose's frame, when known (else from the body)
+        self.q, self.p, self.e = skeleton.world_np(rotations, root_position, translations)
+
+    def to_local(self, j: int, world_vec: np.ndarray) -> np.ndarray:
+        """A world vector expressed in joint ``j``'s frame."""
+        from .quaternion import quat_to_matrix_np
+
+        return quat_to_matrix_np(self.q[j]).T @ world_vec
+
+    def inertia_to_local(self, j: int, inertia_world: np.ndarray) -> np.ndarray:
+        from .quaternion import quat_to_matrix_np
+
+        R = quat_to_matrix_np(self.q[j])
+        return R.T @ inertia_world @ R
+
+    def descendant_points(self, j: int) -> np.ndarray:
+        """Positions of ``j``'s descendants and of their (and its) End Sites."""
+        skel = self.skeleton
+        desc = skel.descendants(j)
+        pts = [self.p[d] for d in desc]
+        owners = set(desc) | {j}
+        pts += [self.e[k] for k, par in enumerate(skel.end_site_parents) if par in owners]
+        return np.array(pts).reshape(-1, 3)
+
+    def distal_point(self, j: int) -> np.ndarray | None:
+        """The descendant (or End Site) farthest from ``j``: the far end of its segment."""
+        pts = self.descendant_points(j)
+        if len(pts) == 0:
+            return None
+        d = np.linalg.norm(pts - self.p[j], axis=1)
+        return pts[int(np.argmax(d))] if d.max() > 1e-9 else None
+
+
+def sole_geometry(ref: Reference, rig) -> tuple[np.ndarray, float, np.ndarray]:
+    """Foot contact points ``(2, 4, 3)`` in foot frames, stature (m) and the vertex (world).
+
+    Each sole is a rectangle at the height of the lowest of the foot's joints and End Sites: from
+    the heel (below the ankle, a quarter of the ankle-to-toe length behind it) to the toe tip, as
+    wide as Drillis-Contini's foot breadth/length ratio. A foot with nothing below its ankle gets
+    Drillis-Contini's ankle height.
+    """
+    up, fwd, right = rest_frame(ref.p, rig, ref.up)
+    pos = ref.p
+    leg = np.linalg.norm(pos[rig.thighs[0]] - pos[rig.shins[0]]) + np.linalg.norm(pos[rig.shins[0]] - pos[rig.feet[0]])
+    soles = []
+    for side in range(2):
+        f = rig.feet[side]
+        pts = np.vstack([pos[f][None], ref.descendant_points(f)])
+        ankle_h = float(pos[f] @ up - (pts @ up).min())
+        toe_len = float(max(((pts - pos[f]) @ fwd).max(), 0.0))
+        if ankle_h < 1e-3:  # leg ~ 0.530 H - ankle height (Drillis-Contini)
+            ankle_h = ANKLE_HEIGHT_H * leg / (0.530 - ANKLE_HEIGHT_H)
+        if toe_len < 1e-3:
+            toe_len = 0.75 * 0.152 * leg / (0.530 - ANKLE_HEIGHT_H)
+        soles.append((float(pos[f] @ up) - ankle_h, ankle_h, toe_len))
+    contacts = []
+    for side in range(2):
+        _, ankle_h, toe_len = soles[side]
+        width = FOOT_BREADTH_OVER_LENGTH * 1.25 * toe_len
+        world = [-up * ankle_h + fwd * a + right * b for a in (-0.25 * toe_len, toe_len) for b in (-0.5 * width, 0.5 * width)]
+        contacts.append([ref.to_local(rig.feet[side], w) for w in world])
+    ground_h = min(s[0] for s in soles)
+    head_h = float(pos[rig.head] @ up)
+    tops = [float(ref.e[k] @ up) for k, par in enumerate(ref.skeleton.end_site_parents) if par == rig.head]
+    if tops:
+        top = max(tops)
+    else:
+        # most rigs' head joint sits at the skull base, about HEAD_JOINT_H of the stature
+        cand = [float(x @ up) for x in ref.descendant_points(rig.head)] + [head_h]
+        top = max(max(cand), ground_h + (head_h - ground_h) / HEAD_JOINT_H)
+    vertex = pos[rig.head] + up * (top - head_h)
+    return np.array(contacts), float(top - ground_h), vertex
+
+
+def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Reference | None = None) -> Body:
+    """Segment parameters from de Leva (1996, Table 4, males) scaled to ``body_mass_kg``.
+
+    Measured in ``reference`` (default: every rotation at identity). Segments are carried by the
+    joint at their proximal end: head by ``head`` (vertex to C7, the neck joint), upper arm by
+    ``upper_arm`` (to the forearm joint), forearm to the hand joint, hand to 60 % of the way to its
+    farthest descendant (about the third metacarpal head), thigh to the shin joint, shank to the
+    foot joint, foot from heel to toe tip on the sole. The trunk (C7 to mid-hip) is split over the
+    pelvis and spine joints in proportion to the length of their pieces, each a uniform cylinder
+    along the chain. Joints in no role (fingers, toes, twist and helper bones, eyes) are massless.
+    """
+    if not (np.isfinite(body_mass_kg) and body_mass_kg > 0):
+        raise ValueError(f"body_mass_kg must be a positive number of kilograms, got {body_mass_kg!r}")
+    ref = Reference(skeleton) if reference is None else reference
+    J = skeleton.num_joints
+    pos = ref.p
+    masses = np.zeros(J)
+    com_w = np.zeros((J, 3))  # world COM of each joint's segment
+    inertia_w = np.zeros((J, 3, 3))
+    contacts, stature, vertex = sole_geometry(ref, rig)
+    up, _, _ = rest_frame(pos, rig, ref.up)
+
+    def put(j, key, p0, p1, com_from=None):
+        mass_pct, com_pct, r_sag, r_tr, r_long = DE_LEVA_MALE[key]
+        L = np.linalg.norm(p1 - p0)
+        start, end = (p0, p1) if com_from is None else (com_from, p0)
+        m = body_mass_kg * mass_pct / 100.0
+        masses[j] = m
+        com_w[j] = start + (com_pct / 100.0) * (end - start)
+        inertia_w[j] = _axisym_inertia(m, p1 - p0, 0.5 * (r_sag + r_tr) / 100.0 * L, r_long / 100.0 * L)
+
+    c7 = pos[rig.neck]
+    put(rig.head, "head", c7, vertex, com_from=vertex)
+    for s in range(2):
+        sh, el, wr = rig.upper_arms[s], rig.forearms[s], rig.hands[s]
+        put(sh, "upper_arm", pos[sh], pos[el])
+        put(el, "forearm", pos[el], pos[wr])
+        tip = ref.distal_point(wr)
+        if tip is None:
+            tip = pos[wr] + (pos[wr] - pos[el]) * 0.35
+        put(wr, "hand", pos[wr], pos[wr] + (tip - pos[wr]) * 0.6)
+        hip, kn, an = rig.thighs[s], rig.shins[s], rig.feet[s]
+        put(hip, "thigh", pos[hip], pos[kn])
+        put(kn, "shank", pos[kn], pos[an])
+        sole = np.array([pos[an] + _local_to_world(ref, an, c) for c in contacts[s]])
+        put(an, "foot", 0.5 * (sole[0] + sole[1]), 0.5 * (sole[2] + sole[3]))
+    mid_hip = 0.5 * (pos[rig.thighs[0]] + pos[rig.thighs[1]])
+    chain = [rig.pelvis, *rig.spine]
+    pts = [mid_hip] + [pos[j] for j in rig.spine] + [c7]
+    lens = np.array([np.linalg.norm(b - a) for a, b in zip(pts, pts[1:])])
+    total = lens.sum()
+    trunk_mass = body_mass_kg * DE_LEVA_MALE["trunk"][0] / 100.0
+    radius = 0.239 * total  # cylinder with de Leva's longitudinal radius of gyration, 16.9 % of length
+    for j, a, b, l in zip(chain, pts, pts[1:], lens):
+        m = trunk_mass * (l / total if total > 0 else 1.0 / len(chain))
+        c = 0.5 * (a + b)
+        u = (b - a) / l if l > 0 else up
+        I = m * (((3 * radius**2 + l * l) / 12.0) * (np.eye(3) - np.outer(u, u)) + 0.5 * radius**2 * np.outer(u, u))
+        if masses[j] > 0:  # combine with what the joint carries already (parallel axes)
+            m0, c0 = masses[j], com_w[j]
+            cc = (m0 * c0 + m * c) / (m0 + m)
+            inertia_w[j] = _shift(inertia_w[j], m0, c0 - cc) + _shift(I, m, c - cc)
+            com_w[j], masses[j] = cc, m0 + m
+        else:
+            com_w[j], masses[j], inertia_w[j] = c, m, I
+    com_local = np.array([ref.to_local(j, com_w[j] - pos[j]) for j in range(J)])
+    inertia_local = np.array([ref.inertia_to_local(j, inertia_w[j]) for j in range(J)])
+    return Body(
+        masses_kg=masses,
+        com_local_m=com_local,
+        inertia_local=inertia_local,
+        foot_contacts_local_m=contacts,
+        stature_m=stature,
+        head_radius_m=float(0.5 * 0.75 * np.linalg.norm(vertex - c7)),
+        source=f"de Leva (1996) Table 4 (male), scaled to {body_mass_kg:g} kg",
+    )
+
+
+def _local_to_world(ref: Reference, j: int, v: np.ndarray) -> np.ndarray:
+    from .quaternion import quat_to_matrix_np
+
+    return quat_to_matrix_np(ref.q[j]) @ v
+
+
+def _shift(I: np.ndarray, m: float, d: np.ndarray) -> np.ndarray:
+    """Parallel-axis theorem: inertia about a point displaced by ``d`` from the COM."""
+    return I + m * ((d @ d) * np.eye(3) - np.outer(d, d))

@@ -1,0 +1,105 @@
+"""Character = Skeleton (topology, offsets) + Rig (semantic roles) + Body (mass) + joint limits."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import numpy as np
+from jaxtyping import Array, Float
+
+from .body import Body, body_from_de_leva
+from .rig import Rig, detect_rig
+from .skeleton import Skeleton
+
+__all__ = ["Character", "JointLimits", "make_character", "ANATOMICAL_LIMITS_DEG"]
+
+
+class JointLimits(eqx.Module):
+    """Per-joint limits on the local rotation vector (radians, joint frame), ``lo, hi (J, 3)``.
+
+    Hinges use the component along their axis. ``torque_nm (J,)`` is NaN where unknown.
+    ``source`` says where they came from.
+    """
+
+    lo: Float[Array, "J 3"]
+    hi: Float[Array, "J 3"]
+    torque_nm: Float[Array, " J"]
+    source: str = eqx.field(static=True)
+
+
+#: Documented anatomical defaults (degrees, symmetric about the rest pose, per rotation-vector
+#: component) for rigs whose files carry no limits. They bound the rule offsets added on top of
+#: the clip pose, and are deliberately generous: the ranges of motion reported by the American
+#: Academy of Orthopaedic Surgeons (Greene and Heckman 1994) rounded up.
+ANATOMICAL_LIMITS_DEG = {
+    "spine": 45.0, "neck": 70.0, "head": 70.0, "clavicle": 30.0, "upper_arm": 180.0, "forearm": 150.0,
+    "hand": 80.0, "thigh": 120.0, "shin": 150.0, "foot": 50.0, "toe": 45.0, "pelvis": 180.0, "other": 180.0,
+}
+
+
+class Character(eqx.Module):
+    """A character: ``skeleton``, ``rig``, ``body``, ``limits`` and a ``name``."""
+
+    skeleton: Skeleton
+    rig: Rig
+    body: Body
+    limits: JointLimits
+    name: str = eqx.field(static=True, default="character")
+    #: metres per unit of the file it came from, and that file's up axis; ``save_bvh`` writes back
+    #: in these by default so a file round-trips channel for channel.
+    file_scale_m: float = eqx.field(static=True, default=1.0)
+    file_up: str = eqx.field(static=True, default="y")
+    #: whether that file's position channels were offsets from the OFFSET (see ``load_bvh``)
+    file_positions_add: bool = eqx.field(static=True, default=False)
+
+    @property
+    def num_joints(self) -> int:
+        return self.skeleton.num_joints
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.skeleton.names
+
+    def summary(self) -> str:
+        s = self.skeleton
+        roles = self.rig.as_dict(s.names)
+        lines = [
+            f"character {self.name!r}: {s.num_joints} joints, rig family {self.rig.family}",
+            f"  mass {self.body.total_mass_kg:.1f} kg ({self.body.source}), stature {self.body.stature_m:.2f} m",
+            f"  limits: {self.limits.source}",
+            "  roles: " + ", ".join(f"{k}={v}" for k, v in roles.items() if v),
+        ]
+        return "\n".join(lines)
+
+
+def anatomical_limits(skeleton: Skeleton, rig: Rig) -> JointLimits:
+    J = skeleton.num_joints
+    deg = np.full(J, ANATOMICAL_LIMITS_DEG["other"])
+    for j in rig.spine:
+        deg[j] = ANATOMICAL_LIMITS_DEG["spine"]
+    deg[rig.pelvis] = ANATOMICAL_LIMITS_DEG["pelvis"]
+    deg[rig.neck] = ANATOMICAL_LIMITS_DEG["neck"]
+    deg[rig.head] = ANATOMICAL_LIMITS_DEG["head"]
+    for key, pair in (("clavicle", rig.clavicles), ("upper_arm", rig.upper_arms), ("forearm", rig.forearms),
+                      ("hand", rig.hands), ("thigh", rig.thighs), ("shin", rig.shins), ("foot", rig.feet),
+                      ("toe", rig.toes)):
+        for j in pair:
+            if j >= 0:
+                deg[j] = ANATOMICAL_LIMITS_DEG[key]
+    rad = np.deg2rad(deg)[:, None] * np.ones((1, 3))
+    return JointLimits(-rad, rad, np.full(J, np.nan), "anatomical defaults (anticipax.character.ANATOMICAL_LIMITS_DEG)")
+
+
+def make_character(skeleton: Skeleton, rig: Rig | dict | None = None, body: Body | None = None,
+                   limits: JointLimits | None = None, body_mass_kg: float = 70.0, name: str = "character",
+                   file_scale_m: float = 1.0, file_up: str = "y", reference=None,
+                   file_positions_add: bool = False) -> Character:
+    """Assemble a Character, detecting the rig from joint names and filling in de Leva masses
+    (measured in ``reference``, a :class:`~anticipax.body.Reference` pose) and anatomical limits
+    where the caller gives none."""
+    if not isinstance(rig, Rig):
+        rig = detect_rig(skeleton.names, skeleton.parents, mapping=rig)
+    if body is None:
+        body = body_from_de_leva(skeleton, rig, body_mass_kg, reference)
+    if limits is None:
+        limits = anatomical_limits(skeleton, rig)
+    return Character(skeleton, rig, body, limits, name, file_scale_m, file_up, file_positions_add)

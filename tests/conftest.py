@@ -1,0 +1,54 @@
+"""Test configuration: float64 everywhere, strict dtype and rank promotion (as optimistix does),
+and the real data in ../shared/data (skipped, with the reason, in a clone that lacks it)."""
+
+import os
+import pathlib
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHARED = pathlib.Path(os.environ.get("ANTICIPAX_SHARED_DATA", ROOT.parent / "shared" / "data"))
+CMU_FILES = ("002_01.bvh", "002_04.bvh", "007_01.bvh")
+CMU_FRAMES = {"002_01.bvh": 171, "002_04.bvh": 241, "007_01.bvh": 157}
+
+
+def shared_path(*parts) -> pathlib.Path:
+    p = SHARED.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"needs the project's reference data at {SHARED} (not part of a user's clone; CI always has it)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def default_character():
+    import anticipax as ax
+
+    return ax.load_default()
+
+
+@pytest.fixture(scope="session", params=CMU_FILES)
+def cmu(request):
+    import anticipax as ax
+
+    path = shared_path("cmu-iclone", request.param)
+    character, motion = ax.load_bvh(path)
+    return request.param, path, character, motion
+
+
+@pytest.fixture(scope="session")
+def cmu_walk():
+    import anticipax as ax
+
+    return ax.load_bvh(shared_path("cmu-iclone", "002_01.bvh"))
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
