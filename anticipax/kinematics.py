@@ -88,7 +88,7 @@ def end_site_positions(character, poses) -> Float[Array, "... E 3"]:
     skel = _skeleton(character)
     q, p = fk_transforms(character, poses)
     idx = jnp.asarray(skel.end_site_parents, jnp.int32)
-    ends = jnp.asarray(skel.end_offsets_m, q.dtype)
+    ends = jnp.broadcast_to(jnp.asarray(skel.end_offsets_m, q.dtype), (*q.shape[:-2], len(skel.end_site_parents), 3))
     return p[..., idx, :] + quat.rotate(q[..., idx, :], ends)
 
 
@@ -96,7 +96,7 @@ def end_site_positions(character, poses) -> Float[Array, "... E 3"]:
 def segment_coms(character, poses) -> Float[Array, "... J 3"]:
     """World centre of mass of each joint's segment, ``(..., J, 3)``."""
     q, p = fk_transforms(character, poses)
-    return p + quat.rotate(q, jnp.asarray(character.body.com_local_m, q.dtype))
+    return p + quat.rotate(q, jnp.broadcast_to(jnp.asarray(character.body.com_local_m, q.dtype), p.shape))
 
 
 @eqx.filter_jit
@@ -119,7 +119,9 @@ def foot_contact_points(character, poses) -> Float[Array, "... 2 P 3"]:
     q, p = fk_transforms(character, poses)
     feet = jnp.asarray(character.rig.feet, jnp.int32)
     local = jnp.asarray(character.body.foot_contacts_local_m, q.dtype)
-    return p[..., feet, None, :] + quat.rotate(q[..., feet, None, :], local)
+    shape = (*q.shape[:-2], *local.shape)
+    q_feet = jnp.broadcast_to(q[..., feet, None, :], (*shape[:-1], 4))
+    return jnp.broadcast_to(p[..., feet, None, :], shape) + quat.rotate(q_feet, jnp.broadcast_to(local, shape))
 
 
 class SupportPolygon(eqx.Module):
@@ -163,7 +165,10 @@ def signed_distance_to_support(point: Float[Array, "... 2"], support: SupportPol
     so the polygon needs no explicit hull; the result is differentiable wherever the nearest edge is
     unique. With one bearing point it is the distance to that point; with none, ``+inf``.
     """
-    pts, mask = support.points, support.mask
+    return jnp.vectorize(_sdf_one, signature="(2),(n,2),(n)->()")(point, support.points, support.mask)
+
+
+def _sdf_one(point, pts, mask):
     n = pts.shape[-2]
     a = pts[..., :, None, :]  # edge start i
     b = pts[..., None, :, :]  # edge end j
@@ -172,12 +177,12 @@ def signed_distance_to_support(point: Float[Array, "... 2"], support: SupportPol
     # side of every point k relative to edge (i, j): (..., n, n, n)
     ak = pts[..., None, None, :, :] - a[..., None, :]
     side = _cross(ab[..., None, :], ak)
-    scale = jnp.max(jnp.abs(pts), axis=(-1, -2))[..., None, None, None] + 1.0
+    scale = jnp.max(jnp.abs(pts)) + 1.0
     tol = 1e-9 * scale * scale
     others_ok = (side >= -tol) | ~mask[..., None, None, :]
     pair_ok = mask[..., :, None] & mask[..., None, :] & ~jnp.eye(n, dtype=bool)
     len2 = jnp.sum(ab * ab, -1)
-    is_edge = pair_ok & jnp.all(others_ok, axis=-1) & (len2 > tol[..., 0])
+    is_edge = pair_ok & jnp.all(others_ok, axis=-1) & (len2 > tol)
     # distance to each segment
     len2_safe = jnp.where(len2 > 0, len2, 1.0)
     t = jnp.clip(jnp.sum(ap * ab, -1) / len2_safe, 0.0, 1.0)
@@ -188,9 +193,10 @@ def signed_distance_to_support(point: Float[Array, "... 2"], support: SupportPol
     # distance to single points covers hulls with no edge (one bearing point, or all coincident)
     pd = point[..., None, :] - pts
     d2_pts = jnp.min(jnp.where(mask, jnp.sum(pd * pd, -1), big), axis=-1)
-    d2_min = jnp.minimum(d2_edges, d2_pts)
+    has_edge = jnp.any(is_edge, axis=(-1, -2))
+    d2_min = jnp.where(has_edge, d2_edges, d2_pts)
     ok = jnp.isfinite(d2_min) & (d2_min > 0)
     dist = jnp.where(ok, jnp.sqrt(jnp.where(ok, d2_min, 1.0)), jnp.where(jnp.isfinite(d2_min), 0.0, big))
     cross_p = _cross(ab, ap)
-    inside = jnp.any(is_edge, axis=(-1, -2)) & jnp.all(jnp.where(is_edge, cross_p >= 0, True), axis=(-1, -2))
+    inside = has_edge & jnp.all(jnp.where(is_edge, cross_p >= 0, True), axis=(-1, -2))
     return jnp.where(inside, -dist, dist)

@@ -274,7 +274,8 @@ def load_humanoid_urdf(path: str | os.PathLike, scale: float = URDF_SCALE) -> Ch
 
 def load_deepmimic_motion(path: str | os.PathLike, character: Character) -> Motion:
     """A DeepMimic clip (``{"Loop": ..., "Frames": [[duration, root pos, root rot, joints...]]}``)
-    for ``character``'s joint layout. All frame durations but the last (often 0) must agree."""
+    for ``character``'s joint layout. The frame time is the median duration (the last frame's,
+    often 0, does not count); clips with uneven keys are resampled to it."""
     path = os.fspath(path)
     try:
         with open(path) as f:
@@ -301,10 +302,10 @@ def load_deepmimic_motion(path: str | os.PathLike, character: Character) -> Moti
         i, k = np.argwhere(~np.isfinite(arr))[0]
         raise DeepMimicError(f"{path}: frame {i}, number {k} is not finite")
     dur = arr[:-1, 0] if len(arr) > 1 else arr[:, 0]
-    dt = float(dur[0])
-    if dt <= 0 or np.any(np.abs(dur - dt) > 1e-6 * max(dt, 1e-9) + 1e-9):
-        i = int(np.argmax(np.abs(dur - dt))) if dt > 0 else 0
-        raise DeepMimicError(f"{path}: frame {i} lasts {dur[i]} s, frame 0 lasts {dt} s; clips must have one positive frame duration")
+    if np.any(dur <= 0):
+        i = int(np.argmax(dur <= 0))
+        raise DeepMimicError(f"{path}: frame {i} lasts {dur[i]} s; every frame but the last must last a positive time")
+    dt = float(np.median(dur))
     T, J = arr.shape[0], skel.num_joints
     rot = np.zeros((T, J, 4))
     rot[..., 0] = 1.0
@@ -321,9 +322,34 @@ def load_deepmimic_motion(path: str | os.PathLike, character: Character) -> Moti
             rot[:, j, 0] = np.cos(a / 2)
             rot[:, j, 1:] = np.sin(a / 2)[:, None] * axes[j]
             col += 1
+    # real clips carry quaternions off unit norm (backflip 0.956, kick 0.642); DeepMimic
+    # normalises them, and so do we, refusing only zero ones, which mean no rotation at all
     norms = np.linalg.norm(rot, axis=-1)
-    if np.any(np.abs(norms - 1) > 1e-2):
-        i, j = np.argwhere(np.abs(norms - 1) > 1e-2)[0]
+    if np.any(norms < 1e-6):
+        i, j = np.argwhere(norms < 1e-6)[0]
         raise DeepMimicError(f"{path}: frame {i}, joint {skel.names[j]!r}: quaternion norm {norms[i, j]:.3f}, expected 1")
     rot /= norms[..., None]
-    return Motion(arr[:, 1:4].copy(), rot, dt)
+    root = arr[:, 1:4].copy()
+    if np.any(np.abs(dur - dt) > 1e-6 * dt + 1e-9):
+        # uneven keys (humanoid3d_roll has a frame lasting two): resample at the median duration
+        root, rot = _resample(np.concatenate([[0.0], np.cumsum(dur)]), root, rot, dt)
+    return Motion(root, rot, dt)
+
+
+def _resample(times: np.ndarray, root: np.ndarray, rot: np.ndarray, dt: float):
+    """Uniform frames every ``dt`` from keys at ``times``: lerp positions, slerp rotations."""
+    t = np.arange(0.0, times[-1] + 0.5 * dt, dt)
+    k = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
+    u = np.clip((t - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
+    root_u = root[k] + u[:, None] * (root[k + 1] - root[k])
+    a, b = rot[k], rot[k + 1]
+    d = np.sum(a * b, -1, keepdims=True)
+    b = np.where(d < 0, -b, b)
+    theta = np.arccos(np.clip(np.abs(d), -1.0, 1.0))
+    s = np.sin(theta)
+    w = u[:, None, None]
+    small = s < 1e-9
+    wa = np.where(small, 1 - w, np.sin((1 - w) * theta) / np.where(small, 1.0, s))
+    wb = np.where(small, w, np.sin(w * theta) / np.where(small, 1.0, s))
+    q = wa * a + wb * b
+    return root_u, q / np.linalg.norm(q, axis=-1, keepdims=True)

@@ -1,0 +1,154 @@
+"""Kinematics: gradients against finite differences, batching, dtype, the support polygon against
+scipy's convex hull, and the quaternion helpers at their singular points."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+from scipy.spatial import ConvexHull
+
+import anticipax as ax
+from anticipax import quaternion as quat
+
+
+def _perturbed_pose(character, motion, frame, rng, scale=0.3):
+    p = motion.pose(frame)
+    q = np.asarray(p.rotations) + scale * rng.normal(size=p.rotations.shape)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return ax.Pose(jnp.asarray(p.root_position), jnp.asarray(q))
+
+
+@pytest.mark.parametrize("which", ["humanoid3d", "cmu"])
+def test_fk_and_com_gradients_match_finite_differences(which, default_character, cmu_walk, rng):
+    character, motion = default_character if which == "humanoid3d" else cmu_walk
+    pose = _perturbed_pose(character, motion, 3, rng)
+
+    def f_fk(root, rot):
+        return ax.fk(character, ax.Pose(root, rot))
+
+    def f_com(root, rot):
+        return ax.com(character, ax.Pose(root, rot))
+
+    # directional finite differences in float64 (check_grads picks random directions)
+    check_grads(f_fk, (pose.root_position, pose.rotations), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6, eps=1e-6)
+    check_grads(f_com, (pose.root_position, pose.rotations), order=2 if which == "humanoid3d" else 1,
+                modes=("rev",), atol=1e-5, rtol=1e-5, eps=1e-5)
+    # COM moves rigidly with the root: d com / d root = identity
+    J = jax.jacfwd(f_com, argnums=0)(pose.root_position, pose.rotations)
+    np.testing.assert_allclose(np.asarray(J), np.eye(3), atol=1e-12)
+
+
+def test_batched_fk_equals_vmap_and_jit(default_character):
+    character, motion = default_character
+    direct = ax.fk(character, motion)
+    mapped = jax.vmap(lambda r, q: ax.fk(character, ax.Pose(r, q)))(motion.root_positions, motion.rotations)
+    np.testing.assert_allclose(np.asarray(direct), np.asarray(mapped), atol=1e-12)
+    two = ax.Pose(jnp.stack([motion.root_positions] * 2), jnp.stack([motion.rotations] * 2))
+    np.testing.assert_allclose(np.asarray(ax.fk(character, two))[1], np.asarray(direct), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ax.com(character, two))[1], np.asarray(ax.com(character, motion)), atol=1e-12)
+    ends = ax.end_site_positions(character, two)
+    assert ends.shape == (2, motion.num_frames, len(character.skeleton.end_site_parents), 3)
+
+
+def test_float32_poses_stay_float32(default_character):
+    character, motion = default_character
+    pose = ax.Pose(jnp.asarray(motion.root_positions, jnp.float32), jnp.asarray(motion.rotations, jnp.float32))
+    p = ax.fk(character, pose)
+    assert p.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(p), np.asarray(ax.fk(character, motion)), atol=2e-6)
+
+
+def test_wrong_joint_count_is_a_clear_error(default_character):
+    character, motion = default_character
+    with pytest.raises(ValueError, match="pose has 14 joints, the skeleton has 15"):
+        ax.fk(character, ax.Pose(motion.root_positions[0], motion.rotations[0, :14]))
+
+
+def _hull_sdf(point, pts):
+    """Reference: scipy's convex hull, distance to its edges, sign from the hull equations."""
+    hull = ConvexHull(pts)
+    verts = pts[hull.vertices]
+    d = np.inf
+    for a, b in zip(verts, np.roll(verts, -1, axis=0)):
+        ab = b - a
+        t = np.clip((point - a) @ ab / (ab @ ab), 0, 1)
+        d = min(d, np.linalg.norm(point - a - t * ab))
+    inside = np.all(hull.equations[:, :2] @ point + hull.equations[:, 2] <= 0)
+    return -d if inside else d
+
+
+def test_signed_distance_matches_scipy_hull(rng):
+    for _ in range(200):
+        n = rng.integers(3, 9)
+        pts = rng.normal(size=(8, 2)) * rng.uniform(0.05, 0.5)
+        mask = np.zeros(8, bool)
+        mask[rng.choice(8, n, replace=False)] = True
+        sp = ax.SupportPolygon(jnp.asarray(pts), jnp.asarray(mask))
+        for _ in range(5):
+            p = rng.normal(size=2) * 0.3
+            ours = float(ax.signed_distance_to_support(jnp.asarray(p), sp))
+            assert abs(ours - _hull_sdf(p, pts[mask])) < 1e-12
+
+
+def test_signed_distance_degenerate_supports():
+    pts = jnp.asarray([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [5.0, 5.0]])
+    one = ax.SupportPolygon(pts, jnp.asarray([True, False, False, False]))
+    assert abs(float(ax.signed_distance_to_support(jnp.asarray([3.0, 4.0]), one)) - 5.0) < 1e-12
+    line = ax.SupportPolygon(pts, jnp.asarray([True, True, True, False]))
+    assert abs(float(ax.signed_distance_to_support(jnp.asarray([1.0, 2.0]), line)) - 2.0) < 1e-12
+    none = ax.SupportPolygon(pts, jnp.zeros(4, bool))
+    assert float(ax.signed_distance_to_support(jnp.asarray([1.0, 2.0]), none)) == np.inf
+
+
+def test_signed_distance_gradient(rng):
+    pts = jnp.asarray([[0.0, 0.0], [0.3, 0.0], [0.3, 0.2], [0.0, 0.2]])
+    sp = ax.SupportPolygon(pts, jnp.ones(4, bool))
+    f = lambda p: ax.signed_distance_to_support(p, sp)
+    for p in ([0.1, 0.05], [0.5, 0.1], [0.15, -0.3], [0.6, 0.5]):
+        check_grads(f, (jnp.asarray(p),), order=1, modes=("fwd", "rev"), atol=1e-7, eps=1e-6)
+    # inside, nearest the bottom edge: moving up increases the margin
+    np.testing.assert_allclose(np.asarray(jax.grad(f)(jnp.asarray([0.1, 0.05]))), [0.0, -1.0], atol=1e-12)
+
+
+def test_support_polygon_of_a_standing_pose_contains_its_com(default_character):
+    character, motion = default_character
+    sp = ax.support_polygon(character, motion)
+    margin = -np.asarray(ax.signed_distance_to_support(ax.com_ground(character, motion), sp))
+    assert sp.points.shape == (motion.num_frames, 8, 2)
+    assert margin.max() > 0.01  # the walk passes over double support with the COM inside
+    soles = np.asarray(ax.foot_contact_points(character, motion))
+    # the sole is the foot box's bottom: a planted foot's points sit on the ground within 2 cm
+    assert np.min(soles[..., 1]) > -0.03 and np.median(np.min(soles[..., 1], axis=-1)) < 0.03
+
+
+def test_quaternion_singular_points_have_finite_gradients():
+    q = quat.identity((), jnp.float64)
+    g = jax.grad(lambda x: jnp.sum(quat.to_rotvec(x) ** 2))(q)
+    assert np.all(np.isfinite(np.asarray(g)))
+    J = jax.jacfwd(quat.from_rotvec)(jnp.zeros(3))
+    np.testing.assert_allclose(np.asarray(J[1:]), 0.5 * np.eye(3), atol=1e-12)
+    g = jax.grad(lambda t: jnp.sum(quat.slerp(q, q, t)))(0.3)
+    assert np.isfinite(float(g))
+    g = jax.grad(lambda x: quat.angle_between(x, q))(q)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_rotvec_and_slerp_against_scipy(rng):
+    from scipy.spatial.transform import Rotation, Slerp
+
+    q = rng.normal(size=(100, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    rv = np.asarray(quat.to_rotvec(jnp.asarray(q)))
+    np.testing.assert_allclose(rv, Rotation.from_quat(q, scalar_first=True).as_rotvec(), atol=1e-10)
+    back = np.asarray(quat.from_rotvec(jnp.asarray(rv)))
+    np.testing.assert_allclose(np.abs(np.sum(back * q, -1)), 1.0, atol=1e-12)
+    a, b = q[:50], q[50:]
+    for t in (0.0, 0.25, 0.7, 1.0):
+        ours = np.asarray(quat.slerp(jnp.asarray(a), jnp.asarray(b), t))
+        for i in range(50):
+            s = Slerp([0, 1], Rotation.from_quat(np.stack([a[i], b[i]]), scalar_first=True))(t).as_quat(scalar_first=True)
+            assert abs(abs(ours[i] @ s) - 1) < 1e-12
+    v = rng.normal(size=(100, 3))
+    np.testing.assert_allclose(np.asarray(quat.rotate(jnp.asarray(q), jnp.asarray(v))),
+                               Rotation.from_quat(q, scalar_first=True).apply(v), atol=1e-12)
