@@ -1,0 +1,85 @@
+"""Shared helpers for the benchmark scripts: timing with compile apart, machine facts, tables."""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+
+
+def header(title: str) -> str:
+    import jax
+    import numpy as np
+
+    dev = jax.devices()[0]
+    cpu = platform.processor() or platform.machine()
+    lines = [
+        f"# {title}",
+        f"device: {dev.platform} ({dev.device_kind}), {len(jax.devices())} device(s); host {cpu}, {os.cpu_count()} cores",
+        f"versions: python {platform.python_version()}, jax {jax.__version__}, numpy {np.__version__}",
+        f"float: {'float64' if jax.config.jax_enable_x64 else 'float32'}",
+    ]
+    return "\n".join(lines)
+
+
+def time_compiled(fn, *args, repeats: int = 7, min_time: float = 0.2):
+    """(compile seconds, median run seconds) of a jitted ``fn`` on ``args``.
+
+    Compile time is lowering plus XLA compilation (``fn.lower(*args).compile()``); run time is
+    the median over ``repeats`` timings of enough calls to last ``min_time`` each.
+    """
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    n = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            out = compiled(*args)
+        jax.block_until_ready(out)
+        dt = time.perf_counter() - t0
+        if dt >= min_time or n >= 1 << 20:
+            break
+        n *= 2
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            out = compiled(*args)
+        jax.block_until_ready(out)
+        runs.append((time.perf_counter() - t0) / n)
+    return t_compile, statistics.median(runs)
+
+
+def time_python(fn, *args, repeats: int = 7, min_time: float = 0.2) -> float:
+    """Median seconds per call of a plain Python/numpy ``fn``."""
+    fn(*args)
+    n = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn(*args)
+        dt = time.perf_counter() - t0
+        if dt >= min_time or n >= 1 << 20:
+            break
+        n *= 2
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn(*args)
+        runs.append((time.perf_counter() - t0) / n)
+    return statistics.median(runs)
+
+
+def table(rows: list[dict], columns: list[str]) -> str:
+    widths = {c: max(len(c), *(len(str(r.get(c, ""))) for r in rows)) for c in columns}
+    out = ["| " + " | ".join(c.ljust(widths[c]) for c in columns) + " |",
+           "|" + "|".join("-" * (widths[c] + 2) for c in columns) + "|"]
+    for r in rows:
+        out.append("| " + " | ".join(str(r.get(c, "")).ljust(widths[c]) for c in columns) + " |")
+    return "\n".join(out)
