@@ -22,13 +22,17 @@ class Body(eqx.Module):
     ``masses_kg (J,)``; ``com_local_m (J, 3)`` segment COM in its joint's frame;
     ``inertia_local (J, 3, 3)`` kg m^2 about the segment COM in the joint frame;
     ``foot_contacts_local_m (2, P, 3)`` sole points of the (left, right) foot in the foot joint's
-    frame; ``stature_m`` standing height; ``head_radius_m``; ``source`` where the numbers came from.
+    frame (heel outer/inner, toe outer/inner); ``head_top_local_m (3,)`` the vertex in the head
+    joint's frame; ``hand_tips_local_m (2, 3)`` the finger tips in the hand joints' frames;
+    ``stature_m`` standing height; ``head_radius_m``; ``source`` where the numbers came from.
     """
 
     masses_kg: Float[Array, " J"]
     com_local_m: Float[Array, "J 3"]
     inertia_local: Float[Array, "J 3 3"]
     foot_contacts_local_m: Float[Array, "2 P 3"]
+    head_top_local_m: Float[Array, " 3"]
+    hand_tips_local_m: Float[Array, "2 3"]
     stature_m: float = eqx.field(static=True)
     head_radius_m: float = eqx.field(static=True)
     source: str = eqx.field(static=True)
@@ -260,6 +264,11 @@ def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Refe
             com_w[j], masses[j] = cc, m0 + m
         else:
             com_w[j], masses[j], inertia_w[j] = c, m, I
+    tips = []
+    for s in range(2):
+        wr, el = rig.hands[s], rig.forearms[s]
+        tip = ref.distal_point(wr)
+        tips.append(ref.to_local(wr, (tip if tip is not None else pos[wr] + (pos[wr] - pos[el]) * 0.35) - pos[wr]))
     com_local = np.array([ref.to_local(j, com_w[j] - pos[j]) for j in range(J)])
     inertia_local = np.array([ref.inertia_to_local(j, inertia_w[j]) for j in range(J)])
     return Body(
@@ -267,6 +276,8 @@ def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Refe
         com_local_m=com_local,
         inertia_local=inertia_local,
         foot_contacts_local_m=contacts,
+        head_top_local_m=ref.to_local(rig.head, vertex - pos[rig.head]),
+        hand_tips_local_m=np.array(tips),
         stature_m=stature,
         head_radius_m=float(0.5 * 0.75 * np.linalg.norm(vertex - c7)),
         source=f"de Leva (1996) Table 4 (male), scaled to {body_mass_kg:g} kg",

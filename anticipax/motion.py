@@ -81,3 +81,27 @@ class Motion(eqx.Module):
             None if self.translations is None else self.translations[s],
             None if self.euler_reference_deg is None else self.euler_reference_deg[s],
         )
+
+
+def sample(motion: Motion, t_s) -> Pose:
+    """The clip's pose at time ``t_s`` (seconds, any float, traced or not): root position lerped,
+    rotations slerped between the two nearest frames; times outside the clip hold its first or
+    last frame. Pure JAX; ``t_s`` may carry batch axes."""
+    import jax.numpy as jnp
+
+    from . import quaternion as quat
+
+    T = motion.num_frames
+    f = jnp.clip(jnp.asarray(t_s, jnp.result_type(motion.rotations)) / motion.frame_time_s, 0.0, T - 1.0)
+    i0 = jnp.clip(jnp.floor(f).astype(jnp.int32), 0, max(T - 2, 0))
+    i1 = jnp.minimum(i0 + 1, T - 1)
+    u = (f - i0.astype(f.dtype)).astype(jnp.result_type(motion.rotations))
+    root = jnp.asarray(motion.root_positions)
+    rot = jnp.asarray(motion.rotations)
+    r = root[i0] + u[..., None] * (root[i1] - root[i0])
+    q = quat.slerp(rot[i0], rot[i1], jnp.broadcast_to(u[..., None], rot[i0].shape[:-1]))
+    tr = None
+    if motion.translations is not None:
+        tt = jnp.asarray(motion.translations)
+        tr = tt[i0] + u[..., None, None] * (tt[i1] - tt[i0])
+    return Pose(r, q, tr)

@@ -260,7 +260,7 @@ def test_property_write_read_fk_unchanged(tmp_path_factory, spec):
     motion = ax.Motion(root, q, 1 / 30, trans if pos else None)
     # a skeleton without roles: build the character from its parts with a custom 'everything' rig
     rig = ax.Rig(0, (0,), 0, 0, (-1, -1), (0, 0), (0, 0), (0, 0), (0, 0), (0, 0), (0, 0), (-1, -1))
-    body = ax.Body(np.ones(J), np.zeros((J, 3)), np.zeros((J, 3, 3)), np.zeros((2, 4, 3)), 1.0, 0.1, "test")
+    body = ax.Body(np.ones(J), np.zeros((J, 3)), np.zeros((J, 3, 3)), np.zeros((2, 4, 3)), np.zeros(3), np.zeros((2, 3)), 1.0, 0.1, "test")
     lim = ax.JointLimits(np.full((J, 3), -np.pi), np.full((J, 3), np.pi), np.full(J, np.nan), "test")
     character = ax.Character(skel, rig, body, lim)
     text = ax.io.bvh_text(character, motion)

@@ -1,0 +1,118 @@
+"""Analytic inverse kinematics and the plumbing that turns world-space rotations into joint offsets.
+
+Offsets are local: a rule returns, per joint, a quaternion ``o`` that multiplies the clip's local
+rotation on the left (``q_new = o * q_clip``), i.e. a rotation in the parent's frame, so the
+joint's subtree turns about the joint. :func:`world_to_offset` converts a rotation wanted in the
+world into that form.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from . import quaternion as quat
+
+__all__ = ["world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "safe_normalize"]
+
+
+def safe_normalize(v, eps=1e-9):
+    """Unit vector (zero where ``v`` is zero), with finite gradients."""
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    ok = sq > eps * eps
+    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def world_to_offset(q_parent_world, delta_world):
+    """Local offset (parent frame) that turns a joint's subtree by ``delta_world`` about the joint."""
+    return quat.multiply(quat.conjugate(q_parent_world), quat.multiply(delta_world, q_parent_world))
+
+
+def apply_offsets(rotations, offsets):
+    """``o * q`` for every joint: ``rotations, offsets (..., J, 4)``."""
+    return quat.normalize(quat.multiply(offsets, rotations))
+
+
+def aim_rotation(a, b):
+    """Shortest rotation taking direction ``a`` onto direction ``b`` (``(..., 3)``, any length).
+
+    Finite everywhere: parallel inputs give identity, antiparallel ones a half turn about an axis
+    perpendicular to ``a``.
+    """
+    a = safe_normalize(a)
+    b = safe_normalize(b)
+    d = jnp.sum(a * b, -1, keepdims=True)
+    axis = jnp.cross(a, b)
+    # antiparallel: any axis perpendicular to a
+    alt = jnp.cross(a, jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0], a.dtype), a.shape))
+    alt = jnp.where(jnp.sum(alt * alt, -1, keepdims=True) < 1e-6,
+                    jnp.cross(a, jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], a.dtype), a.shape)), alt)
+    near_anti = d < -1.0 + 1e-6
+    q = jnp.concatenate([1.0 + d, axis], axis=-1)
+    q = jnp.where(near_anti, jnp.concatenate([jnp.zeros_like(d), safe_normalize(alt)], -1), q)
+    return quat.normalize(q)
+
+
+class TwoBoneResult(eqx.Module):
+    """World rotations to apply at the root joint (``delta_root``) and the middle joint
+    (``delta_mid``, about the bend axis) and whether the target was within reach."""
+
+    delta_root: Float[Array, "*b 4"]
+    delta_mid: Float[Array, "*b 4"]
+    reachable: Bool[Array, "*b"]
+    end_world: Float[Array, "*b 3"]  # where the end effector lands
+
+
+def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4) -> TwoBoneResult:
+    """Analytic two-bone IK (shoulder-elbow-wrist, hip-knee-ankle) in world space.
+
+    ``root, mid, end, target (..., 3)`` positions; ``pole (..., 3)`` the direction the middle joint
+    should point to (elbows out and down, knees forward); ``hinge_axis`` the middle joint's bend axis
+    in the world if it is a hinge (then the bend is about that axis only; positive angles bend).
+    Unreachable targets get the limb stretched toward them (``reachable`` False). The chain bends
+    by the law of cosines, the root aims the end at the target, then swivels about the root-target
+    axis to put the middle joint toward ``pole``.
+    """
+    u = mid - root
+    f = end - mid
+    a = jnp.linalg.norm(u, axis=-1)
+    b = jnp.linalg.norm(f, axis=-1)
+    to_t = target - root
+    dist = jnp.linalg.norm(to_t, axis=-1)
+    lo = jnp.abs(a - b) + reach_margin
+    hi = a + b - reach_margin
+    reachable = (dist <= hi) & (dist >= lo)
+    d = jnp.clip(dist, lo, hi)
+    # current and wanted bend angle (0 = straight)
+    cos_cur = jnp.sum(safe_normalize(u) * safe_normalize(f), -1)
+    bend_cur = jnp.arccos(jnp.clip(cos_cur, -1.0 + 1e-12, 1.0 - 1e-12))
+    cos_int = (a * a + b * b - d * d) / jnp.maximum(2 * a * b, 1e-12)
+    bend_des = jnp.pi - jnp.arccos(jnp.clip(cos_int, -1.0 + 1e-12, 1.0 - 1e-12))
+    n_plane = jnp.cross(u, f)
+    if hinge_axis is None:
+        fallback = safe_normalize(jnp.cross(u, pole))
+        n = jnp.where(jnp.sum(n_plane * n_plane, -1, keepdims=True) > 1e-10 * (a * b)[..., None] ** 2,
+                      safe_normalize(n_plane), fallback)
+        phi = bend_des - bend_cur
+    else:
+        n = safe_normalize(hinge_axis)
+        # with a hinge the bend is signed: positive rotation about the axis bends
+        s = jnp.sign(jnp.sum(n_plane * n, -1))
+        bend_cur_signed = jnp.where(s < 0, -bend_cur, bend_cur)
+        phi = bend_des - bend_cur_signed
+    delta_mid = quat.from_axis_angle(n, phi)
+    end_bent = mid + quat.rotate(delta_mid, f)
+    aim = aim_rotation(end_bent - root, to_t)
+    mid_aimed = root + quat.rotate(aim, u)
+    axis = safe_normalize(to_t)
+    e_perp = (mid_aimed - root) - axis * jnp.sum((mid_aimed - root) * axis, -1, keepdims=True)
+    p_perp = pole - axis * jnp.sum(pole * axis, -1, keepdims=True)
+    psi = jnp.arctan2(jnp.sum(axis * jnp.cross(e_perp, p_perp), -1), jnp.sum(e_perp * p_perp, -1))
+    # a hinge keeps its plane: only swivel limbs whose middle joint is a ball
+    ok = (jnp.sum(e_perp * e_perp, -1) > 1e-12) & (jnp.sum(p_perp * p_perp, -1) > 1e-12)
+    psi = jnp.where(ok, psi, 0.0)
+    swivel = quat.from_axis_angle(axis, psi)
+    delta_root = quat.multiply(swivel, aim)
+    end_world = root + quat.rotate(delta_root, end_bent - root)
+    return TwoBoneResult(delta_root, delta_mid, reachable, end_world)

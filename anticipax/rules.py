@@ -1,0 +1,421 @@
+"""The anticipation rules and their combination into a startle pose and a sustained pose.
+
+From the method (../shared/reference/seed-anticipation-sketch.txt, "Anticipating a threat"):
+rules gleaned from studies of defensive movement in monkeys and humans (Cooke and Graziano 2003;
+King et al. 1965), parameterised by the threat's direction, relative size and relative speed,
+combined into a *startle* response (about 80 ms after the threat appears) and a *sustained*
+response. Each rule is a pure function of (character, pose, features, params) returning local
+joint offsets (see :mod:`anticipax.ik`); they compose on top of the clip's own pose, so the clip's
+style survives, and joint limits are enforced on the result.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from . import quaternion as quat
+from .ik import apply_offsets, safe_normalize, two_bone_ik, world_to_offset
+from .kinematics import fk_transforms
+from .motion import Motion, Pose, sample
+from .threat import Threat, ThreatFeatures, body_frame, threat_features
+
+__all__ = ["RuleParams", "lean", "turn", "recoil", "block", "startle", "enforce_limits", "Anticipation",
+           "anticipate", "anticipation_poses", "mirror_pose"]
+
+
+def _f(x):
+    return jnp.asarray(x, jnp.result_type(float))
+
+
+class RuleParams(eqx.Module):
+    """Every gain, limit and threshold of the rules: one pytree of scalar arrays (vmap, grad).
+
+    Angles are degrees, distances metres, times seconds. Sizes are relative to the head radius
+    (``size_rel_head``), masses to the body mass, speeds to stature per second.
+    """
+
+    # perception and timing
+    lookahead_s: Float[Array, ""] = eqx.field(default=1.5, converter=_f)  #: look-ahead of the clip
+    miss_margin_m: Float[Array, ""] = eqx.field(default=0.15, converter=_f)  #: a near miss still counts
+    startle_latency_s: Float[Array, ""] = eqx.field(default=0.08, converter=_f)  #: EMG onsets 55-83 ms
+    # startle: symmetric flinch, scaled by tanh(urgency / startle_urgency_ref)
+    startle_urgency_ref: Float[Array, ""] = eqx.field(default=8.0, converter=_f)  #: 1/s^2
+    startle_neck_deg: Float[Array, ""] = eqx.field(default=20.0, converter=_f)
+    startle_trunk_deg: Float[Array, ""] = eqx.field(default=10.0, converter=_f)
+    startle_clavicle_deg: Float[Array, ""] = eqx.field(default=12.0, converter=_f)
+    startle_arm_pull: Float[Array, ""] = eqx.field(default=0.35, converter=_f)  #: hands toward chest
+    startle_knee_deg: Float[Array, ""] = eqx.field(default=12.0, converter=_f)
+    # lean / pull away: lean_max * tanh(lean_gain * size)
+    lean_max_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)
+    lean_gain: Float[Array, ""] = eqx.field(default=0.8, converter=_f)
+    lean_pelvis_fraction: Float[Array, ""] = eqx.field(default=0.3, converter=_f)
+    # turn away: min(required, turn_max) * tanh(turn_gain * size), neck first
+    turn_max_deg: Float[Array, ""] = eqx.field(default=90.0, converter=_f)
+    turn_neck_max_deg: Float[Array, ""] = eqx.field(default=45.0, converter=_f)
+    turn_gain: Float[Array, ""] = eqx.field(default=1.0, converter=_f)
+    # recoil: recoil_max * tanh(recoil_gain * (size + recoil_mass_weight * mass))
+    recoil_max: Float[Array, ""] = eqx.field(default=0.6, converter=_f)
+    recoil_gain: Float[Array, ""] = eqx.field(default=0.7, converter=_f)
+    recoil_mass_weight: Float[Array, ""] = eqx.field(default=20.0, converter=_f)
+    recoil_neck_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)
+    recoil_clavicle_deg: Float[Array, ""] = eqx.field(default=15.0, converter=_f)
+    free_foot_height_m: Float[Array, ""] = eqx.field(default=0.05, converter=_f)
+    # block: intercept at block_reach_m + block_reach_per_size_m * size back along the path
+    block_reach_m: Float[Array, ""] = eqx.field(default=0.25, converter=_f)
+    block_reach_per_size_m: Float[Array, ""] = eqx.field(default=0.1, converter=_f)
+    block_frontal_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)  #: both hands within
+    block_hand_spacing_m: Float[Array, ""] = eqx.field(default=0.12, converter=_f)
+
+
+_UP = (0.0, 1.0, 0.0)
+
+
+def _smoothstep(x):
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _deg(x):
+    return x * (jnp.pi / 180.0)
+
+
+def _identity_offsets(character, dtype):
+    return quat.identity((character.num_joints,), dtype)
+
+
+def _parent_world(character, q_world, j):
+    p = character.skeleton.parents[j]
+    if p < 0:
+        return quat.identity((), q_world.dtype)
+    return q_world[p]
+
+
+def _set(offsets, character, q_world, j, delta_world):
+    """Compose a world-space rotation about joint ``j`` into ``offsets`` (parent frame)."""
+    o = world_to_offset(_parent_world(character, q_world, j), delta_world)
+    return offsets.at[j].set(quat.multiply(o, offsets[j]))
+
+
+def _pose_world(character, pose: Pose):
+    q, p = fk_transforms(character, pose)
+    origin, axes = body_frame(character, q, p)
+    return q, p, axes
+
+
+def _chest_point(character, p, axes):
+    """A point on the front of the chest: the top spine joint, pushed forward."""
+    return p[character.rig.spine[-1]] + axes[0] * (0.08 * character.body.stature_m)
+
+
+def _hinge_bend_axis(character, q_world, j):
+    """World axis about which a positive rotation bends hinge ``j`` (None for a ball joint)."""
+    skel = character.skeleton
+    if skel.joint_types[j] != "hinge":
+        return None
+    a_local = jnp.asarray(skel.hinge_axes, q_world.dtype)[j]
+    hi = jnp.sum(jnp.asarray(character.limits.hi, q_world.dtype)[j] * jnp.abs(a_local))
+    sign = jnp.where(hi <= 0, -1.0, 1.0)  # humanoid3d's knees bend negatively
+    return sign * quat.rotate(q_world[j], a_local)
+
+
+def _limb_ik(character, q_world, p_world, offsets, chain, target, pole, weight):
+    """Two-bone IK for ``chain = (root, mid, end)`` composed into ``offsets`` with ``weight``."""
+    r, m, e = chain
+    res = two_bone_ik(p_world[r], p_world[m], p_world[e], target, pole, _hinge_bend_axis(character, q_world, m))
+    ident = quat.identity((), q_world.dtype)
+    o_mid = quat.slerp(ident, world_to_offset(_parent_world(character, q_world, m), res.delta_mid), weight)
+    o_root = quat.slerp(ident, world_to_offset(_parent_world(character, q_world, r), res.delta_root), weight)
+    offsets = offsets.at[m].set(quat.multiply(o_mid, offsets[m]))
+    offsets = offsets.at[r].set(quat.multiply(o_root, offsets[r]))
+    return offsets, res
+
+
+def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
+    """*"The first rule makes the character lean or pull away from the threat. The lean magnitude
+    is dependent upon the threat size and the lean is distributed across the pelvis and the joints
+    associated with the spine."*
+
+    The trunk tilts so that the neck moves horizontally away from the threat's path (the
+    perpendicular from the path to the neck; along the path, i.e. backward, when the path runs
+    through the neck), by ``lean_max * tanh(lean_gain * size)``; the pelvis takes
+    ``lean_pelvis_fraction`` (the thighs turn back so the legs keep their orientation), the spine
+    joints share the rest.
+    """
+    rig = character.rig
+    q, p, axes = _pose_world(character, pose)
+    up = jnp.asarray(_UP, q.dtype)
+    path = feats.path_dir_world
+    rel = p[rig.neck] - feats.closest_point_m
+    e = rel - path * jnp.sum(rel * path)  # from the path line to the neck
+    e_h = e - up * e[1]
+    travel_h = path - up * path[1]
+    # blend to "backward along the path" when the path runs within a few cm of the neck
+    w = _smoothstep(jnp.linalg.norm(e_h) / 0.05)
+    away = w * safe_normalize(e_h) + (1.0 - w) * safe_normalize(travel_h)
+    h = jnp.minimum(jnp.linalg.norm(away), 1.0)
+    k = safe_normalize(jnp.cross(up, away))
+    alpha = _deg(params.lean_max_deg) * jnp.tanh(params.lean_gain * feats.size_rel_head) * h
+    a_p = alpha * params.lean_pelvis_fraction
+    a_s = alpha * (1.0 - params.lean_pelvis_fraction) / len(rig.spine)
+    offsets = _identity_offsets(character, q.dtype)
+    d_p = quat.from_axis_angle(k, a_p)
+    offsets = _set(offsets, character, q, rig.pelvis, d_p)
+    for thigh in rig.thighs:
+        offsets = _set(offsets, character, q, thigh, quat.conjugate(d_p))
+    for j in rig.spine:
+        offsets = _set(offsets, character, q, j, quat.from_axis_angle(k, a_s))
+    return offsets
+
+
+def _face_away_yaw(character, q, p, axes, feats, params):
+    """Signed yaw (rad, about +Y) that turns the face away from the threat, and its size scale."""
+    up = jnp.asarray(_UP, q.dtype)
+    face = axes[0]
+    toward = -feats.threat_dir_world
+    t_h = toward - up * toward[1]
+    h = jnp.minimum(jnp.linalg.norm(t_h), 1.0)
+    t_h = safe_normalize(t_h)
+    gamma = jnp.arctan2(jnp.sum(up * jnp.cross(face, t_h)), jnp.sum(face * t_h))  # face -> threat
+    required = jnp.pi - jnp.abs(gamma)
+    sign = -jnp.tanh(gamma / 0.15)
+    amount = jnp.minimum(required, _deg(params.turn_max_deg)) * jnp.tanh(params.turn_gain * feats.size_rel_head)
+    return sign * amount * h
+
+
+def turn(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
+    """*"The second rule causes the character to turn away with the goal of orienting the face away
+    from the threat. Here, we rotate the neck and possibly the spine (depending on the severity of
+    the turn required) based on the threat size."*
+
+    The yaw that would point the face straight away from the threat, capped at ``turn_max`` and
+    scaled by ``tanh(turn_gain * size)``, goes to the neck up to ``turn_neck_max``; the rest is
+    shared by the spine joints.
+    """
+    rig = character.rig
+    q, p, axes = _pose_world(character, pose)
+    up = jnp.asarray(_UP, q.dtype)
+    psi = _face_away_yaw(character, q, p, axes, feats, params)
+    n_max = _deg(params.turn_neck_max_deg)
+    psi_neck = jnp.clip(psi, -n_max, n_max)
+    psi_spine = (psi - psi_neck) / len(rig.spine)
+    offsets = _identity_offsets(character, q.dtype)
+    offsets = _set(offsets, character, q, rig.neck, quat.from_axis_angle(up, psi_neck))
+    for j in rig.spine:
+        offsets = _set(offsets, character, q, j, quat.from_axis_angle(up, psi_spine))
+    return offsets
+
+
+def _pull_arms(character, q, p, axes, offsets, fraction, weights=(1.0, 1.0)):
+    """Bring both hands ``fraction`` of the way to the chest by IK (elbows out and down)."""
+    rig = character.rig
+    chest = _chest_point(character, p, axes)
+    up = jnp.asarray(_UP, q.dtype)
+    for s, side in enumerate((-1.0, 1.0)):
+        hand = p[rig.hands[s]]
+        target = hand + fraction * (chest - hand)
+        pole = -up + 0.6 * side * axes[2] - 0.3 * axes[0]
+        offsets, _ = _limb_ik(character, q, p, offsets, (rig.upper_arms[s], rig.forearms[s], rig.hands[s]),
+                              target, pole, weights[s])
+    return offsets
+
+
+def _elevate_clavicles(character, q, p, offsets, angle):
+    rig = character.rig
+    up = jnp.asarray(_UP, q.dtype)
+    for s in range(2):
+        c = rig.clavicles[s]
+        if c < 0:
+            continue
+        r = p[rig.upper_arms[s]] - p[c]
+        offsets = _set(offsets, character, q, c, quat.from_axis_angle(safe_normalize(jnp.cross(r, up)), angle))
+    return offsets
+
+
+def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
+    """*"Third, a recoil rule pulls the free (non-supporting) extremities in, towards the body, and
+    'buries' the head into the shoulders. Intuitively, the larger or more heavy the threat, the
+    more the character recoils."*
+
+    Amount ``recoil_max * tanh(recoil_gain * (size + recoil_mass_weight * mass))``: both hands move
+    that fraction of the way to the chest and a lifted foot (sole higher than
+    ``free_foot_height_m``) half that toward its hip, by two-bone IK; the neck flexes and the
+    clavicles (where the rig has them) elevate by their angles times the amount.
+    """
+    rig = character.rig
+    q, p, axes = _pose_world(character, pose)
+    amount = params.recoil_max * jnp.tanh(params.recoil_gain * (feats.size_rel_head + params.recoil_mass_weight * feats.mass_rel))
+    offsets = _identity_offsets(character, q.dtype)
+    offsets = _set(offsets, character, q, rig.neck, quat.from_axis_angle(axes[2], -_deg(params.recoil_neck_deg) * amount))
+    offsets = _elevate_clavicles(character, q, p, offsets, _deg(params.recoil_clavicle_deg) * amount)
+    offsets = _pull_arms(character, q, p, axes, offsets, amount)
+    soles = p[jnp.asarray(rig.feet)][:, None, :] + quat.rotate(
+        jnp.broadcast_to(q[jnp.asarray(rig.feet)][:, None, :], (2, 4, 4)),
+        jnp.asarray(character.body.foot_contacts_local_m, q.dtype))
+    for s in range(2):
+        height = jnp.min(soles[s, :, 1])
+        free = _smoothstep((height - params.free_foot_height_m) / 0.05)
+        foot = p[rig.feet[s]]
+        target = foot + 0.5 * amount * (p[rig.thighs[s]] - foot)
+        offsets, _ = _limb_ik(character, q, p, offsets, (rig.thighs[s], rig.shins[s], rig.feet[s]), target, axes[0], free)
+    return offsets
+
+
+class BlockInfo(eqx.Module):
+    """Where the hands were sent: ``targets (2, 3)`` world (left, right), ``weights (2,)`` how much
+    each arm blocks, ``reachable (2,)`` whether its target was within reach."""
+
+    targets: Float[Array, "2 3"]
+    weights: Float[Array, " 2"]
+    reachable: Bool[Array, " 2"]
+
+
+def block_targets(character, q, p, axes, feats: ThreatFeatures, params: RuleParams):
+    """Intercept points on the threat's path and which arms block (see :func:`block`)."""
+    incoming = -feats.threat_dir_world
+    sin_az = jnp.sum(incoming * axes[2])  # + from the right
+    b = jnp.sin(_deg(params.block_frontal_deg))
+    eps = 0.1
+    w_right = _smoothstep((sin_az + b) / (2 * eps) + 0.5)
+    w_left = _smoothstep((b - sin_az) / (2 * eps) + 0.5)
+    D = params.block_reach_m + params.block_reach_per_size_m * feats.size_rel_head
+    # on the threat's path, D back from where it would touch the body
+    path = feats.path_dir_world
+    P = feats.closest_point_m - path * D
+    side = safe_normalize(axes[2] - path * jnp.sum(axes[2] * path))
+    half = 0.5 * params.block_hand_spacing_m
+    t_left = P - side * half * w_right
+    t_right = P + side * half * w_left
+    return jnp.stack([t_left, t_right]), jnp.stack([w_left, w_right])
+
+
+def block(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
+    """*"Last, a blocking component moves the arms to intercept the threat using inverse kinematics
+    (IK). The perceived size of the threat determines how far the character reaches away from the
+    body to intercept the threat."*
+
+    The hands go to the threat's path, ``block_reach_m + block_reach_per_size_m * size`` in front
+    of the body point it targets, by analytic two-bone IK with the elbows pointing down and out.
+    The arm on the threat's side blocks; within ``block_frontal_deg`` of straight ahead both do,
+    side by side. Returns ``(offsets, BlockInfo)``.
+    """
+    rig = character.rig
+    q, p, axes = _pose_world(character, pose)
+    up = jnp.asarray(_UP, q.dtype)
+    targets, weights = block_targets(character, q, p, axes, feats, params)
+    offsets = _identity_offsets(character, q.dtype)
+    reach = []
+    for s, side in enumerate((-1.0, 1.0)):
+        pole = -up + 0.8 * side * axes[2]
+        offsets, res = _limb_ik(character, q, p, offsets, (rig.upper_arms[s], rig.forearms[s], rig.hands[s]),
+                                targets[s], pole, weights[s])
+        reach.append(res.reachable)
+    return offsets, BlockInfo(targets, weights, jnp.stack(reach))
+
+
+def startle(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
+    """The startle: *"a symmetric flinch"* reached about 80 ms after the threat appears (EMG
+    startle onsets in humans are 55-83 ms): head forward and down, shoulders up, elbows flexed,
+    trunk flexed, knees bent, all scaled by ``tanh(urgency / startle_urgency_ref)`` where urgency
+    is the relative speed over the time to contact.
+    """
+    rig = character.rig
+    q, p, axes = _pose_world(character, pose)
+    s = jnp.tanh(feats.urgency / params.startle_urgency_ref)
+    right = axes[2]
+    offsets = _identity_offsets(character, q.dtype)
+    offsets = _set(offsets, character, q, rig.neck, quat.from_axis_angle(right, -_deg(params.startle_neck_deg) * s))
+    for j in rig.spine:
+        offsets = _set(offsets, character, q, j, quat.from_axis_angle(right, -_deg(params.startle_trunk_deg) * s / len(rig.spine)))
+    offsets = _elevate_clavicles(character, q, p, offsets, _deg(params.startle_clavicle_deg) * s)
+    offsets = _pull_arms(character, q, p, axes, offsets, params.startle_arm_pull * s)
+    for sh in rig.shins:
+        axis = _hinge_bend_axis(character, q, sh)
+        axis = -right if axis is None else axis  # knee flexion moves the foot back
+        offsets = _set(offsets, character, q, sh, quat.from_axis_angle(axis, _deg(params.startle_knee_deg) * s))
+    return offsets
+
+
+def enforce_limits(character, clip_rotations, rotations):
+    """Clamp local rotations into the character's limits (widened to include the clip's own pose,
+    which a rule never has to undo); hinges keep only their axis, fixed joints the clip's value,
+    the root (free) whatever the rules gave it."""
+    skel = character.skeleton
+    lim = character.limits
+    rv = quat.to_rotvec(rotations)
+    rv_clip = quat.to_rotvec(clip_rotations)
+    lo = jnp.minimum(jnp.asarray(lim.lo, rv.dtype), rv_clip)
+    hi = jnp.maximum(jnp.asarray(lim.hi, rv.dtype), rv_clip)
+    axes = jnp.asarray(skel.hinge_axes, rv.dtype)
+    is_hinge = jnp.asarray([t == "hinge" for t in skel.joint_types])[:, None]
+    rv = jnp.where(is_hinge, jnp.sum(rv * axes, -1, keepdims=True) * axes, rv)
+    rv = jnp.clip(rv, lo, hi)
+    out = quat.from_rotvec(rv)
+    free = jnp.asarray([t == "free" for t in skel.joint_types])[:, None]
+    fixed = jnp.asarray([t == "fixed" for t in skel.joint_types])[:, None]
+    return jnp.where(free, rotations, jnp.where(fixed, clip_rotations, out))
+
+
+class Anticipation(eqx.Module):
+    """Key poses and what went into them: ``startle`` and ``sustained`` poses, the clip poses they
+    were built on, their times, the threat features and the block diagnostics."""
+
+    startle: Pose
+    sustained: Pose
+    clip_startle: Pose
+    clip_sustained: Pose
+    startle_time_s: Float[Array, ""]
+    sustained_time_s: Float[Array, ""]
+    features: ThreatFeatures
+    block: BlockInfo
+    hands_m: Float[Array, "2 3"]  # where the hands are in the sustained pose
+
+
+def _apply(character, pose, offsets):
+    return Pose(pose.root_position, apply_offsets(pose.rotations, offsets), pose.translations)
+
+
+def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> Anticipation:
+    """Startle pose (clip at ``appear_time + startle_latency`` plus the startle rule) and sustained
+    pose (clip at contact plus lean, turn, recoil and block, in that order), limits enforced.
+    A threat that misses (``features.will_hit`` False) gets the clip's own poses."""
+    params = RuleParams() if params is None else params
+    feats = threat_features(character, motion, threat, params)
+    t_s = threat.appear_time_s + params.startle_latency_s
+    t_c = feats.contact_time_s
+    clip_s = sample(motion, t_s)
+    clip_c = sample(motion, t_c)
+    st = _apply(character, clip_s, startle(character, clip_s, feats, params))
+    st = Pose(st.root_position, enforce_limits(character, clip_s.rotations, st.rotations), st.translations)
+    pose = clip_c
+    for rule in (lean, turn, recoil):
+        pose = _apply(character, pose, rule(character, pose, feats, params))
+    off, info = block(character, pose, feats, params)
+    pose = _apply(character, pose, off)
+    sus = Pose(pose.root_position, enforce_limits(character, clip_c.rotations, pose.rotations), pose.translations)
+    hit = feats.will_hit
+    pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(hit, x, y), a, b)
+    st, sus = pick(st, clip_s), pick(sus, clip_c)
+    _, p_sus = fk_transforms(character, sus)
+    hands = p_sus[jnp.asarray(character.rig.hands)]
+    return Anticipation(st, sus, clip_s, clip_c, t_s, t_c, feats, info, hands)
+
+
+def anticipation_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> tuple[Pose, Pose]:
+    """``(startle, sustained)`` target poses (unbalanced); see :func:`anticipate`."""
+    a = anticipate(character, motion, threat, params)
+    return a.startle, a.sustained
+
+
+def mirror_pose(character, pose: Pose, pairs: list[tuple[int, int]], axis: int = 2) -> Pose:
+    """Reflect a pose across the world plane normal to ``axis`` (default Z, humanoid3d's left-right),
+    swapping the joints in ``pairs``. Exact for characters symmetric about that plane."""
+    perm = list(range(character.num_joints))
+    for a, b in pairs:
+        perm[a], perm[b] = b, a
+    # a reflection maps (w, v) to (w, -v) except the component along the mirror normal
+    sign = jnp.asarray([1.0] + [1.0 if k == axis else -1.0 for k in range(3)], pose.rotations.dtype)
+    r = pose.root_position.at[..., axis].multiply(-1.0)
+    return Pose(r, pose.rotations[..., jnp.asarray(perm), :] * sign, None)

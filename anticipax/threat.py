@@ -1,0 +1,279 @@
+"""The threat (an incoming object) and its features in the character's body frame.
+
+Features are measured at the moment the threat appears and predicted against the character's own
+upcoming motion: the clip is sampled over a look-ahead window and the threat's path is tested
+against a capsule body (head, torso pieces, arm and leg bones) at every sample.
+
+Body frame (at a pose): origin at the pelvis joint; ``forward`` horizontal, perpendicular to the
+left-to-right thigh axis; ``up`` the world's +Y; ``right`` = forward x up. Components of body-frame
+vectors are ``(forward, up, right)``. Azimuth is measured from forward toward right (a threat from
+the character's right has azimuth +90 deg), elevation from the horizontal toward up.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import quaternion as quat
+from .kinematics import fk_transforms
+from .motion import Motion, Pose, sample
+
+__all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "body_capsules", "threat_position",
+           "REGIONS", "GRAVITY_MPS2"]
+
+GRAVITY_MPS2 = 9.81
+#: Targeted body regions, by index.
+REGIONS = ("head", "torso", "arms", "legs")
+#: Number of samples of the look-ahead window (static: the features compile once per clip).
+LOOKAHEAD_SAMPLES = 64
+
+
+class Threat(eqx.Module):
+    """An incoming object: a sphere of ``radius_m`` and ``mass_kg`` at ``position_m (3,)`` moving at
+    ``velocity_mps (3,)`` when it appears at ``appear_time_s`` on the clip's clock; with
+    ``gravity`` (1.0) it flies ballistically under 9.81 m/s^2, with 0.0 straight.
+
+    Fields are arrays, so threats stack into batches (``jax.vmap`` over a Threat whose fields have
+    a leading axis). Construction from concrete numbers validates them.
+    """
+
+    position_m: Float[Array, "*b 3"]
+    velocity_mps: Float[Array, "*b 3"]
+    radius_m: Float[Array, "*b"]
+    mass_kg: Float[Array, "*b"]
+    appear_time_s: Float[Array, "*b"]
+    gravity: Float[Array, "*b"]
+
+    def __init__(self, position, velocity, radius, mass, appear_time, gravity=False):
+        values = (position, velocity, radius, mass, appear_time, gravity)
+        concrete = all(_concrete(v) for v in values)
+        if concrete:
+            for name, v in zip(("position", "velocity", "radius", "mass", "appear_time", "gravity"), values):
+                try:
+                    np.asarray(v, np.float64)
+                except (TypeError, ValueError):
+                    raise ValueError(f"Threat {name} must be numeric; got {v!r}") from None
+        f = jnp.result_type(float)
+        conv = (lambda v: jnp.asarray(np.asarray(v, np.float64), f)) if concrete else (lambda v: jnp.asarray(v, f))
+        self.position_m, self.velocity_mps, self.radius_m, self.mass_kg, self.appear_time_s, self.gravity = map(conv, values)
+        if concrete:
+            _validate(self)
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _validate(t: Threat) -> None:
+    checks = [
+        ("position", t.position_m, "three finite numbers (metres)", lambda v: v.shape[-1:] == (3,)),
+        ("velocity", t.velocity_mps, "three finite numbers (m/s)", lambda v: v.shape[-1:] == (3,)),
+        ("radius", t.radius_m, "a finite number of metres > 0", lambda v: np.all(v > 0)),
+        ("mass", t.mass_kg, "a finite number of kilograms > 0", lambda v: np.all(v > 0)),
+        ("appear_time", t.appear_time_s, "a finite number of seconds", lambda v: True),
+        ("gravity", t.gravity, "True/False (or 1.0/0.0)", lambda v: np.all((v == 0) | (v == 1))),
+    ]
+    for name, val, expected, ok in checks:
+        v = np.asarray(val, np.float64)
+        if not np.all(np.isfinite(v)) or not ok(v):
+            raise ValueError(f"Threat {name} must be {expected}; got {np.asarray(val).tolist()!r}")
+    if np.all(np.asarray(t.velocity_mps) == 0) and np.all(np.asarray(t.gravity) == 0):
+        raise ValueError("Threat velocity must not be zero: a still object never arrives")
+
+
+def _kinematics(threat: Threat, t_s):
+    dt = jnp.asarray(t_s, threat.position_m.dtype) - threat.appear_time_s
+    shape = jnp.broadcast_shapes(dt.shape + (1,), threat.position_m.shape)
+    b = lambda x: jnp.broadcast_to(x, shape)
+    g = b(jnp.asarray([0.0, -GRAVITY_MPS2, 0.0], threat.position_m.dtype) * threat.gravity[..., None])
+    return b(dt[..., None]), b(threat.position_m), b(threat.velocity_mps), g
+
+
+def threat_position(threat: Threat, t_s) -> Float[Array, "... 3"]:
+    """Centre of the threat at clip time ``t_s`` (its path extends before it appears too)."""
+    dt, p, v, g = _kinematics(threat, t_s)
+    return p + v * dt + 0.5 * g * dt * dt
+
+
+def threat_velocity(threat: Threat, t_s) -> Float[Array, "... 3"]:
+    """Velocity of the threat at clip time ``t_s``."""
+    dt, _, v, g = _kinematics(threat, t_s)
+    return v + g * dt
+
+
+def body_frame(character, q_world, p_world) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
+    """Origin (pelvis) and axes of the body frame: rows ``forward, up, right`` in world coordinates."""
+    rig = character.rig
+    up = jnp.asarray([0.0, 1.0, 0.0], p_world.dtype)
+    right = p_world[..., rig.thighs[1], :] - p_world[..., rig.thighs[0], :]
+    right = right - up * right[..., 1:2]
+    right = right / jnp.linalg.norm(right, axis=-1, keepdims=True)
+    fwd = jnp.cross(up, right)
+    return p_world[..., rig.pelvis, :], jnp.stack([fwd, jnp.broadcast_to(up, fwd.shape), right], axis=-2)
+
+
+def body_capsules(character) -> tuple[list, np.ndarray, np.ndarray]:
+    """The body as capsules for contact prediction (static description).
+
+    Returns ``(ends, radii_m (C,), region (C,))``: ``ends`` lists for each capsule two endpoints as
+    ``(joint, local offset or None)``; a None offset is the joint itself. Radii are fractions of
+    stature (approximate limb girths; Drillis-Contini proportions rounded), the head's the body's.
+    """
+    rig, b = character.rig, character.body
+    H = b.stature_m
+    ends, radii, region = [], [], []
+
+    def cap(a, bb, r, reg):
+        ends.append((a, bb))
+        radii.append(r)
+        region.append(REGIONS.index(reg))
+
+    head_top = jnp.asarray(b.head_top_local_m)
+    cap((rig.neck, None), (rig.head, head_top * 0.7), b.head_radius_m, "head")
+    chain = [rig.pelvis, *rig.spine, rig.neck]
+    for a, c in zip(chain, chain[1:]):
+        cap((a, None), (c, None), 0.075 * H, "torso")
+    for s in range(2):
+        arm = [j for j in (rig.upper_arms[s], rig.forearms[s], rig.hands[s]) if j >= 0]
+        for a, c, r in zip(arm, arm[1:], (0.03 * H, 0.024 * H)):
+            cap((a, None), (c, None), r, "arms")
+        cap((rig.hands[s], None), (rig.hands[s], jnp.asarray(b.hand_tips_local_m)[s]), 0.02 * H, "arms")
+        leg = [rig.thighs[s], rig.shins[s], rig.feet[s]]
+        for a, c, r in zip(leg, leg[1:], (0.045 * H, 0.032 * H)):
+            cap((a, None), (c, None), r, "legs")
+        toe = jnp.asarray(b.foot_contacts_local_m)[s]
+        cap((rig.feet[s], None), (rig.feet[s], 0.5 * (toe[2] + toe[3])), 0.025 * H, "legs")
+    return ends, np.asarray(radii), np.asarray(region)
+
+
+def capsule_segments(character, q_world, p_world) -> Float[Array, "... C 2 3"]:
+    """World endpoints of the body capsules at a pose."""
+    ends, _, _ = body_capsules(character)
+    pts = []
+    for e in ends:
+        for j, off in e:
+            if off is None:
+                pts.append(p_world[..., j, :])
+            else:
+                pts.append(p_world[..., j, :] + quat.rotate(q_world[..., j, :], jnp.broadcast_to(off.astype(p_world.dtype), p_world[..., j, :].shape)))
+    P = jnp.stack(pts, axis=-2)
+    return P.reshape(*P.shape[:-2], len(ends), 2, 3)
+
+
+def safe_dir(v):
+    n = jnp.linalg.norm(v, axis=-1, keepdims=True)
+    return v / jnp.maximum(n, 1e-9)
+
+
+def _point_segment(p, a, b):
+    """Closest point on segments ``a-b`` to points ``p`` and its distance (finite gradients)."""
+    ab = b - a
+    len2 = jnp.sum(ab * ab, -1)
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+    c = a + t[..., None] * ab
+    d = p - c
+    d2 = jnp.sum(d * d, -1)
+    ok = d2 > 1e-18
+    return c, jnp.where(ok, jnp.sqrt(jnp.where(ok, d2, 1.0)), 0.0)
+
+
+class ThreatFeatures(eqx.Module):
+    """What the rules need to know about a threat, measured when it appears.
+
+    Directions are unit vectors in the body frame at appearance, components ``(forward, up, right)``.
+    ``incoming_dir_body`` points from the body toward where the threat comes from.
+    """
+
+    incoming_dir_body: Float[Array, "*b 3"]
+    azimuth_rad: Float[Array, "*b"]
+    elevation_rad: Float[Array, "*b"]
+    size_rel_head: Float[Array, "*b"]  # threat radius / head radius
+    size_rel_stature: Float[Array, "*b"]  # threat radius / stature
+    mass_rel: Float[Array, "*b"]  # threat mass / body mass
+    speed_rel: Float[Array, "*b"]  # speed relative to the pelvis, statures per second
+    time_to_contact_s: Float[Array, "*b"]  # from appearance to contact (or to closest approach)
+    contact_time_s: Float[Array, "*b"]  # on the clip's clock
+    urgency: Float[Array, "*b"]  # speed_rel / time_to_contact, 1/s^2
+    closest_distance_m: Float[Array, "*b"]  # surface to surface at closest approach; < 0 overlaps
+    closest_point_m: Float[Array, "*b 3"]  # world threat centre at contact / closest approach
+    target_point_m: Float[Array, "*b 3"]  # world point on the body nearest to it
+    target_point_body: Float[Array, "*b 3"]  # the same, body frame at appearance
+    region: Int[Array, "*b"]  # index into REGIONS
+    threat_dir_world: Float[Array, "*b 3"]  # unit velocity of the threat relative to the pelvis at contact
+    path_dir_world: Float[Array, "*b 3"]  # unit world velocity of the threat at contact
+    will_hit: Bool[Array, "*b"]
+
+
+def threat_features(character, motion: Motion, threat: Threat, params=None) -> ThreatFeatures:
+    """Features of ``threat`` for ``character`` playing ``motion`` (see the module docstring).
+
+    Jittable and vmappable over threats. ``params`` (``RuleParams``) sets the look-ahead window
+    and the miss margin.
+    """
+    from .rules import RuleParams
+
+    params = RuleParams() if params is None else params
+    dtype = jnp.result_type(motion.rotations)
+    t0 = jnp.asarray(threat.appear_time_s, dtype)
+    horizon = jnp.asarray(params.lookahead_s, dtype)
+    ts = t0 + horizon * jnp.linspace(0.0, 1.0, LOOKAHEAD_SAMPLES, dtype=dtype)
+    poses = sample(motion, ts)
+    qw, pw = fk_transforms(character, poses)  # (N, J, 4), (N, J, 3)
+    seg = capsule_segments(character, qw, pw)  # (N, C, 2, 3)
+    _, radii, region_of = body_capsules(character)
+    c = threat_position(threat, ts)  # (N, 3)
+    C = seg.shape[1]
+    closest, dist = _point_segment(jnp.broadcast_to(c[:, None, :], (LOOKAHEAD_SAMPLES, C, 3)), seg[..., 0, :], seg[..., 1, :])
+    surf = dist - jnp.asarray(radii, dtype)[None, :] - threat.radius_m  # (N, C) surface gaps
+    d_k = jnp.min(surf, axis=-1)  # (N,)
+    k_min = jnp.argmin(d_k)
+    hit_k = d_k <= 0
+    any_hit = jnp.any(hit_k)
+    k_hit = jnp.argmax(hit_k)  # first sample at or inside contact
+    # contact time: linear interpolation of the surface distance between samples k-1 and k
+    k_prev = jnp.maximum(k_hit - 1, 0)
+    d0, d1 = d_k[k_prev], d_k[k_hit]
+    denom = jnp.where(jnp.abs(d0 - d1) > 1e-12, d0 - d1, 1.0)
+    frac = jnp.where(k_hit > 0, jnp.clip(d0 / denom, 0.0, 1.0), 0.0)
+    t_hit = ts[k_prev] + frac * (ts[k_hit] - ts[k_prev])
+    k_use = jnp.where(any_hit, k_hit, k_min)
+    t_c = jnp.where(any_hit, t_hit, ts[k_min])
+    cap = jnp.argmin(surf[k_use])
+    c_use = threat_position(threat, t_c)
+    target = closest[k_use, cap]
+    # relative velocity of the threat against the pelvis at contact
+    dt_fd = jnp.asarray(motion.frame_time_s, dtype)
+    pel = lambda t: fk_transforms(character, sample(motion, t))[1][character.rig.pelvis]
+    v_body = (pel(t_c + 0.5 * dt_fd) - pel(t_c - 0.5 * dt_fd)) / dt_fd
+    v_rel = threat_velocity(threat, t_c) - v_body
+    speed = jnp.linalg.norm(v_rel)
+    v_dir = v_rel / jnp.maximum(speed, 1e-9)
+    origin, axes = body_frame(character, qw[0], pw[0])
+    incoming = -(axes @ v_dir)
+    ttc = jnp.maximum(t_c - t0, 1e-3)
+    H = character.body.stature_m
+    speed_rel = speed / H
+    return ThreatFeatures(
+        incoming_dir_body=incoming,
+        azimuth_rad=jnp.arctan2(incoming[2], incoming[0]),
+        elevation_rad=jnp.arcsin(jnp.clip(incoming[1], -1.0, 1.0)),
+        size_rel_head=threat.radius_m / character.body.head_radius_m,
+        size_rel_stature=threat.radius_m / H,
+        mass_rel=threat.mass_kg / jnp.sum(jnp.asarray(character.body.masses_kg, dtype)),
+        speed_rel=speed_rel,
+        time_to_contact_s=ttc,
+        contact_time_s=t_c,
+        urgency=speed_rel / ttc,
+        closest_distance_m=jnp.min(d_k),
+        closest_point_m=c_use,
+        target_point_m=target,
+        target_point_body=axes @ (target - origin),
+        region=jnp.asarray(region_of, jnp.int32)[cap],
+        threat_dir_world=v_dir,
+        path_dir_world=safe_dir(threat_velocity(threat, t_c)),
+        will_hit=jnp.min(d_k) <= params.miss_margin_m,
+    )
