@@ -13,6 +13,9 @@ from .kinematics import (SupportPolygon, com, com_ground, end_site_positions, fk
                          foot_contact_points, segment_coms, signed_distance_to_support, support_polygon)
 from .motion import Motion, Pose
 from .rig import Rig, RigError, detect_rig
+from .rules import Anticipation, RuleParams, anticipate, anticipation_poses
+from .threat import Threat, ThreatFeatures, threat_features
+from . import ik
 from .skeleton import Skeleton, make_skeleton
 
 __version__ = "0.1.0"
@@ -22,5 +25,6 @@ __all__ = [
     "Skeleton", "SupportPolygon", "com", "com_ground", "default_clips", "detect_rig", "end_site_positions", "fk",
     "fk_transforms", "foot_contact_points", "load_bvh", "load_deepmimic_character", "load_deepmimic_motion",
     "load_default", "load_humanoid_urdf", "make_character", "make_skeleton", "quaternion", "save_bvh",
-    "segment_coms", "signed_distance_to_support", "support_polygon",
+    "segment_coms", "signed_distance_to_support", "support_polygon", "Anticipation", "RuleParams", "Threat",
+    "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik",
 ]

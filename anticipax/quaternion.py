@@ -66,7 +66,7 @@ def multiply(a, b):
 
 def conjugate(q):
     """Inverse of a unit quaternion."""
-    return q * jnp.array([1, -1, -1, -1], q.dtype)
+    return jnp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
 def rotate(q, v):

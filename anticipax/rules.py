@@ -64,10 +64,11 @@ class RuleParams(eqx.Module):
     recoil_clavicle_deg: Float[Array, ""] = eqx.field(default=15.0, converter=_f)
     free_foot_height_m: Float[Array, ""] = eqx.field(default=0.05, converter=_f)
     # block: intercept at block_reach_m + block_reach_per_size_m * size back along the path
-    block_reach_m: Float[Array, ""] = eqx.field(default=0.25, converter=_f)
-    block_reach_per_size_m: Float[Array, ""] = eqx.field(default=0.1, converter=_f)
+    block_reach_m: Float[Array, ""] = eqx.field(default=0.12, converter=_f)
+    block_reach_per_size_m: Float[Array, ""] = eqx.field(default=0.06, converter=_f)
     block_frontal_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)  #: both hands within
     block_hand_spacing_m: Float[Array, ""] = eqx.field(default=0.12, converter=_f)
+    block_rear_deg: Float[Array, ""] = eqx.field(default=120.0, converter=_f)  #: no block from behind
 
 
 _UP = (0.0, 1.0, 0.0)
@@ -80,6 +81,35 @@ def _smoothstep(x):
 
 def _deg(x):
     return x * (jnp.pi / 180.0)
+
+
+def _dist_to_line(x, point, direction):
+    rel = x - jnp.broadcast_to(point, x.shape)
+    direction = jnp.broadcast_to(direction, x.shape)
+    perp = rel - direction * jnp.sum(rel * direction, -1, keepdims=True)
+    return jnp.sqrt(jnp.sum(perp * perp, -1) + 1e-18)
+
+
+def _head_top(character, q, p):
+    """Middle of the head: halfway from the head joint to the vertex."""
+    h = character.rig.head
+    return p[h] + quat.rotate(q[h], 0.5 * jnp.asarray(character.body.head_top_local_m, q.dtype))
+
+
+def _upper_mask(character):
+    """Static mask of the joints above the hips (everything but the legs)."""
+    import numpy as np
+
+    m = np.ones(character.num_joints, bool)
+    for t in character.rig.thighs:
+        m[[t, *character.skeleton.descendants(t)]] = False
+    return m
+
+
+def _upper_body_com(character, q, p):
+    c = p + quat.rotate(q, jnp.asarray(character.body.com_local_m, q.dtype))
+    m = jnp.asarray(character.body.masses_kg, q.dtype) * jnp.asarray(_upper_mask(character), q.dtype)
+    return jnp.sum(c * m[:, None], 0) / jnp.sum(m)
 
 
 def _identity_offsets(character, dtype):
@@ -121,10 +151,41 @@ def _hinge_bend_axis(character, q_world, j):
     return sign * quat.rotate(q_world[j], a_local)
 
 
-def _limb_ik(character, q_world, p_world, offsets, chain, target, pole, weight):
-    """Two-bone IK for ``chain = (root, mid, end)`` composed into ``offsets`` with ``weight``."""
+def _limit_violation(character, j, q_local):
+    rv = quat.to_rotvec(q_local)
+    lo = jnp.asarray(character.limits.lo, rv.dtype)[j]
+    hi = jnp.asarray(character.limits.hi, rv.dtype)[j]
+    return jnp.sum(jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), -1)
+
+
+def _limb_ik(character, q_world, p_world, offsets, chain, target, pole, weight, rotations=None, swivels=12):
+    """Two-bone IK for ``chain = (root, mid, end)`` composed into ``offsets`` with ``weight``.
+
+    With the pose's local ``rotations`` given, the elbow (knee) swivels about the root-target
+    axis to the first of ``swivels`` poles, in order of distance from ``pole``, that keeps the root
+    and middle joints inside their limits (or, failing that, the least violating one).
+    """
     r, m, e = chain
-    res = two_bone_ik(p_world[r], p_world[m], p_world[e], target, pole, _hinge_bend_axis(character, q_world, m))
+    hinge = _hinge_bend_axis(character, q_world, m)
+    res = two_bone_ik(p_world[r], p_world[m], p_world[e], target, pole, hinge)
+    if rotations is not None and swivels > 1:
+        axis = safe_normalize(target - p_world[r])
+        ang = jnp.asarray([0.0] + [s * k for k in range(1, swivels // 2 + 1) for s in (1.0, -1.0)][: swivels - 1], q_world.dtype)
+        ang = ang * (jnp.pi / (swivels // 2))
+        poles = quat.rotate(quat.from_axis_angle(jnp.broadcast_to(axis, (swivels, 3)), ang), jnp.broadcast_to(pole, (swivels, 3)))
+
+        def candidate(pl):
+            c = two_bone_ik(p_world[r], p_world[m], p_world[e], target, pl, hinge)
+            o_m = world_to_offset(_parent_world(character, q_world, m), c.delta_mid)
+            o_r = world_to_offset(_parent_world(character, q_world, r), c.delta_root)
+            q_m = quat.multiply(quat.multiply(o_m, offsets[m]), rotations[m])
+            q_r = quat.multiply(quat.multiply(o_r, offsets[r]), rotations[r])
+            return c, _limit_violation(character, r, q_r) + _limit_violation(character, m, q_m)
+
+        cands, viol = jax.vmap(candidate)(poles)
+        # order of preference: the given pole first, then swivelling away from it
+        k = jnp.argmax(viol <= 1e-9 + jnp.min(viol))
+        res = jax.tree_util.tree_map(lambda x: x[k], cands)
     ident = quat.identity((), q_world.dtype)
     o_mid = quat.slerp(ident, world_to_offset(_parent_world(character, q_world, m), res.delta_mid), weight)
     o_root = quat.slerp(ident, world_to_offset(_parent_world(character, q_world, r), res.delta_root), weight)
@@ -138,26 +199,58 @@ def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     is dependent upon the threat size and the lean is distributed across the pelvis and the joints
     associated with the spine."*
 
-    The trunk tilts so that the neck moves horizontally away from the threat's path (the
-    perpendicular from the path to the neck; along the path, i.e. backward, when the path runs
-    through the neck), by ``lean_max * tanh(lean_gain * size)``; the pelvis takes
+    The trunk tilts about a horizontal axis by ``lean_max * tanh(lean_gain * size)``. Its direction
+    is the one, among 16 around the compass (refined between neighbours), whose smaller gain in
+    distance from the threat's path, of the head's and the upper-body COM's, anywhere on the way
+    to the full ``lean_max``, is largest; where no direction gains
+    anything (a path far below the shoulders) the lean fades out. The pelvis takes
     ``lean_pelvis_fraction`` (the thighs turn back so the legs keep their orientation), the spine
     joints share the rest.
     """
     rig = character.rig
     q, p, axes = _pose_world(character, pose)
     up = jnp.asarray(_UP, q.dtype)
-    path = feats.path_dir_world
-    rel = p[rig.neck] - feats.closest_point_m
-    e = rel - path * jnp.sum(rel * path)  # from the path line to the neck
-    e_h = e - up * e[1]
-    travel_h = path - up * path[1]
-    # blend to "backward along the path" when the path runs within a few cm of the neck
-    w = _smoothstep(jnp.linalg.norm(e_h) / 0.05)
-    away = w * safe_normalize(e_h) + (1.0 - w) * safe_normalize(travel_h)
-    h = jnp.minimum(jnp.linalg.norm(away), 1.0)
-    k = safe_normalize(jnp.cross(up, away))
-    alpha = _deg(params.lean_max_deg) * jnp.tanh(params.lean_gain * feats.size_rel_head) * h
+    alpha_max = _deg(params.lean_max_deg)
+    pivot = p[rig.pelvis]
+    pts = jnp.stack([_head_top(character, q, p), _upper_body_com(character, q, p)])  # (2, 3)
+    ang = jnp.linspace(0.0, 2 * jnp.pi, 16, endpoint=False, dtype=q.dtype)
+    dirs = jnp.stack([jnp.cos(ang), jnp.zeros_like(ang), jnp.sin(ang)], -1)  # (16, 3) horizontal
+    ks = jnp.cross(jnp.broadcast_to(up, dirs.shape), dirs)
+    # the two points moved as the lean will move them: part about the pelvis, the rest about
+    # each spine joint in turn
+    fp = params.lean_pelvis_fraction
+    n_sp = len(rig.spine)
+
+    def turn_about(x, centre, angle):
+        Rf = quat.from_axis_angle(ks, jnp.broadcast_to(angle, ang.shape))
+        Rb = jnp.broadcast_to(Rf[:, None, :], (*x.shape[:-1], 4))
+        return centre + quat.rotate(Rb, x - centre)
+
+    def moved_points(angle):
+        x = jnp.broadcast_to(jnp.concatenate([pts, p[jnp.asarray(rig.spine)]])[None], (16, 2 + n_sp, 3))
+        x = turn_about(x, jnp.broadcast_to(pivot, x.shape), angle * fp)
+        for i in range(n_sp):
+            x = turn_about(x, jnp.broadcast_to(x[:, 2 + i : 3 + i], x.shape), angle * (1.0 - fp) / n_sp)
+        return x[:, :2]
+
+    d0 = _dist_to_line(pts, feats.closest_point_m, feats.path_dir_world)[None, :]
+    # a direction is as good as its worst gain, over both points and over the way to the full
+    # lean (a path can be crossed: far on the other side at the end, on it half way)
+    gain = jnp.min(jnp.stack([
+        jnp.min(_dist_to_line(moved_points(alpha_max * s), feats.closest_point_m, feats.path_dir_world) - d0, axis=-1)
+        for s in (0.25, 0.5, 0.75, 1.0)]), axis=0)
+    # best of the 16, refined by a parabola through its neighbours (continuous within a basin;
+    # a soft arg-max would average two good but opposite directions into a bad one)
+    i = jnp.argmax(gain)
+    g_m, g_0, g_p = gain[(i - 1) % 16], gain[i], gain[(i + 1) % 16]
+    curv = g_m - 2.0 * g_0 + g_p
+    step = 2 * jnp.pi / 16
+    delta = jnp.clip(0.5 * (g_m - g_p) / jnp.where(curv < -1e-12, curv, -1e-12), -0.5, 0.5) * step
+    phi = ang[i] + delta
+    d = jnp.stack([jnp.cos(phi), jnp.zeros_like(phi), jnp.sin(phi)])
+    k = safe_normalize(jnp.cross(up, d))
+    # direction and fade are judged up to the largest lean, so neither depends on the threat size
+    alpha = alpha_max * jnp.tanh(params.lean_gain * feats.size_rel_head) * _smoothstep(jnp.max(gain) / 0.0025)
     a_p = alpha * params.lean_pelvis_fraction
     a_s = alpha * (1.0 - params.lean_pelvis_fraction) / len(rig.spine)
     offsets = _identity_offsets(character, q.dtype)
@@ -265,11 +358,17 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
 
 class BlockInfo(eqx.Module):
     """Where the hands were sent: ``targets (2, 3)`` world (left, right), ``weights (2,)`` how much
-    each arm blocks, ``reachable (2,)`` whether its target was within reach."""
+    each arm blocks, ``reachable (2,)`` whether its target was within the arm's reach,
+    ``ik_error_m (2,)`` hand to target after the IK, ``error_m (2,)`` in the final pose (joint
+    limits enforced), ``limited (2,)`` a reachable target the joint limits kept the hand from
+    (final error over 2 cm)."""
 
     targets: Float[Array, "2 3"]
     weights: Float[Array, " 2"]
     reachable: Bool[Array, " 2"]
+    ik_error_m: Float[Array, " 2"]
+    error_m: Float[Array, " 2"]
+    limited: Bool[Array, " 2"]
 
 
 def block_targets(character, q, p, axes, feats: ThreatFeatures, params: RuleParams):
@@ -278,8 +377,11 @@ def block_targets(character, q, p, axes, feats: ThreatFeatures, params: RulePara
     sin_az = jnp.sum(incoming * axes[2])  # + from the right
     b = jnp.sin(_deg(params.block_frontal_deg))
     eps = 0.1
-    w_right = _smoothstep((sin_az + b) / (2 * eps) + 0.5)
-    w_left = _smoothstep((b - sin_az) / (2 * eps) + 0.5)
+    # no blocking behind the back: fade out past block_rear_deg of azimuth
+    cos_az = jnp.sum(incoming * axes[0]) / jnp.maximum(jnp.linalg.norm(incoming - axes[1] * incoming[1]), 1e-9)
+    front = _smoothstep((cos_az - jnp.cos(_deg(params.block_rear_deg))) / 0.15 + 0.5)
+    w_right = _smoothstep((sin_az + b) / (2 * eps) + 0.5) * front
+    w_left = _smoothstep((b - sin_az) / (2 * eps) + 0.5) * front
     D = params.block_reach_m + params.block_reach_per_size_m * feats.size_rel_head
     # on the threat's path, D back from where it would touch the body
     path = feats.path_dir_world
@@ -299,7 +401,9 @@ def block(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     The hands go to the threat's path, ``block_reach_m + block_reach_per_size_m * size`` in front
     of the body point it targets, by analytic two-bone IK with the elbows pointing down and out.
     The arm on the threat's side blocks; within ``block_frontal_deg`` of straight ahead both do,
-    side by side. Returns ``(offsets, BlockInfo)``.
+    side by side; from behind (azimuth past ``block_rear_deg``) neither. The elbow swivels away
+    from its preferred pole where that keeps the shoulder inside its limits.
+    Returns ``(offsets, BlockInfo)``.
     """
     rig = character.rig
     q, p, axes = _pose_world(character, pose)
@@ -310,9 +414,12 @@ def block(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     for s, side in enumerate((-1.0, 1.0)):
         pole = -up + 0.8 * side * axes[2]
         offsets, res = _limb_ik(character, q, p, offsets, (rig.upper_arms[s], rig.forearms[s], rig.hands[s]),
-                                targets[s], pole, weights[s])
+                                targets[s], pole, weights[s], rotations=pose.rotations)
         reach.append(res.reachable)
-    return offsets, BlockInfo(targets, weights, jnp.stack(reach))
+    _, p_new = fk_transforms(character, _apply(character, pose, offsets))
+    ik_err = jnp.linalg.norm(p_new[jnp.asarray(rig.hands)] - targets, axis=-1)
+    reach = jnp.stack(reach)
+    return offsets, BlockInfo(targets, weights, reach, ik_err, ik_err, jnp.zeros(2, bool))
 
 
 def startle(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
@@ -400,6 +507,8 @@ def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | N
     st, sus = pick(st, clip_s), pick(sus, clip_c)
     _, p_sus = fk_transforms(character, sus)
     hands = p_sus[jnp.asarray(character.rig.hands)]
+    err = jnp.linalg.norm(hands - info.targets, axis=-1)
+    info = eqx.tree_at(lambda i: (i.error_m, i.limited), info, (err, info.reachable & (err > 0.02) & hit))
     return Anticipation(st, sus, clip_s, clip_c, t_s, t_c, feats, info, hands)
 
 
@@ -418,4 +527,4 @@ def mirror_pose(character, pose: Pose, pairs: list[tuple[int, int]], axis: int =
     # a reflection maps (w, v) to (w, -v) except the component along the mirror normal
     sign = jnp.asarray([1.0] + [1.0 if k == axis else -1.0 for k in range(3)], pose.rotations.dtype)
     r = pose.root_position.at[..., axis].multiply(-1.0)
-    return Pose(r, pose.rotations[..., jnp.asarray(perm), :] * sign, None)
+    return Pose(r, pose.rotations[..., jnp.asarray(perm), :] * jnp.broadcast_to(sign, pose.rotations.shape), None)

@@ -23,6 +23,25 @@ def header(title: str) -> str:
     return "\n".join(lines)
 
 
+def _median_per_call(call, repeats: int, min_time: float) -> float:
+    """Median seconds per call of ``call()`` (which blocks), each timing long enough to trust."""
+    n = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            call()
+        if time.perf_counter() - t0 >= min_time or n >= 1 << 20:
+            break
+        n *= 2
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            call()
+        runs.append((time.perf_counter() - t0) / n)
+    return statistics.median(runs)
+
+
 def time_compiled(fn, *args, repeats: int = 7, min_time: float = 0.2):
     """(compile seconds, median run seconds) of a jitted ``fn`` on ``args``.
 
@@ -35,45 +54,13 @@ def time_compiled(fn, *args, repeats: int = 7, min_time: float = 0.2):
     compiled = fn.lower(*args).compile()
     t_compile = time.perf_counter() - t0
     jax.block_until_ready(compiled(*args))
-    n = 1
-    while True:
-        t0 = time.perf_counter()
-        for _ in range(n):
-            out = compiled(*args)
-        jax.block_until_ready(out)
-        dt = time.perf_counter() - t0
-        if dt >= min_time or n >= 1 << 20:
-            break
-        n *= 2
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            out = compiled(*args)
-        jax.block_until_ready(out)
-        runs.append((time.perf_counter() - t0) / n)
-    return t_compile, statistics.median(runs)
+    return t_compile, _median_per_call(lambda: jax.block_until_ready(compiled(*args)), repeats, min_time)
 
 
 def time_python(fn, *args, repeats: int = 7, min_time: float = 0.2) -> float:
     """Median seconds per call of a plain Python/numpy ``fn``."""
     fn(*args)
-    n = 1
-    while True:
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn(*args)
-        dt = time.perf_counter() - t0
-        if dt >= min_time or n >= 1 << 20:
-            break
-        n *= 2
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn(*args)
-        runs.append((time.perf_counter() - t0) / n)
-    return statistics.median(runs)
+    return _median_per_call(lambda: fn(*args), repeats, min_time)
 
 
 def table(rows: list[dict], columns: list[str]) -> str:

@@ -132,17 +132,21 @@ def _finish(names, parents, offsets, joint_types, hinge_axes, body, end_parents,
     return make_character(skel, rig=rig, body=body, limits=limits, name=name)
 
 
-def load_deepmimic_character(path: str | os.PathLike) -> Character:
-    """A DeepMimic character file (JSON with ``Skeleton.Joints`` and ``BodyDefs``), e.g.
-    ``humanoid3d.txt``: offsets, joint types, limits, torque limits, masses and shapes."""
-    path = os.fspath(path)
+def _read_json(path: str):
     try:
         with open(path) as f:
-            doc = json.load(f)
+            return json.load(f)
     except OSError as e:
         raise DeepMimicError(f"{path}: cannot open: {e.strerror or e}") from None
     except json.JSONDecodeError as e:
         raise DeepMimicError(f"{path}, line {e.lineno}: not valid JSON: {e.msg}") from None
+
+
+def load_deepmimic_character(path: str | os.PathLike) -> Character:
+    """A DeepMimic character file (JSON with ``Skeleton.Joints`` and ``BodyDefs``), e.g.
+    ``humanoid3d.txt``: offsets, joint types, limits, torque limits, masses and shapes."""
+    path = os.fspath(path)
+    doc = _read_json(path)
     try:
         joints = doc["Skeleton"]["Joints"]
         bodies = {b["Name"]: b for b in doc["BodyDefs"]}
@@ -280,13 +284,7 @@ def load_deepmimic_motion(path: str | os.PathLike, character: Character) -> Moti
     for ``character``'s joint layout. The frame time is the median duration (the last frame's,
     often 0, does not count); clips with uneven keys are resampled to it."""
     path = os.fspath(path)
-    try:
-        with open(path) as f:
-            doc = json.load(f)
-    except OSError as e:
-        raise DeepMimicError(f"{path}: cannot open: {e.strerror or e}") from None
-    except json.JSONDecodeError as e:
-        raise DeepMimicError(f"{path}, line {e.lineno}: not valid JSON: {e.msg}") from None
+    doc = _read_json(path)
     frames = doc.get("Frames") if isinstance(doc, dict) else None
     if not isinstance(frames, list) or not frames:
         raise DeepMimicError(f"{path}: expected a JSON object with a non-empty 'Frames' list")
