@@ -54,14 +54,15 @@ def fk_transforms(character, poses) -> tuple[Float[Array, "... J 4"], Float[Arra
     batch = rot.shape[:-2]
     if rot.shape[-2] != skel.num_joints:
         raise ValueError(f"pose has {rot.shape[-2]} joints, the skeleton has {skel.num_joints}")
-    if trans is None:
-        local_t = jnp.broadcast_to(jnp.asarray(skel.offsets_m, dtype), (*batch, skel.num_joints, 3))
-    else:
-        local_t = jnp.asarray(trans, dtype)
-    local_t = local_t.at[..., 0, :].set(root.astype(dtype))
     lv = skel.levels
     q_loc = rot[..., lv.order, :]
-    t_loc = local_t[..., lv.order, :]
+    # local translations in breadth-first order: the root's position, then the offsets (the root
+    # is joint 0 and alone on level 0, so no scatter is needed)
+    if trans is None:
+        rest = jnp.broadcast_to(jnp.asarray(skel.offsets_m, dtype)[lv.order[1:]], (*batch, skel.num_joints - 1, 3))
+    else:
+        rest = jnp.asarray(trans, dtype)[..., lv.order[1:], :]
+    t_loc = jnp.concatenate([root.astype(dtype)[..., None, :], rest], axis=-2)
     qs = [q_loc[..., lv.starts[0] : lv.starts[1], :]]
     ps = [t_loc[..., lv.starts[0] : lv.starts[1], :]]
     for lvl in range(1, lv.num_levels):
