@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .kinematics import fk_transforms
-from .motion import Motion, Pose, sample
+from .motion import Motion, sample
 
 __all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "body_capsules", "threat_position",
            "REGIONS", "GRAVITY_MPS2"]

@@ -17,7 +17,6 @@ def _chain_skeleton(spec):
 
 def _humanoid(fmt):
     """A standing humanoid in metres named by ``fmt`` (a dict role-stem -> name template)."""
-    L, R = (0.1, 0.0, 0.0), (-0.1, 0.0, 0.0)
     spec = [(fmt["pelvis"], None, (0, 1.0, 0))]
     prev = fmt["pelvis"]
     for i, s in enumerate(fmt["spine"]):

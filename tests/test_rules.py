@@ -11,7 +11,7 @@ import pytest
 import anticipax as ax
 from anticipax import quaternion as quat
 from anticipax.motion import sample
-from anticipax.rules import RuleParams, anticipate, block, lean, mirror_pose, recoil, turn
+from anticipax.rules import RuleParams, anticipate, lean, mirror_pose, recoil, turn
 from anticipax.threat import Threat, threat_features
 
 N_SWEEP = 256

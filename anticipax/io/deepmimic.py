@@ -20,7 +20,6 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from .. import quaternion as quat
 from ..body import Body, shape_inertia
 from ..character import Character, JointLimits, make_character
 from ..motion import Motion
