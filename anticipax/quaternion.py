@@ -49,11 +49,10 @@ def identity(shape=(), dtype=jnp.float32):
     return q.at[..., 0].set(1)
 
 
-def multiply(a, b):
-    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``), ``(..., 4)``."""
+def _hamilton(a, b, stack):
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return jnp.stack(
+    return stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
@@ -62,6 +61,11 @@ def multiply(a, b):
         ],
         axis=-1,
     )
+
+
+def multiply(a, b):
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``), ``(..., 4)``."""
+    return _hamilton(a, b, jnp.stack)
 
 
 def conjugate(q):
@@ -171,17 +175,7 @@ def _np_axis_quat(axis: int, angle_rad: np.ndarray) -> np.ndarray:
 
 
 def _np_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
+    return _hamilton(np.asarray(a), np.asarray(b), np.stack)
 
 
 def euler_to_quat_np(euler_deg: np.ndarray, order: str) -> np.ndarray:
