@@ -13,6 +13,8 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
+from .quaternion import quat_to_matrix_np
+
 __all__ = ["Body", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "shape_inertia", "rest_frame"]
 
 
@@ -130,13 +132,13 @@ class Reference:
 
     def to_local(self, j: int, world_vec: np.ndarray) -> np.ndarray:
         """A world vector expressed in joint ``j``'s frame."""
-        from .quaternion import quat_to_matrix_np
-
         return quat_to_matrix_np(self.q[j]).T @ world_vec
 
-    def inertia_to_local(self, j: int, inertia_world: np.ndarray) -> np.ndarray:
-        from .quaternion import quat_to_matrix_np
+    def to_world(self, j: int, local_vec: np.ndarray) -> np.ndarray:
+        """A vector in joint ``j``'s frame expressed in the world."""
+        return quat_to_matrix_np(self.q[j]) @ local_vec
 
+    def inertia_to_local(self, j: int, inertia_world: np.ndarray) -> np.ndarray:
         R = quat_to_matrix_np(self.q[j])
         return R.T @ inertia_world @ R
 
@@ -243,7 +245,7 @@ def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Refe
         hip, kn, an = rig.thighs[s], rig.shins[s], rig.feet[s]
         put(hip, "thigh", pos[hip], pos[kn])
         put(kn, "shank", pos[kn], pos[an])
-        sole = np.array([pos[an] + _local_to_world(ref, an, c) for c in contacts[s]])
+        sole = np.array([pos[an] + ref.to_world(an, c) for c in contacts[s]])
         put(an, "foot", 0.5 * (sole[0] + sole[1]), 0.5 * (sole[2] + sole[3]))
     mid_hip = 0.5 * (pos[rig.thighs[0]] + pos[rig.thighs[1]])
     chain = [rig.pelvis, *rig.spine]
@@ -282,12 +284,6 @@ def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Refe
         head_radius_m=float(0.5 * 0.75 * np.linalg.norm(vertex - c7)),
         source=f"de Leva (1996) Table 4 (male), scaled to {body_mass_kg:g} kg",
     )
-
-
-def _local_to_world(ref: Reference, j: int, v: np.ndarray) -> np.ndarray:
-    from .quaternion import quat_to_matrix_np
-
-    return quat_to_matrix_np(ref.q[j]) @ v
 
 
 def _shift(I: np.ndarray, m: float, d: np.ndarray) -> np.ndarray:

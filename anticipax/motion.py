@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+
+from . import quaternion as quat
 
 __all__ = ["Pose", "Motion"]
 
@@ -87,10 +90,6 @@ def sample(motion: Motion, t_s) -> Pose:
     """The clip's pose at time ``t_s`` (seconds, any float, traced or not): root position lerped,
     rotations slerped between the two nearest frames; times outside the clip hold its first or
     last frame. Pure JAX; ``t_s`` may carry batch axes."""
-    import jax.numpy as jnp
-
-    from . import quaternion as quat
-
     T = motion.num_frames
     f = jnp.clip(jnp.asarray(t_s, jnp.result_type(motion.rotations)) / motion.frame_time_s, 0.0, T - 1.0)
     i0 = jnp.clip(jnp.floor(f).astype(jnp.int32), 0, max(T - 2, 0))

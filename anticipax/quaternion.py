@@ -36,6 +36,7 @@ __all__ = [
     "euler_to_quat_np",
     "quat_to_euler_np",
     "quat_to_matrix_np",
+    "slerp_np",
 ]
 
 
@@ -203,6 +204,21 @@ def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
         ],
         axis=-2,
     )
+
+
+def slerp_np(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Shortest-path slerp of wxyz quaternions ``a, b (..., J, 4)`` at ``t (...)``, float64 numpy."""
+    d = np.sum(a * b, -1, keepdims=True)
+    b = np.where(d < 0, -b, b)
+    theta = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
+    s = np.sin(theta)
+    w = np.asarray(t, np.float64).reshape(np.shape(t) + (1,) * (a.ndim - np.ndim(t)))
+    small = s < 1e-9
+    s_safe = np.where(small, 1.0, s)
+    wa = np.where(small, 1 - w, np.sin((1 - w) * theta) / s_safe)
+    wb = np.where(small, w, np.sin(w * theta) / s_safe)
+    q = wa * a + wb * b
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def _complete_order(order: str) -> str:

@@ -18,7 +18,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
 from .ik import apply_offsets, safe_normalize, two_bone_ik, world_to_offset
-from .kinematics import fk_transforms
+from .kinematics import fk_transforms, foot_contact_points
 from .motion import Motion, Pose, sample
 from .threat import Threat, ThreatFeatures, body_frame, threat_features
 
@@ -344,9 +344,7 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     offsets = _set(offsets, character, q, rig.neck, quat.from_axis_angle(axes[2], -_deg(params.recoil_neck_deg) * amount))
     offsets = _elevate_clavicles(character, q, p, offsets, _deg(params.recoil_clavicle_deg) * amount)
     offsets = _pull_arms(character, q, p, axes, offsets, amount)
-    soles = p[jnp.asarray(rig.feet)][:, None, :] + quat.rotate(
-        jnp.broadcast_to(q[jnp.asarray(rig.feet)][:, None, :], (2, 4, 4)),
-        jnp.asarray(character.body.foot_contacts_local_m, q.dtype))
+    soles = foot_contact_points(character, pose)  # (2, P, 3)
     for s in range(2):
         height = jnp.min(soles[s, :, 1])
         free = _smoothstep((height - params.free_foot_height_m) / 0.05)

@@ -8,6 +8,8 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
+from .quaternion import _np_mul, quat_to_matrix_np
+
 __all__ = ["Skeleton", "JOINT_TYPES", "ROTATION_CHANNELS", "POSITION_CHANNELS"]
 
 JOINT_TYPES = ("free", "ball", "hinge", "fixed")
@@ -74,8 +76,6 @@ class Skeleton(eqx.Module):
     def world_np(self, rotations=None, root_position=None, translations=None):
         """Float64 numpy FK of one pose for edge code: world rotations ``(J, 4)``, joint positions
         ``(J, 3)`` and End Site positions ``(E, 3)``; identity rotations by default."""
-        from .quaternion import _np_mul, quat_to_matrix_np
-
         J = self.num_joints
         rot = np.tile([1.0, 0, 0, 0], (J, 1)) if rotations is None else np.asarray(rotations, np.float64)
         off = np.asarray(self.offsets_m if translations is None else translations, np.float64).copy()
@@ -95,16 +95,11 @@ class Skeleton(eqx.Module):
 
     def rest_positions_np(self) -> np.ndarray:
         """World positions ``(J, 3)`` with every rotation at identity and the root at its offset."""
-        off = np.asarray(self.offsets_m, np.float64)
-        pos = np.zeros_like(off)
-        for j, p in enumerate(self.parents):
-            pos[j] = off[j] + (pos[p] if p >= 0 else 0.0)
-        return pos
+        return self.world_np()[1]
 
     def rest_end_positions_np(self) -> np.ndarray:
-        pos = self.rest_positions_np()
-        ends = np.asarray(self.end_offsets_m, np.float64).reshape(-1, 3)
-        return np.array([pos[p] + e for p, e in zip(self.end_site_parents, ends)]).reshape(-1, 3)
+        """End Site positions ``(E, 3)`` in that rest pose."""
+        return self.world_np()[2]
 
     def descendants(self, j: int) -> list[int]:
         out, stack = [], list(self.children(j))

@@ -19,6 +19,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
+from .ik import safe_normalize
 from .kinematics import fk_transforms
 from .motion import Motion, sample
 
@@ -164,11 +165,6 @@ def capsule_segments(character, q_world, p_world) -> Float[Array, "... C 2 3"]:
     return P.reshape(*P.shape[:-2], len(ends), 2, 3)
 
 
-def safe_dir(v):
-    n = jnp.linalg.norm(v, axis=-1, keepdims=True)
-    return v / jnp.maximum(n, 1e-9)
-
-
 def _point_segment(p, a, b):
     """Closest point on segments ``a-b`` to points ``p`` and its distance (finite gradients)."""
     ab = b - a
@@ -251,7 +247,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     v_body = (pel(t_c + 0.5 * dt_fd) - pel(t_c - 0.5 * dt_fd)) / dt_fd
     v_rel = threat_velocity(threat, t_c) - v_body
     speed = jnp.linalg.norm(v_rel)
-    v_dir = v_rel / jnp.maximum(speed, 1e-9)
+    v_dir = safe_normalize(v_rel)
     origin, axes = body_frame(character, qw[0], pw[0])
     incoming = -(axes @ v_dir)
     ttc = jnp.maximum(t_c - t0, 1e-3)
@@ -274,6 +270,6 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         target_point_body=axes @ (target - origin),
         region=jnp.asarray(region_of, jnp.int32)[cap],
         threat_dir_world=v_dir,
-        path_dir_world=safe_dir(threat_velocity(threat, t_c)),
+        path_dir_world=safe_normalize(threat_velocity(threat, t_c)),
         will_hit=jnp.min(d_k) <= params.miss_margin_m,
     )

@@ -21,6 +21,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from ..body import Body, shape_inertia
+from ..quaternion import slerp_np
 from ..character import Character, JointLimits, make_character
 from ..motion import Motion
 from ..rig import detect_rig
@@ -342,14 +343,4 @@ def _resample(times: np.ndarray, root: np.ndarray, rot: np.ndarray, dt: float):
     k = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
     u = np.clip((t - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
     root_u = root[k] + u[:, None] * (root[k + 1] - root[k])
-    a, b = rot[k], rot[k + 1]
-    d = np.sum(a * b, -1, keepdims=True)
-    b = np.where(d < 0, -b, b)
-    theta = np.arccos(np.clip(np.abs(d), -1.0, 1.0))
-    s = np.sin(theta)
-    w = u[:, None, None]
-    small = s < 1e-9
-    wa = np.where(small, 1 - w, np.sin((1 - w) * theta) / np.where(small, 1.0, s))
-    wb = np.where(small, w, np.sin(w * theta) / np.where(small, 1.0, s))
-    q = wa * a + wb * b
-    return root_u, q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return root_u, slerp_np(rot[k], rot[k + 1], u)
