@@ -4,6 +4,8 @@ Conventions: Y up, metres, seconds, radians; quaternions wxyz. See DESIGN in the
 """
 
 from . import quaternion
+from .balance import (BalanceResult, BalancedAnticipation, Support, balance, balance_anticipation, balanced_poses,
+                      desired_com, plant_feet)
 from .body import Body
 from .character import Character, JointLimits, make_character
 from .data import default_clips, load_default
@@ -26,5 +28,6 @@ __all__ = [
     "fk_transforms", "foot_contact_points", "load_bvh", "load_deepmimic_character", "load_deepmimic_motion",
     "load_default", "load_humanoid_urdf", "make_character", "make_skeleton", "quaternion", "save_bvh",
     "segment_coms", "signed_distance_to_support", "support_polygon", "Anticipation", "RuleParams", "Threat",
-    "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik",
+    "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik", "BalanceResult",
+    "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com", "plant_feet",
 ]

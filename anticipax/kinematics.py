@@ -22,6 +22,7 @@ __all__ = [
     "com",
     "com_ground",
     "foot_contact_points",
+    "sole_points",
     "SupportPolygon",
     "support_polygon",
     "signed_distance_to_support",
@@ -114,15 +115,20 @@ def com_ground(character, poses) -> Float[Array, "... 2"]:
     return ground(com(character, poses))
 
 
+def sole_points(character, foot_rotations: Float[Array, "... 2 4"], foot_positions: Float[Array, "... 2 3"]) -> Float[Array, "... 2 P 3"]:
+    """Sole contact points ``(..., 2, P, 3)`` of feet with the given world transforms."""
+    local = jnp.asarray(character.body.foot_contacts_local_m, foot_positions.dtype)
+    shape = (*foot_positions.shape[:-2], *local.shape)
+    q = jnp.broadcast_to(foot_rotations[..., :, None, :], (*shape[:-1], 4))
+    return jnp.broadcast_to(foot_positions[..., :, None, :], shape) + quat.rotate(q, jnp.broadcast_to(local, shape))
+
+
 @eqx.filter_jit
 def foot_contact_points(character, poses) -> Float[Array, "... 2 P 3"]:
     """World positions of each foot's sole contact points, ``(..., 2, P, 3)``, feet (left, right)."""
     q, p = fk_transforms(character, poses)
     feet = jnp.asarray(character.rig.feet, jnp.int32)
-    local = jnp.asarray(character.body.foot_contacts_local_m, q.dtype)
-    shape = (*q.shape[:-2], *local.shape)
-    q_feet = jnp.broadcast_to(q[..., feet, None, :], (*shape[:-1], 4))
-    return jnp.broadcast_to(p[..., feet, None, :], shape) + quat.rotate(q_feet, jnp.broadcast_to(local, shape))
+    return sole_points(character, q[..., feet, :], p[..., feet, :])
 
 
 class SupportPolygon(eqx.Module):

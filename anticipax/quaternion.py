@@ -30,6 +30,7 @@ __all__ = [
     "from_axis_angle",
     "from_rotvec",
     "to_rotvec",
+    "to_rotvec_near",
     "to_matrix",
     "slerp",
     "angle_between",
@@ -125,6 +126,18 @@ def to_rotvec(q):
     angle = 2.0 * jnp.arctan2(s_safe, w)
     k = jnp.where(small, 2.0 / jnp.where(small, w, 1.0) * (1.0 - s * s / (3.0 * w * w + 1e-30)), angle / s_safe)
     return k[..., None] * v
+
+
+def to_rotvec_near(q, reference):
+    """Rotation vector of ``q`` on the branch nearest ``reference (..., 3)``: ``v`` or the same
+    rotation one turn back, ``v - 2 pi v/|v|`` (continuous through half turns, where the shortest
+    form flips)."""
+    v = to_rotvec(q)
+    n = _safe_norm(v)
+    alt = v - (2.0 * jnp.pi) * v / jnp.maximum(n, 1e-12)[..., None]
+    d_v = jnp.sum((v - reference) ** 2, -1, keepdims=True)
+    d_alt = jnp.sum((alt - reference) ** 2, -1, keepdims=True)
+    return jnp.where((d_alt < d_v) & (n[..., None] > 1e-6), alt, v)
 
 
 def to_matrix(q):

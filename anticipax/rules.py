@@ -69,6 +69,13 @@ class RuleParams(eqx.Module):
     block_frontal_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)  #: both hands within
     block_hand_spacing_m: Float[Array, ""] = eqx.field(default=0.12, converter=_f)
     block_rear_deg: Float[Array, ""] = eqx.field(default=120.0, converter=_f)  #: no block from behind
+    # balance: a lifted foot lands where the clip puts it down within plant_lookahead_s; the COM is
+    # aimed brace_shift_m from the centre of support toward the threat; the head moves head_follow
+    # of the pelvis's displacement (1: the upper body keeps its place over the pelvis, 0: the head
+    # stays where the rules put it in the world)
+    plant_lookahead_s: Float[Array, ""] = eqx.field(default=0.2, converter=_f)
+    brace_shift_m: Float[Array, ""] = eqx.field(default=0.03, converter=_f)
+    head_follow: Float[Array, ""] = eqx.field(default=1.0, converter=_f)
 
 
 _UP = (0.0, 1.0, 0.0)
@@ -449,8 +456,8 @@ def enforce_limits(character, clip_rotations, rotations):
     the root (free) whatever the rules gave it."""
     skel = character.skeleton
     lim = character.limits
-    rv = quat.to_rotvec(rotations)
     rv_clip = quat.to_rotvec(clip_rotations)
+    rv = quat.to_rotvec_near(rotations, rv_clip)  # a joint near a half turn must not wrap
     lo = jnp.minimum(jnp.asarray(lim.lo, rv.dtype), rv_clip)
     hi = jnp.maximum(jnp.asarray(lim.hi, rv.dtype), rv_clip)
     axes = jnp.asarray(skel.hinge_axes, rv.dtype)

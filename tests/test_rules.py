@@ -14,7 +14,7 @@ from anticipax.motion import sample
 from anticipax.rules import RuleParams, anticipate, lean, mirror_pose, recoil, turn
 from anticipax.threat import Threat, threat_features
 
-N_SWEEP = 256
+N_SWEEP = 1024  # shared with tests/test_balance.py
 G = np.array([0.0, -9.81, 0.0])
 
 
@@ -104,8 +104,10 @@ def test_outputs_finite_and_limits_hold(sweep):
         assert np.all(np.isfinite(np.asarray(pose.rotations))) and np.all(np.isfinite(np.asarray(pose.root_position)))
     lim_lo, lim_hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
     for pose, clip in ((res.startle, res.clip_startle), (res.sustained, res.clip_sustained)):
-        rv = np.asarray(quat.to_rotvec(pose.rotations))[:, 1:]
-        rv_clip = np.asarray(quat.to_rotvec(clip.rotations))[:, 1:]
+        # measured on the branch nearest the clip's (a joint near a half turn does not wrap)
+        rv_clip_all = quat.to_rotvec(clip.rotations)
+        rv = np.asarray(quat.to_rotvec_near(pose.rotations, rv_clip_all))[:, 1:]
+        rv_clip = np.asarray(rv_clip_all)[:, 1:]
         lo = np.minimum(lim_lo[None, 1:], rv_clip) - 1e-9
         hi = np.maximum(lim_hi[None, 1:], rv_clip) + 1e-9
         assert np.all((rv >= lo) & (rv <= hi))
@@ -255,7 +257,7 @@ def test_effects_grow_with_threat_size(sweep):
                 -jnp.linalg.norm(pr[rig.hands[0]] - pr[rig.spine[-1]]))
 
     fn = jax.jit(jax.vmap(jax.vmap(effects, in_axes=(None, None, 0)), in_axes=(0, 0, None)))
-    idx = np.arange(0, N_SWEEP, 8)
+    idx = np.arange(0, 256, 8)
     take = lambda tree: jax.tree_util.tree_map(lambda x: x[idx], tree)
     out = fn(take(res.features), take(res.clip_sustained), sizes)
     for name, v in zip(("lean", "turn", "recoil"), out):

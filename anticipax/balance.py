@@ -1,0 +1,482 @@
+"""Balance: plant both feet, aim the projected centre of mass, and move the pelvis to get it there.
+
+From the method (../shared/reference/seed-anticipation-sketch.txt): *"our algorithm ensures that
+both feet are on the ground and then positions the projected center of mass (COM) to control
+balance. If a foot is not on the ground, it is placed at the nearest ground position (following a
+short look-ahead in time) and the center of support is computed. A numerical optimization adjusts
+the character's pelvis to move the COM toward a desired value, while maintaining the pose created
+by the rules. The desired COM is based on the center of support but is shifted slightly in the
+direction of the threat"*, and *"treats the pelvis as the end effector of three IK chains rooted at
+the head and each foot and we perform a quasi-Newton based search that adjusts the position of the
+pelvis"*.
+
+Here the unknown is the pelvis's ground position ``(x, z)``; its height follows. For each
+``(x, z)`` the pose is rebuilt analytically: the height is the input's, raised where the spine
+could not reach the head and capped where a leg could not reach its foot (soft min and max); the
+chain pelvis -> top spine joint -> head is solved by two-bone IK so the head reaches its target
+(the pelvis turns and the top spine joint bends; the spine joints between move as one); then each
+leg (hip -> knee -> ankle) by two-bone IK so the ankle reaches its planted position, and the foot
+turns to its planted orientation. Every other joint keeps the local rotation the rules gave it.
+The residual is the projected COM minus the desired point: two equations in two unknowns, solved
+by one of :data:`SOLVERS`, differentiated implicitly at the solution.
+
+The head target moves ``head_follow`` of the pelvis's displacement: 1 (the default in
+:class:`~anticipax.rules.RuleParams`) keeps the upper body's posture over the pelvis, 0 holds
+the head where the rules put it in the world. The method's wording is the second, but with both
+feet and the head fixed and a straight spine and legs the pelvis can hardly move, and mid-stride
+poses need COM shifts of 10-15 cm (see the README).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from . import quaternion as quat
+from .ik import aim_rotation, apply_offsets, safe_normalize, two_bone_ik
+from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points
+from .motion import Motion, Pose, sample
+from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, anticipate
+from .threat import Threat, ThreatFeatures
+
+__all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "BalanceResult",
+           "BalancedAnticipation", "balance_anticipation", "balanced_poses", "SOLVERS", "DEFAULT_SOLVER"]
+
+#: The pelvis searches on offer: ``"gauss-newton"`` (Levenberg-Marquardt-damped Gauss-Newton on
+#: the residuals, one linearisation per step, written here) and ``"bfgs"`` (optimistix's
+#: quasi-Newton on half the squared residual norm, as the method describes).
+SOLVERS = ("gauss-newton", "bfgs")
+DEFAULT_SOLVER = "gauss-newton"
+
+#: Number of clip samples in the foot-planting look-ahead (static).
+PLANT_SAMPLES = 16
+
+_LEG_REACH_MARGIN = 0.003  # of the leg's length: a planted leg never locks perfectly straight
+_SOFTNESS = 0.001  # of stature: how softly the pelvis height meets the legs' and spine's reach
+_HEIGHT_PASSES = 2  # height -> spine -> pelvis turn -> hips -> height
+
+
+class Support(eqx.Module):
+    """Where the feet are held: foot joint ``positions_m (..., 2, 3)`` and world ``rotations
+    (..., 2, 4)`` (left, right), and ``placed (..., 2)``: True for a foot that was in the air and
+    has been put down, False for one held where the clip has it."""
+
+    positions_m: Float[Array, "*b 2 3"]
+    rotations: Float[Array, "*b 2 4"]
+    placed: Bool[Array, "*b 2"]
+
+    def contact_points(self, character) -> Float[Array, "*b 2 P 3"]:
+        """Sole contact points of the planted feet in the world."""
+        return sole_points(character, self.rotations, self.positions_m)
+
+    def polygon(self, character) -> SupportPolygon:
+        """The support polygon of both planted feet."""
+        pts = self.contact_points(character)
+        batch = pts.shape[:-3]
+        n = pts.shape[-3] * pts.shape[-2]
+        return SupportPolygon(ground(pts).reshape(*batch, n, 2), jnp.ones((*batch, n), bool))
+
+
+def _sole_heights(character, q, p):
+    """Lowest sole point of each foot, ``(..., 2)``, from world transforms."""
+    feet = jnp.asarray(character.rig.feet)
+    return jnp.min(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
+
+
+def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None) -> Support:
+    """Plant both feet for a response at clip time ``t_s``.
+
+    A foot whose lowest sole point is within ``params.free_foot_height_m`` of the ground at
+    ``t_s`` is held where the clip has it. A lifted foot is put where it next lands within
+    ``params.plant_lookahead_s`` (the first of :data:`PLANT_SAMPLES` clip samples in which it is
+    that low), dropped onto the ground; if it does not land in that window, its lowest position in
+    the window is levelled (sole flat) and dropped vertically onto the ground.
+    """
+    params = RuleParams() if params is None else params
+    dtype = jnp.result_type(motion.rotations)
+    t = jnp.asarray(t_s, dtype)
+    ts = t + params.plant_lookahead_s * jnp.linspace(0.0, 1.0, PLANT_SAMPLES, dtype=dtype)
+    q, p = fk_transforms(character, sample(motion, ts))  # (K, J, .)
+    height = _sole_heights(character, q, p)  # (K, 2)
+    low = height <= params.free_foot_height_m
+    first = jnp.argmax(low, axis=0)  # (2,)
+    lowest = jnp.argmin(height, axis=0)
+    lands = jnp.any(low, axis=0)
+    k = jnp.where(lands, first, lowest)
+    feet = jnp.asarray(character.rig.feet)
+    pos = p[k, feet]  # (2, 3)
+    rot = q[k, feet]
+    up = jnp.asarray([0.0, 1.0, 0.0], dtype)
+    # level a foot that does not land: turn its sole normal onto +Y
+    local = jnp.asarray(character.body.foot_contacts_local_m, dtype)  # (2, P, 3)
+    normal_local = jnp.cross(local[:, 2] - local[:, 0], local[:, 1] - local[:, 0])  # toe x width
+    normal = safe_normalize(quat.rotate(rot, normal_local))
+    normal = normal * jnp.sign(normal[:, 1:2] + 1e-12)
+    level = aim_rotation(normal, jnp.broadcast_to(up, normal.shape))
+    rot = jnp.where(lands[:, None], rot, quat.normalize(quat.multiply(level, rot)))
+    held = lands & (k == 0)
+    sole = sole_points(character, rot, pos)
+    drop = jnp.where(held, 0.0, jnp.min(sole[..., 1], axis=-1))
+    pos = pos.at[:, 1].add(-drop)
+    return Support(pos, rot, ~held)
+
+
+def desired_com(character, support: Support, features: ThreatFeatures, params: RuleParams | None = None):
+    """The balance target on the ground ``(x, z)``: the centre of support (mean of the planted
+    soles' contact points), shifted ``params.brace_shift_m`` horizontally toward where the threat
+    comes from (bracing; no shift for a threat that misses)."""
+    params = RuleParams() if params is None else params
+    centre = support.polygon(character).centre
+    toward = -ground(features.threat_dir_world)
+    n = jnp.linalg.norm(toward, axis=-1, keepdims=True)
+    toward = jnp.where(n > 1e-6, toward / jnp.maximum(n, 1e-6), 0.0)
+    shift = params.brace_shift_m * jnp.where(features.will_hit, 1.0, 0.0)
+    return centre + shift[..., None] * toward
+
+
+def ground_pose(character, pose: Pose, support: Support) -> Pose:
+    """Shift ``pose`` vertically so its lower foot is as high as the lower planted foot (a rule
+    that bends the knees with the pelvis fixed lifts the feet; standing on them lowers the body)."""
+    q, p = fk_transforms(character, pose)
+    have = jnp.min(_sole_heights(character, q, p), -1)
+    want = jnp.min(support.contact_points(character)[..., 1], axis=(-1, -2))
+    return Pose(pose.root_position.at[..., 1].add(-(have - want)), pose.rotations, pose.translations)
+
+
+class BalanceResult(eqx.Module):
+    """The balanced ``pose`` and how the search went (one per element of a batch).
+
+    ``converged``: COM, feet and head within the tolerances given to :func:`balance`; ``steps``:
+    search iterations used; ``com_error_m``: projected COM to the desired point; ``foot_error_m
+    (2,)``: largest distance of a sole contact point from where it is planted; ``head_error_m``:
+    head joint to its target; ``limit_excess_rad``: largest excursion of a joint past its limits
+    (widened to include the input pose, as the rules' limits are); ``pelvis_shift_m (3,)``: how
+    far the pelvis moved. An element that did not converge keeps the best pose found.
+    """
+
+    pose: Pose
+    converged: Bool[Array, "*b"]
+    steps: Int[Array, "*b"]
+    com_error_m: Float[Array, "*b"]
+    foot_error_m: Float[Array, "*b 2"]
+    head_error_m: Float[Array, "*b"]
+    limit_excess_rad: Float[Array, "*b"]
+    pelvis_shift_m: Float[Array, "*b 3"]
+
+
+class _Problem(eqx.Module):
+    """Everything the pelvis search needs, precomputed from the input pose (all arrays)."""
+
+    pose: Pose
+    q0: Float[Array, "J 4"]
+    p0: Float[Array, "J 3"]
+    feet_pos: Float[Array, "2 3"]
+    feet_rot: Float[Array, "2 4"]
+    target_com: Float[Array, "2"]
+    head_base: Float[Array, "3"]
+    head_follow: Float[Array, ""]
+    head_pole: Float[Array, "3"]
+    knee_poles: Float[Array, "2 3"]
+    leg_reach: Float[Array, "2"]
+    trunk_reach: Float[Array, ""]
+    softness: Float[Array, ""]
+
+
+def _perp(x, a, b):
+    """Component of ``x - a`` perpendicular to the line ``a -> b``."""
+    axis = safe_normalize(b - a)
+    r = x - a
+    return r - axis * jnp.sum(r * axis, -1, keepdims=True)
+
+
+def _make_problem(character, pose, support, target_com, head_base, head_follow):
+    rig = character.rig
+    q0, p0 = fk_transforms(character, pose)
+    chest = rig.spine[-1]
+    H = jnp.asarray(character.body.stature_m, q0.dtype)
+    # bend the spine and knees the way they already bend; a straight knee toward the toes (a
+    # small bias that only decides when the leg is straight)
+    head_pole = _perp(p0[chest], p0[rig.pelvis], p0[rig.head])
+    local = jnp.asarray(character.body.foot_contacts_local_m, q0.dtype)
+    toe_dir = quat.rotate(support.rotations, 0.5 * (local[:, 2] + local[:, 3]) - 0.5 * (local[:, 0] + local[:, 1]))
+    knee_poles, reach = [], []
+    for s in range(2):
+        th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
+        knee_poles.append(_perp(p0[sh], p0[th], p0[ft]) + 1e-3 * H * safe_normalize(toe_dir[s]))
+        L = jnp.linalg.norm(p0[sh] - p0[th]) + jnp.linalg.norm(p0[ft] - p0[sh])
+        reach.append(L * (1.0 - _LEG_REACH_MARGIN))
+    trunk = jnp.linalg.norm(p0[chest] - p0[rig.pelvis]) + jnp.linalg.norm(p0[rig.head] - p0[chest])
+    return _Problem(pose, q0, p0, support.positions_m, support.rotations, target_com, head_base, head_follow,
+                    head_pole, jnp.stack(knee_poles), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H)
+
+
+def _softmin(values, tau):
+    v = jnp.stack(values)
+    return -tau * jax.nn.logsumexp(-v / tau, axis=0)
+
+
+def _pelvis_height(character, prob: _Problem, xz, turn):
+    """The pelvis height over ``xz`` and the head's target there.
+
+    The head target moves ``head_follow`` of the pelvis's displacement (1: the upper body keeps
+    its place over the pelvis; 0: the head stays put in the world). The height is the input's,
+    raised where the spine could not reach the head from it, and capped by the legs (each hip
+    within reach of its planted foot), which win; the min and max are soft (within
+    ``softness``). ``turn`` is the pelvis's world rotation change (it moves the hips).
+    """
+    rig = character.rig
+    p0 = prob.p0
+    y0 = p0[rig.pelvis, 1]
+    tau = prob.softness
+    f = prob.head_follow
+    xz0 = p0[rig.pelvis, jnp.asarray([0, 2])]
+    # head over pelvis with the pelvis at y0 + u: horizontal rel, vertical v0 - (1 - f) u
+    rel = prob.head_base[jnp.asarray([0, 2])] - xz0 - (1.0 - f) * (xz - xz0)
+    g = (prob.head_base[1] - y0) - jnp.sqrt(jax.nn.relu(prob.trunk_reach ** 2 - jnp.sum(rel * rel)) + 1e-12)
+    # the spine reaches if (1 - f) u >= g; a raise over a tenth of the stature counts as out of
+    # reach (the head will miss; keep the height)
+    u = g / jnp.maximum(1.0 - f, 1e-6)
+    y = -_softmin([-y0, -(y0 + jnp.where(u <= 100.0 * tau, u, -1.0))], tau)  # soft max
+    caps = []
+    for s in range(2):
+        off = quat.rotate(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
+        h = xz + off[jnp.asarray([0, 2])] - prob.feet_pos[s, jnp.asarray([0, 2])]
+        rise = jnp.sqrt(jax.nn.relu(prob.leg_reach[s] ** 2 - jnp.sum(h * h)) + 1e-12)
+        caps.append(prob.feet_pos[s, 1] + rise - off[1])
+    y = _softmin([y, *caps], tau)
+    x = jnp.stack([xz[0], y, xz[1]])
+    return y, prob.head_base + f * (x - p0[rig.pelvis])
+
+
+def _head_chain(character, prob: _Problem, x, target):
+    rig = character.rig
+    chest = rig.spine[-1]
+    d = x - prob.p0[rig.pelvis]
+    return two_bone_ik(x, prob.p0[chest] + d, prob.p0[rig.head] + d, target, prob.head_pole)
+
+
+def _build(character, prob: _Problem, xz):
+    """The pose with the pelvis over ``xz (2,)`` and the three chains re-solved, and the feet's and
+    head's misses (zero where the chains reach)."""
+    rig = character.rig
+    q0 = prob.q0
+    chest = rig.spine[-1]
+    turn = quat.identity((), q0.dtype)
+    for _ in range(_HEIGHT_PASSES):  # the height moves the spine, which turns the pelvis
+        y, head_target = _pelvis_height(character, prob, xz, turn)
+        x = jnp.stack([xz[0], y, xz[1]])
+        head = _head_chain(character, prob, x, head_target)
+        turn = head.delta_root
+    offsets = quat.identity((character.num_joints,), q0.dtype)
+    offsets = _set(offsets, character, q0, rig.pelvis, head.delta_root)
+    offsets = _set(offsets, character, q0, chest, head.delta_mid)
+    rot1 = apply_offsets(prob.pose.rotations, offsets)
+    root = prob.pose.root_position + (x - prob.p0[rig.pelvis])  # the root carries the pelvis
+    q1, p1 = fk_transforms(character, Pose(root, rot1, prob.pose.translations))
+    offsets = quat.identity((character.num_joints,), q0.dtype)
+    feet_end, new_shin = [], []
+    for s in range(2):
+        th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
+        hinge = _hinge_bend_axis(character, q1, sh)
+        pole = quat.rotate(head.delta_root, prob.knee_poles[s])
+        leg = two_bone_ik(p1[th], p1[sh], p1[ft], prob.feet_pos[s], pole, hinge)
+        offsets = _set(offsets, character, q1, sh, leg.delta_mid)
+        offsets = _set(offsets, character, q1, th, leg.delta_root)
+        feet_end.append(leg.end_world)
+        parent = character.skeleton.parents[ft]  # the shin or a joint below it
+        new_shin.append(quat.multiply(leg.delta_root, quat.multiply(leg.delta_mid, q1[parent])))
+    rot2 = apply_offsets(rot1, offsets)
+    for s in range(2):
+        # the foot's local rotation that gives it its planted world rotation
+        rot2 = rot2.at[rig.feet[s]].set(quat.normalize(quat.multiply(quat.conjugate(new_shin[s]), prob.feet_rot[s])))
+    pose = Pose(root, rot2, prob.pose.translations)
+    return pose, jnp.stack(feet_end) - prob.feet_pos, head.end_world - head_target, head_target
+
+
+def _residuals(character, prob: _Problem, xz):
+    """Projected COM minus its target: two equations in the two unknowns."""
+    pose = _build(character, prob, xz)[0]
+    return ground(com(character, pose)) - prob.target_com
+
+
+def _value_and_jac(fn, x):
+    r, lin = jax.linearize(fn, x)
+    return r, jax.vmap(lin, out_axes=-1)(jnp.eye(x.shape[-1], dtype=x.dtype))
+
+
+def _gauss_newton(fn, x0, tol, max_steps):
+    """Levenberg-Marquardt-damped Gauss-Newton: one linearisation per step (a rejected step keeps
+    the previous one), the damping shrinking on success and growing on failure, steps capped at
+    a fifth of a metre. Stops when ``|r| <= tol``, when the damping blows up (no progress) or
+    after ``max_steps``. Returns ``(x, steps)``; ``x`` is the best point found."""
+    r0, J0 = _value_and_jac(fn, x0)
+    dtype = x0.dtype
+    eye = jnp.eye(x0.shape[-1], dtype=dtype)
+
+    def cond(s):
+        x, r, J, mu, k = s
+        return (k < max_steps) & (jnp.linalg.norm(r) > tol) & (mu < 1e10)
+
+    def body(s):
+        x, r, J, mu, k = s
+        JtJ = J.T @ J
+        A = JtJ + mu * (jnp.diag(jnp.diag(JtJ)) + 1e-12 * eye)
+        dx = -jnp.linalg.solve(A, J.T @ r)
+        n = jnp.linalg.norm(dx)
+        dx = dx * jnp.minimum(1.0, 0.2 / jnp.maximum(n, 1e-30))
+        rn, Jn = _value_and_jac(fn, x + dx)
+        accept = jnp.all(jnp.isfinite(rn)) & jnp.all(jnp.isfinite(Jn)) & (jnp.sum(rn * rn) < jnp.sum(r * r))
+        x = jnp.where(accept, x + dx, x)
+        r = jnp.where(accept, rn, r)
+        J = jnp.where(accept, Jn, J)
+        mu = jnp.where(accept, jnp.maximum(mu * 0.1, 1e-12), mu * 10.0)
+        return x, r, J, mu, k + 1
+
+    init = (x0, r0, J0, jnp.asarray(1e-6, dtype), jnp.asarray(0, jnp.int32))
+    x, r, J, mu, k = jax.lax.while_loop(cond, body, init)
+    return x, k
+
+
+@eqx.filter_custom_jvp
+def _gauss_newton_solve(prob, x0, *, character, tol, max_steps):
+    x, k = _gauss_newton(lambda x: _residuals(character, prob, x), x0, tol, max_steps)
+    return x, k.astype(x.dtype)
+
+
+@_gauss_newton_solve.def_jvp
+def _gauss_newton_solve_jvp(primals, tangents, *, character, tol, max_steps):
+    """Implicit differentiation: at the solution ``r(x, prob) = 0``, so
+    ``dx = -(dr/dx)^-1 (dr/dprob . dprob)``."""
+    prob, x0 = primals
+    t_prob, _ = tangents
+    x, k = _gauss_newton_solve(prob, x0, character=character, tol=tol, max_steps=max_steps)
+    if t_prob is None:
+        t_prob = jax.tree_util.tree_map(jnp.zeros_like, prob)
+    else:  # symbolic zeros (None) become zeros, flattened along the primal's structure
+        t_prob = jax.tree_util.tree_map(lambda p, t: jnp.zeros_like(p) if t is None else t, prob, t_prob)
+    x = jax.lax.stop_gradient(x)
+    J = jax.jacfwd(lambda xx: _residuals(character, prob, xx))(x)
+    _, dr = jax.jvp(lambda pp: _residuals(character, pp, x), (prob,), (t_prob,))
+    dx = -jnp.linalg.solve(J, dr)
+    return (x, k), (dx, jnp.zeros_like(k))
+
+
+def _bfgs_solve(character, prob, x0, tol, max_steps):
+    sol = optx.minimise(lambda x, p: 0.5 * jnp.sum(_residuals(character, p, x) ** 2),
+                        optx.BFGS(rtol=1e-9, atol=0.1 * tol), x0, prob, max_steps=max_steps, throw=False)
+    return sol.value, sol.stats["num_steps"]
+
+
+def _limit_excess(character, rotations, reference_rotations):
+    """Largest excursion (rad) of any limited joint past its limits widened by the reference."""
+    skel = character.skeleton
+    rv_ref = quat.to_rotvec(reference_rotations)
+    rv = quat.to_rotvec_near(rotations, rv_ref)
+    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv.dtype), rv_ref)
+    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv.dtype), rv_ref)
+    limited = jnp.asarray([t in ("ball", "hinge") for t in skel.joint_types])[:, None]
+    ex = jnp.where(limited, jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), 0.0)
+    return jnp.max(ex)
+
+
+def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0, *,
+            solver: str = DEFAULT_SOLVER, max_steps: int = 24, com_tol_m: float = 1e-4,
+            foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3, stand: bool = True) -> BalanceResult:
+    """Move the pelvis so the projected COM reaches ``desired_com (2,)`` ``(x, z)`` with both feet
+    planted on ``support`` and the head at ``head_target (3,)`` (default: where ``pose`` has it),
+    keeping every other joint's local rotation (see the module docstring).
+
+    ``pose`` is first stood on the support (:func:`ground_pose`) unless ``stand=False``. The
+    search starts from the pelvis of that pose and is one of :data:`SOLVERS`; ``max_steps`` bounds
+    it (under ``vmap`` every element runs until the last one stops). The tolerances decide
+    ``converged``. Gradients with respect to every array input (the pose, the support, the targets,
+    hence the rule parameters and the threat) come by implicit differentiation at the solution.
+    One pose: batch with ``jax.vmap``.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"balance: solver must be one of {', '.join(SOLVERS)}; got {solver!r}")
+    if int(max_steps) < 1:
+        raise ValueError(f"balance: max_steps must be a positive integer; got {max_steps!r}")
+    rig, skel = character.rig, character.skeleton
+    for s in range(2):
+        th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
+        if sh not in skel.descendants(th) or (ft != sh and ft not in skel.descendants(sh)) or ft == sh:
+            raise ValueError(f"balance: leg {s} must be a thigh -> shin -> foot chain; got joints {th}, {sh}, {ft}")
+    if rig.spine[-1] not in skel.descendants(rig.pelvis) or rig.head not in skel.descendants(rig.spine[-1]):
+        raise ValueError("balance: the spine must run pelvis -> top spine joint -> head")
+    if stand:
+        pose = ground_pose(character, pose, support)
+    dtype = jnp.result_type(pose.rotations)
+    desired_com = jnp.asarray(desired_com, dtype)
+    if desired_com.shape != (2,):
+        raise ValueError(f"balance: desired_com must be (x, z): 2 numbers (use jax.vmap for batches); got shape {desired_com.shape}")
+    if pose.rotations.shape != (character.num_joints, 4):
+        raise ValueError(f"balance: pose must be one pose of {character.num_joints} joints (use jax.vmap for batches); "
+                         f"got rotations of shape {pose.rotations.shape}")
+    if head_target is None:
+        follow = jnp.asarray(head_follow, dtype)
+        head_base = fk_transforms(character, pose)[1][rig.head]
+    else:
+        follow = jnp.zeros((), dtype)
+        head_base = jnp.asarray(head_target, dtype)
+    prob = _make_problem(character, pose, support, desired_com, head_base, follow)
+    x0 = prob.p0[rig.pelvis, jnp.asarray([0, 2])]
+    if solver == "gauss-newton":
+        x, k = _gauss_newton_solve(prob, x0, character=character, tol=0.5 * com_tol_m, max_steps=int(max_steps))
+        k = k.astype(jnp.int32)
+    else:
+        x, k = _bfgs_solve(character, prob, x0, 0.5 * com_tol_m, int(max_steps))
+    ok = jnp.all(jnp.isfinite(x))
+    x = jnp.where(ok, x, x0)
+    out, _, _, head_target = _build(character, prob, x)
+    # the outcome, measured on the final pose
+    q, p = fk_transforms(character, out)
+    com_err = jnp.linalg.norm(ground(com(character, out)) - desired_com)
+    soles = foot_contact_points(character, out)
+    foot_err = jnp.max(jnp.linalg.norm(soles - support.contact_points(character), axis=-1), axis=-1)
+    head_err = jnp.linalg.norm(p[rig.head] - head_target)
+    excess = _limit_excess(character, out.rotations, pose.rotations)
+    converged = ok & (com_err <= com_tol_m) & jnp.all(foot_err <= foot_tol_m) & (head_err <= head_tol_m)
+    return BalanceResult(out, converged, k, com_err, foot_err, head_err, excess, p[rig.pelvis] - prob.p0[rig.pelvis])
+
+
+class BalancedAnticipation(eqx.Module):
+    """The balanced key poses of an :class:`~anticipax.rules.Anticipation`: ``startle`` and
+    ``sustained`` :class:`BalanceResult` s, the supports they stand on and the COM targets."""
+
+    startle: BalanceResult
+    sustained: BalanceResult
+    support_startle: Support
+    support_sustained: Support
+    desired_com_startle: Float[Array, "2"]
+    desired_com_sustained: Float[Array, "2"]
+
+
+def balance_anticipation(character, motion: Motion, anticipation: Anticipation, params: RuleParams | None = None,
+                         **options) -> BalancedAnticipation:
+    """Balance the startle and sustained poses: each stands on the feet planted at its own time
+    (:func:`plant_feet`), its COM aimed at :func:`desired_com`, its head following
+    ``params.head_follow`` of the pelvis. ``options`` go to :func:`balance` (solver, tolerances).
+    The two solves run as one batch of two."""
+    params = RuleParams() if params is None else params
+    a = anticipation
+    poses = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), a.startle, a.sustained)
+    times = jnp.stack([a.startle_time_s, a.sustained_time_s])
+    supports = jax.vmap(lambda t: plant_feet(character, motion, t, params))(times)
+    targets = jax.vmap(lambda s: desired_com(character, s, a.features, params))(supports)
+    res = jax.vmap(lambda p, s, d: balance(character, p, s, d, head_follow=params.head_follow, **options))(
+        poses, supports, targets)
+    first = lambda i: jax.tree_util.tree_map(lambda x: x[i], res)
+    sup = lambda i: jax.tree_util.tree_map(lambda x: x[i], supports)
+    return BalancedAnticipation(first(0), first(1), sup(0), sup(1), targets[0], targets[1])
+
+
+def balanced_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None,
+                   **options) -> tuple[Pose, Pose]:
+    """``(startle, sustained)`` poses, balanced: :func:`~anticipax.rules.anticipate` then
+    :func:`balance_anticipation`."""
+    b = balance_anticipation(character, motion, anticipate(character, motion, threat, params), params, **options)
+    return b.startle.pose, b.sustained.pose

@@ -1,0 +1,194 @@
+"""A numpy implementation of the balance objective, written from the method (not from the JAX code
+path): the baseline of ``benchmarks/balance.py`` (scipy BFGS loops over it) and a second
+implementation that ``tests/test_balance.py`` checks the JAX residuals against.
+
+One problem at a time: ``problem`` holds numpy arrays for the fields of
+``anticipax.balance._Problem`` (the input pose's world transforms, planted feet, targets, poles,
+reaches and softness).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def qmul(a, b):
+    aw, av = a[0], a[1:]
+    bw, bv = b[0], b[1:]
+    return np.concatenate([[aw * bw - av @ bv], aw * bv + bw * av + np.cross(av, bv)])
+
+
+def qconj(q):
+    return np.concatenate([q[:1], -q[1:]])
+
+
+def qrot(q, v):
+    t = 2.0 * np.cross(q[1:], v)
+    return v + q[0] * t + np.cross(q[1:], t)
+
+
+def qaxis(axis, angle):
+    n = np.linalg.norm(axis)
+    axis = axis / n if n > 1e-9 else np.zeros(3)
+    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+
+
+def unit(v):
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-9 else np.zeros_like(v)
+
+
+def shortest_arc(a, b):
+    a, b = unit(a), unit(b)
+    d = a @ b
+    if d < -1.0 + 1e-6:
+        alt = np.cross(a, [1.0, 0, 0])
+        if alt @ alt < 1e-6:
+            alt = np.cross(a, [0, 1.0, 0])
+        return np.concatenate([[0.0], unit(alt)])
+    q = np.concatenate([[1.0 + d], np.cross(a, b)])
+    return q / np.linalg.norm(q)
+
+
+def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4):
+    """Law-of-cosines bend at ``mid`` (about ``hinge`` if given), aim from ``root``, swivel to the
+    pole. Returns world rotations (root, mid) and where the end lands."""
+    u, f = mid - root, end - mid
+    a, b = np.linalg.norm(u), np.linalg.norm(f)
+    to_t = target - root
+    d = np.clip(np.linalg.norm(to_t), abs(a - b) + margin, a + b - margin)
+    cur = np.arccos(np.clip(unit(u) @ unit(f), -1 + 1e-12, 1 - 1e-12))
+    want = np.pi - np.arccos(np.clip((a * a + b * b - d * d) / (2 * a * b), -1 + 1e-12, 1 - 1e-12))
+    plane = np.cross(u, f)
+    if hinge is None:
+        n = unit(plane) if plane @ plane > 1e-10 * (a * b) ** 2 else unit(np.cross(u, pole))
+        phi = want - cur
+    else:
+        n = unit(hinge)
+        phi = want - (-cur if plane @ n < 0 else cur)
+    q_mid = qaxis(n, phi)
+    bent = mid + qrot(q_mid, f)
+    aim = shortest_arc(bent - root, to_t)
+    m = root + qrot(aim, u)
+    axis = unit(to_t)
+    e = (m - root) - axis * ((m - root) @ axis)
+    p = pole - axis * (pole @ axis)
+    psi = np.arctan2(axis @ np.cross(e, p), e @ p) if (e @ e > 1e-12 and p @ p > 1e-12) else 0.0
+    q_root = qmul(qaxis(axis, psi), aim)
+    return q_root, q_mid, root + qrot(q_root, bent - root)
+
+
+def fk(parents, offsets, root, rot):
+    J = len(parents)
+    q, p = np.zeros((J, 4)), np.zeros((J, 3))
+    for j, par in enumerate(parents):
+        if par < 0:
+            q[j], p[j] = rot[j], root
+        else:
+            q[j] = qmul(q[par], rot[j])
+            p[j] = p[par] + qrot(q[par], offsets[j])
+    return q, p
+
+
+def softmin(values, tau):
+    v = -np.asarray(values) / tau
+    m = v.max()
+    return -tau * (m + np.log(np.exp(v - m).sum()))
+
+
+class NumpyBalance:
+    """``residuals(xz)``: projected COM minus its target for the pelvis over ``xz``."""
+
+    def __init__(self, character, problem):
+        sk, rig, body = character.skeleton, character.rig, character.body
+        self.parents = list(sk.parents)
+        self.offsets = np.asarray(sk.offsets_m if problem["translations"] is None else problem["translations"], float)
+        self.masses = np.asarray(body.masses_kg, float)
+        self.com_local = np.asarray(body.com_local_m, float)
+        self.rig = rig
+        self.hinge_axes = np.asarray(sk.hinge_axes, float)
+        self.hinge_sign = [(-1.0 if (np.asarray(character.limits.hi)[j] @ np.abs(self.hinge_axes[j])) <= 0 else 1.0)
+                           if sk.joint_types[j] == "hinge" else None for j in range(sk.num_joints)]
+        self.pr = {k: (None if v is None else np.asarray(v, float)) for k, v in problem.items()}
+
+    def _set(self, offsets, q_world, j, delta):
+        par = self.parents[j]
+        qp = q_world[par] if par >= 0 else np.array([1.0, 0, 0, 0])
+        offsets[j] = qmul(qmul(qmul(qconj(qp), delta), qp), offsets[j])
+
+    def height(self, xz, turn):
+        pr, rig = self.pr, self.rig
+        p0 = pr["p0"]
+        y0, tau, f = p0[rig.pelvis, 1], float(pr["softness"]), float(pr["head_follow"])
+        xz0 = p0[rig.pelvis, [0, 2]]
+        rel = pr["head_base"][[0, 2]] - xz0 - (1 - f) * (xz - xz0)
+        g = (pr["head_base"][1] - y0) - np.sqrt(max(pr["trunk_reach"] ** 2 - rel @ rel, 0.0) + 1e-12)
+        u = g / max(1 - f, 1e-6)
+        y = -softmin([-y0, -(y0 + (u if u <= 100 * tau else -1.0))], tau)
+        caps = []
+        for s in range(2):
+            off = qrot(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
+            h = xz + off[[0, 2]] - pr["feet_pos"][s, [0, 2]]
+            caps.append(pr["feet_pos"][s, 1] + np.sqrt(max(pr["leg_reach"][s] ** 2 - h @ h, 0.0) + 1e-12) - off[1])
+        y = softmin([y, *caps], tau)
+        x = np.array([xz[0], y, xz[1]])
+        return x, pr["head_base"] + f * (x - p0[rig.pelvis])
+
+    def pose(self, xz):
+        pr, rig = self.pr, self.rig
+        p0, q0 = pr["p0"], pr["q0"]
+        chest = rig.spine[-1]
+        turn = np.array([1.0, 0, 0, 0])
+        for _ in range(2):
+            x, target = self.height(xz, turn)
+            d = x - p0[rig.pelvis]
+            q_root, q_mid, head_end = two_bone(x, p0[chest] + d, p0[rig.head] + d, target, pr["head_pole"])
+            turn = q_root
+        J = len(self.parents)
+        off = np.tile([1.0, 0, 0, 0], (J, 1))
+        self._set(off, q0, rig.pelvis, q_root)
+        self._set(off, q0, chest, q_mid)
+        rot = np.array([unit(qmul(o, r)) for o, r in zip(off, pr["rotations"])])
+        root = pr["root_position"] + (x - p0[rig.pelvis])
+        q1, p1 = fk(self.parents, self.offsets, root, rot)
+        off = np.tile([1.0, 0, 0, 0], (J, 1))
+        shins = []
+        for s in range(2):
+            th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
+            hinge = None if self.hinge_sign[sh] is None else self.hinge_sign[sh] * qrot(q1[sh], self.hinge_axes[sh])
+            qr, qm, _ = two_bone(p1[th], p1[sh], p1[ft], pr["feet_pos"][s], qrot(q_root, pr["knee_poles"][s]), hinge)
+            self._set(off, q1, sh, qm)
+            self._set(off, q1, th, qr)
+            shins.append(qmul(qr, qmul(qm, q1[self.parents[ft]])))
+        rot = np.array([unit(qmul(o, r)) for o, r in zip(off, rot)])
+        for s in range(2):
+            rot[rig.feet[s]] = unit(qmul(qconj(shins[s]), pr["feet_rot"][s]))
+        return root, rot
+
+    def com(self, xz):
+        root, rot = self.pose(xz)
+        q, p = fk(self.parents, self.offsets, root, rot)
+        c = p + np.array([qrot(qq, cl) for qq, cl in zip(q, self.com_local)])
+        return (self.masses @ c) / self.masses.sum()
+
+    def residuals(self, xz):
+        c = self.com(np.asarray(xz, float))
+        return c[[0, 2]] - self.pr["target_com"]
+
+    def cost(self, xz):
+        r = self.residuals(xz)
+        return 0.5 * float(r @ r)
+
+
+def problem_dict(prob) -> dict:
+    """numpy copies of an ``anticipax.balance._Problem`` (one element)."""
+    return {
+        "rotations": np.asarray(prob.pose.rotations), "root_position": np.asarray(prob.pose.root_position),
+        "translations": None if prob.pose.translations is None else np.asarray(prob.pose.translations),
+        "q0": np.asarray(prob.q0), "p0": np.asarray(prob.p0), "feet_pos": np.asarray(prob.feet_pos),
+        "feet_rot": np.asarray(prob.feet_rot), "target_com": np.asarray(prob.target_com),
+        "head_base": np.asarray(prob.head_base), "head_follow": np.asarray(prob.head_follow),
+        "head_pole": np.asarray(prob.head_pole), "knee_poles": np.asarray(prob.knee_poles),
+        "leg_reach": np.asarray(prob.leg_reach), "trunk_reach": np.asarray(prob.trunk_reach),
+        "softness": np.asarray(prob.softness),
+    }

@@ -1,0 +1,251 @@
+"""Balance over 1024-threat sweeps on humanoid3d and the CMU rig, measured independently of the
+solver (kinematics module, numpy), foot planting, the bracing target, gradients against finite
+differences, the three solvers against each other, and float32."""
+
+import functools
+import importlib
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import anticipax as ax
+from anticipax.motion import sample
+from anticipax.rules import RuleParams, anticipate
+from test_rules import _sweep_results, make_sweep
+
+B = importlib.import_module("anticipax.balance")  # the module (``anticipax.balance`` is the function)
+
+
+@functools.lru_cache(maxsize=None)
+def _balanced(which):
+    """The rules' 1024-threat sweep (shared with tests/test_rules.py), balanced."""
+    character, motion, threats, ant = _sweep_results(which)
+    bal = jax.jit(jax.vmap(lambda a: B.balance_anticipation(character, motion, a)))(ant)
+    return character, motion, threats, ant, bal
+
+
+@pytest.fixture(scope="module", params=["humanoid3d", "cmu"])
+def balanced(request):
+    return _balanced(request.param)
+
+
+def _kinds(ant, bal):
+    yield "startle", ant.startle, bal.startle, bal.support_startle, bal.desired_com_startle
+    yield "sustained", ant.sustained, bal.sustained, bal.support_sustained, bal.desired_com_sustained
+
+
+def test_sweep_meets_the_targets(balanced):
+    """>= 99 % of elements: projected COM within 1 mm of the target, every sole contact point
+    within 1 mm of where it is planted, head within 1 cm of its target; all finite; the
+    ``converged`` flag says exactly which met the solver's tolerances. Measured with the
+    kinematics module, not the solver's own numbers."""
+    character, motion, threats, ant, bal = balanced
+    rig = character.rig
+    for kind, rule_pose, res, support, target in _kinds(ant, bal):
+        assert np.all(np.isfinite(np.asarray(res.pose.rotations))) and np.all(np.isfinite(np.asarray(res.pose.root_position)))
+        com_err = np.linalg.norm(np.asarray(ax.com_ground(character, res.pose)) - np.asarray(target), axis=-1)
+        soles = np.asarray(ax.foot_contact_points(character, res.pose))
+        foot_err = np.max(np.linalg.norm(soles - np.asarray(support.contact_points(character)), axis=-1), axis=(-1, -2))
+        # the head's target: where the rules put it (stood on the support), moved with the pelvis
+        stood = jax.vmap(lambda p, s: B.ground_pose(character, p, s))(rule_pose, support)
+        p_in, p_out = np.asarray(ax.fk(character, stood)), np.asarray(ax.fk(character, res.pose))
+        head_target = p_in[:, rig.head] + (p_out[:, rig.pelvis] - p_in[:, rig.pelvis])
+        head_err = np.linalg.norm(p_out[:, rig.head] - head_target, axis=-1)
+        for name, err, tol in (("COM", com_err, 1e-3), ("feet", foot_err, 1e-3), ("head", head_err, 1e-2)):
+            frac = np.mean(err <= tol)
+            assert frac >= 0.99, f"{kind}: {name} within {tol} m for only {frac:.1%} (worst {err.max():.4f} m)"
+        np.testing.assert_allclose(np.asarray(res.com_error_m), com_err, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(res.foot_error_m).max(-1), foot_err, atol=1e-9)
+        conv = np.asarray(res.converged)
+        assert np.array_equal(conv, (com_err <= 1e-4) & (foot_err <= 1e-4) & (np.asarray(res.head_error_m) <= 1e-2))
+        assert conv.mean() >= 0.99, f"{kind}: {conv.mean():.1%} converged"
+        steps = np.asarray(res.steps)
+        assert steps.max() <= 24 and steps.mean() < 4, f"{kind}: steps mean {steps.mean()}, max {steps.max()}"
+
+
+def test_sweep_keeps_joint_limits(balanced):
+    """Joint limits (widened to include the rule pose, as the rules' are) hold for >= 99 % of
+    balanced poses at every joint whose rule pose is inside them. On the CC rig the anatomical
+    defaults are about its crumpled rest pose, and the clip already has thighs and feet past them
+    (rotation vectors near 170 deg); there the limits say nothing, and how far those joints go on
+    (a placed foot turns its ankle to the landing orientation) is reported in
+    ``limit_excess_rad``."""
+    character, motion, threats, ant, bal = balanced
+    from anticipax import quaternion as quat
+
+    lo, hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
+    for kind, rule_pose, res, _, _ in _kinds(ant, bal):
+        excess = np.asarray(jax.vmap(lambda q, r: _per_joint_excess(character, q, r))(res.pose.rotations, rule_pose.rotations))
+        ref = np.asarray(quat.to_rotvec(rule_pose.rotations))
+        inside = np.all((ref >= lo - 1e-9) & (ref <= hi + 1e-9), -1)  # (N, J)
+        worst = np.where(inside, excess, 0.0).max(-1)
+        assert np.mean(worst <= 1e-6) >= 0.99, f"{kind}: limits broken in {np.mean(worst > 1e-6):.1%}"
+        if "humanoid3d" in character.limits.source:
+            assert np.mean(excess.max(-1) <= 1e-6) >= 0.99
+        np.testing.assert_allclose(np.asarray(res.limit_excess_rad), excess.max(-1), atol=1e-9)
+
+
+def _per_joint_excess(character, rotations, reference):
+    from anticipax import quaternion as quat
+
+    ref = quat.to_rotvec(reference)
+    rv = quat.to_rotvec_near(rotations, ref)
+    lo = jnp.minimum(jnp.asarray(character.limits.lo), ref)
+    hi = jnp.maximum(jnp.asarray(character.limits.hi), ref)
+    limited = jnp.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])[:, None]
+    return jnp.max(jnp.where(limited, jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), 0.0), -1)
+
+
+def _sole_heights(character, pose):
+    return np.asarray(ax.foot_contact_points(character, pose))[..., 1].min(-1)
+
+
+def test_plant_feet_holds_lands_and_levels(default_character):
+    """A grounded foot is held exactly; a lifted one goes where the clip lands it in the
+    look-ahead (its sole touching y = 0); with no look-ahead it is levelled and dropped straight
+    down (its joint keeps x, z; its four sole points all at y = 0)."""
+    character, motion = default_character
+    params = RuleParams()
+    ts = np.arange(motion.num_frames - 8) * motion.frame_time_s
+    h = _sole_heights(character, sample(motion, jnp.asarray(ts)))  # (T, 2)
+    free = params.free_foot_height_m
+    # a time when one foot is well up and lands within the look-ahead
+    cand = [i for i in range(len(ts)) if h[i, 0] > free + 0.03 and (h[i:i + 6, 0] <= free).any() and h[i, 1] <= free]
+    assert cand, "the walk clip should have a swing phase of the left foot"
+    t = float(ts[cand[0]])
+    sup = B.plant_feet(character, motion, t, params)
+    clip = sample(motion, t)
+    q, p = ax.fk_transforms(character, clip)
+    feet = list(character.rig.feet)
+    assert np.asarray(sup.placed).tolist() == [True, False]
+    np.testing.assert_allclose(np.asarray(sup.positions_m[1]), np.asarray(p[feet[1]]), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sup.rotations[1]), np.asarray(q[feet[1]]), atol=1e-12)
+    pts = np.asarray(sup.contact_points(character))
+    assert abs(pts[0, :, 1].min()) < 1e-12
+    # it lands where the clip puts it: one of the look-ahead samples, dropped vertically
+    k_ts = t + np.asarray(params.plant_lookahead_s) * np.linspace(0, 1, B.PLANT_SAMPLES)
+    pos = np.asarray(ax.fk(character, sample(motion, jnp.asarray(k_ts))))[:, feet[0]]
+    d = np.linalg.norm(pos[:, [0, 2]] - np.asarray(sup.positions_m[0])[[0, 2]], axis=-1)
+    assert d.min() < 1e-12 and d.argmin() > 0
+    # no look-ahead: levelled and dropped
+    sup0 = B.plant_feet(character, motion, t, eqx.tree_at(lambda r: r.plant_lookahead_s, params, jnp.asarray(0.0)))
+    pts0 = np.asarray(sup0.contact_points(character))
+    np.testing.assert_allclose(pts0[0, :, 1], 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sup0.positions_m[0])[[0, 2]], np.asarray(p[feet[0]])[[0, 2]], atol=1e-12)
+
+
+def test_desired_com_braces_toward_the_threat(balanced):
+    """The target is the mean of the planted soles' contact points plus brace_shift_m toward where
+    the threat comes from (horizontal), computed here in numpy."""
+    character, motion, threats, ant, bal = balanced
+    pts = np.asarray(bal.support_sustained.contact_points(character))  # (N, 2, P, 3)
+    centre = pts[..., [0, 2]].reshape(len(pts), -1, 2).mean(1)
+    toward = -np.asarray(ant.features.threat_dir_world)[:, [0, 2]]
+    toward /= np.linalg.norm(toward, axis=-1, keepdims=True)
+    hit = np.asarray(ant.features.will_hit)[:, None]
+    want = centre + np.where(hit, float(RuleParams().brace_shift_m), 0.0) * toward
+    np.testing.assert_allclose(np.asarray(bal.desired_com_sustained), want, atol=1e-12)
+
+
+def test_gradient_matches_finite_differences(default_character):
+    """d(balanced pelvis position, knee rotation) / d(brace shift, a rule's chest turn, a planted
+    foot's x) by reverse mode (what tuning uses) against central differences, float64, solved to
+    1e-11 m. (The brace shift reaches the solve through the desired COM, the chest turn through
+    the rule pose, the foot through the support.) Forward mode shares the implicit JVP rule."""
+    solver = "gauss-newton"
+    character, motion = default_character
+    threat = jax.tree_util.tree_map(lambda x: x[3], make_sweep(character, motion, 8, seed=2))
+    a = jax.jit(lambda th: anticipate(character, motion, th))(threat)
+    support = B.plant_feet(character, motion, a.sustained_time_s)
+    knee, chest = character.rig.shins[0], character.rig.spine[-1]
+    from anticipax import quaternion as quat
+
+    def out(theta):
+        params = eqx.tree_at(lambda r: r.brace_shift_m, RuleParams(), theta[0])
+        turn = quat.from_axis_angle(jnp.asarray([0.0, 1.0, 0.0]), theta[1])
+        pose = eqx.tree_at(lambda p: p.rotations, a.sustained, a.sustained.rotations.at[chest].set(
+            quat.multiply(turn, a.sustained.rotations[chest])))
+        sup = eqx.tree_at(lambda s: s.positions_m, support, support.positions_m.at[0, 0].add(theta[2]))
+        d = B.desired_com(character, sup, a.features, params)
+        res = B.balance(character, pose, sup, d, solver=solver, com_tol_m=1e-11, max_steps=60)
+        return jnp.concatenate([res.pose.root_position, res.pose.rotations[knee]])
+
+    theta = jnp.asarray([0.03, 0.0, 0.0])
+    f = jax.jit(out)
+    J_rev = np.asarray(jax.jit(jax.jacrev(out))(theta))
+    h = 1e-5
+    J_fd = np.stack([(np.asarray(f(theta.at[i].add(h))) - np.asarray(f(theta.at[i].add(-h)))) / (2 * h) for i in range(3)], -1)
+    assert np.abs(J_fd).max() > 1e-1  # the outputs do move
+    np.testing.assert_allclose(J_rev, J_fd, rtol=1e-5, atol=1e-7)
+
+
+def _sub_batch(which, n):
+    character, motion, threats, ant, bal = _balanced(which)
+    take = lambda tree: jax.tree_util.tree_map(lambda x: x[:n], tree)
+    return character, take(ant.sustained), take(bal.support_sustained), take(bal.desired_com_sustained), take(bal.sustained)
+
+
+def test_solvers_agree():
+    """optimistix BFGS reaches the same pelvis as the Gauss-Newton default (to 0.2 mm, which
+    bounds both tolerances) on 16 sweep problems."""
+    character, poses, supports, targets, ref = _sub_batch("humanoid3d", 16)
+    for solver in ("bfgs",):
+        res = jax.jit(jax.vmap(lambda p, s, d: B.balance(character, p, s, d, solver=solver)))(poses, supports, targets)
+        assert np.all(np.asarray(res.converged))
+        np.testing.assert_allclose(np.asarray(res.pose.root_position), np.asarray(ref.pose.root_position), atol=2e-4)
+
+
+def test_float32_meets_the_same_targets():
+    """In float32 (inputs cast, strict promotion still on) 64 sweep problems meet 1 mm COM and feet
+    and 1 cm head, converged, against the float64 solution within 0.5 mm."""
+    character, poses, supports, targets, ref = _sub_batch("humanoid3d", 64)
+    f32 = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+    res = jax.jit(jax.vmap(lambda p, s, d: B.balance(character, p, s, d, com_tol_m=5e-4, foot_tol_m=5e-4)))(
+        f32(poses), f32(supports), f32(targets))
+    assert res.pose.rotations.dtype == jnp.float32
+    assert np.mean(np.asarray(res.converged)) >= 0.99
+    assert np.all(np.asarray(res.com_error_m) <= 1e-3) and np.all(np.asarray(res.foot_error_m) <= 1e-3)
+    assert np.all(np.asarray(res.head_error_m) <= 1e-2)
+    np.testing.assert_allclose(np.asarray(res.pose.root_position, np.float64), np.asarray(ref.pose.root_position), atol=5e-4)
+
+
+def test_bad_arguments_are_named(default_character):
+    character, motion = default_character
+    pose = sample(motion, 0.5)
+    sup = B.plant_feet(character, motion, 0.5)
+    with pytest.raises(ValueError, match="solver must be one of gauss-newton, bfgs; got 'newton'"):
+        B.balance(character, pose, sup, jnp.zeros(2), solver="newton")
+    with pytest.raises(ValueError, match="max_steps must be a positive integer; got 0"):
+        B.balance(character, pose, sup, jnp.zeros(2), max_steps=0)
+    with pytest.raises(ValueError, match=r"desired_com must be \(x, z\): 2 numbers"):
+        B.balance(character, pose, sup, jnp.zeros(3))
+
+
+def test_numpy_objective_agrees():
+    """The JAX residuals equal an independent numpy implementation (benchmarks/numpy_balance.py)
+    at the start and at pelvis positions around it, to 1e-9 m."""
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    from numpy_balance import NumpyBalance, problem_dict
+
+    for which in ("humanoid3d", "cmu"):
+        character, poses, supports, targets, _ = _sub_batch(which, 6)
+
+        def problem(p, s, d):
+            stood = B.ground_pose(character, p, s)
+            return B._make_problem(character, stood, s, d, ax.fk(character, stood)[character.rig.head], jnp.asarray(0.6))
+
+        probs = jax.jit(jax.vmap(problem))(poses, supports, targets)
+        rng = np.random.default_rng(0)
+        resid = jax.jit(lambda pr, x: B._residuals(character, pr, x))
+        for i in range(6):
+            pr = jax.tree_util.tree_map(lambda x: x[i], probs)
+            nb = NumpyBalance(character, problem_dict(pr))
+            x0 = np.asarray(pr.p0[character.rig.pelvis])[[0, 2]]
+            for dx in [np.zeros(2), *rng.normal(0, 0.05, (3, 2))]:
+                np.testing.assert_allclose(np.asarray(resid(pr, jnp.asarray(x0 + dx))), nb.residuals(x0 + dx), atol=1e-9)
