@@ -386,8 +386,9 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
             solver: str = DEFAULT_SOLVER, max_steps: int = 24, com_tol_m: float = 1e-4,
             foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3, stand: bool = True) -> BalanceResult:
     """Move the pelvis so the projected COM reaches ``desired_com (2,)`` ``(x, z)`` with both feet
-    planted on ``support`` and the head at ``head_target (3,)`` (default: where ``pose`` has it),
-    keeping every other joint's local rotation (see the module docstring).
+    planted on ``support`` and the head on its target, keeping every other joint's local rotation
+    (see the module docstring). The head target is ``head_target (3,)`` if given (held in the
+    world), else where ``pose`` has the head, moved ``head_follow`` of the pelvis's displacement.
 
     ``pose`` is first stood on the support (:func:`ground_pose`) unless ``stand=False``. The
     search starts from the pelvis of that pose and is one of :data:`SOLVERS`; ``max_steps`` bounds

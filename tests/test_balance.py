@@ -60,7 +60,7 @@ def test_sweep_meets_the_targets(balanced):
         np.testing.assert_allclose(np.asarray(res.com_error_m), com_err, atol=1e-9)
         np.testing.assert_allclose(np.asarray(res.foot_error_m).max(-1), foot_err, atol=1e-9)
         conv = np.asarray(res.converged)
-        assert np.array_equal(conv, (com_err <= 1e-4) & (foot_err <= 1e-4) & (np.asarray(res.head_error_m) <= 1e-2))
+        assert np.array_equal(conv, (com_err <= 1e-4) & (foot_err <= 1e-4) & (np.asarray(res.head_error_m) <= 1e-3))
         assert conv.mean() >= 0.99, f"{kind}: {conv.mean():.1%} converged"
         steps = np.asarray(res.steps)
         assert steps.max() <= 24 and steps.mean() < 4, f"{kind}: steps mean {steps.mean()}, max {steps.max()}"

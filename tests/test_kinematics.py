@@ -152,3 +152,18 @@ def test_rotvec_and_slerp_against_scipy(rng):
     v = rng.normal(size=(100, 3))
     np.testing.assert_allclose(np.asarray(quat.rotate(jnp.asarray(q), jnp.asarray(v))),
                                Rotation.from_quat(q, scalar_first=True).apply(v), atol=1e-12)
+
+
+def test_rotvec_near_stays_on_the_reference_branch(rng):
+    """Across a half turn the shortest rotation vector flips to the far side; ``to_rotvec_near``
+    keeps the representative nearest the reference, and it is still the same rotation."""
+    axis = rng.normal(size=(64, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    ref = axis * np.deg2rad(170.0)
+    angle = np.deg2rad(rng.uniform(150.0, 210.0, 64))  # past 180 the shortest form flips
+    q = quat.from_rotvec(jnp.asarray(axis * angle[:, None]))
+    near = np.asarray(quat.to_rotvec_near(q, jnp.asarray(ref)))
+    np.testing.assert_allclose(near, axis * angle[:, None], atol=1e-9)
+    np.testing.assert_allclose(np.abs(np.sum(np.asarray(quat.from_rotvec(jnp.asarray(near))) * np.asarray(q), -1)), 1.0, atol=1e-12)
+    short = np.asarray(quat.to_rotvec(q))
+    assert np.all(np.linalg.norm(short, axis=-1) <= np.pi + 1e-9)
