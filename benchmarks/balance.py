@@ -1,7 +1,7 @@
 """Balance solves per second: the three anticipax solvers under vmap against scipy BFGS over a numpy
 objective, on the sustained poses of a 1024-threat sweep (humanoid3d walk; stragglers included).
 
-    python benchmarks/balance.py [--x64] [--scipy N]
+    python benchmarks/balance.py [--x64] [--scipy N] [--solver gauss-newton]
 
 For each solver and batch (1, 64, 1024): compile time, median run time, converged solves per
 second, steps mean and max, fraction converged. The baseline loops
@@ -28,6 +28,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
     ap.add_argument("--scipy", type=int, default=32, help="problems in the scipy loop")
+    ap.add_argument("--solver", action="append", help="only this solver (repeatable; default all)")
     args = ap.parse_args()
     import jax
 
@@ -59,7 +60,7 @@ def main():
     take = lambda tree, k: jax.tree_util.tree_map(lambda x: x[:k], tree)
     rows = []
     per_problem = {}
-    for solver in B.SOLVERS:
+    for solver in args.solver or B.SOLVERS:
         fn = jax.jit(jax.vmap(lambda p, s, d: B.balance(character, p, s, d, solver=solver)))
         for batch in (1, 64, 1024):
             ins = take((poses, supports, targets), batch)
