@@ -1,6 +1,6 @@
 """Balance over 1024-threat sweeps on humanoid3d and the CMU rig, measured independently of the
 solver (kinematics module, numpy), foot planting, the bracing target, gradients against finite
-differences, the three solvers against each other, and float32."""
+differences, the two solvers against each other, a numpy second implementation, and float32."""
 
 import functools
 import importlib
