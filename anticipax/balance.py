@@ -39,7 +39,7 @@ from . import quaternion as quat
 from .ik import aim_rotation, apply_offsets, safe_normalize, two_bone_ik
 from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points
 from .motion import Motion, Pose, sample
-from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, anticipate
+from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, anticipate, widened_limits
 from .threat import Threat, ThreatFeatures
 
 __all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "BalanceResult",
@@ -218,8 +218,8 @@ def _softmin(values, tau):
     return -tau * jax.nn.logsumexp(-v / tau, axis=0)
 
 
-def _pelvis_height(character, prob: _Problem, xz, turn):
-    """The pelvis height over ``xz`` and the head's target there.
+def _pelvis_position(character, prob: _Problem, xz, turn):
+    """The pelvis position over ``xz`` (its height found here) and the head's target there.
 
     The head target moves ``head_follow`` of the pelvis's displacement (1: the upper body keeps
     its place over the pelvis; 0: the head stays put in the world). The height is the input's,
@@ -248,7 +248,7 @@ def _pelvis_height(character, prob: _Problem, xz, turn):
         caps.append(prob.feet_pos[s, 1] + rise - off[1])
     y = _softmin([y, *caps], tau)
     x = jnp.stack([xz[0], y, xz[1]])
-    return y, prob.head_base + f * (x - p0[rig.pelvis])
+    return x, prob.head_base + f * (x - p0[rig.pelvis])
 
 
 def _head_chain(character, prob: _Problem, x, target):
@@ -259,15 +259,14 @@ def _head_chain(character, prob: _Problem, x, target):
 
 
 def _build(character, prob: _Problem, xz):
-    """The pose with the pelvis over ``xz (2,)`` and the three chains re-solved, and the feet's and
-    head's misses (zero where the chains reach)."""
+    """The pose with the pelvis over ``xz (2,)`` and the three chains re-solved, and the head's
+    target there."""
     rig = character.rig
     q0 = prob.q0
     chest = rig.spine[-1]
     turn = quat.identity((), q0.dtype)
     for _ in range(_HEIGHT_PASSES):  # the height moves the spine, which turns the pelvis
-        y, head_target = _pelvis_height(character, prob, xz, turn)
-        x = jnp.stack([xz[0], y, xz[1]])
+        x, head_target = _pelvis_position(character, prob, xz, turn)
         head = _head_chain(character, prob, x, head_target)
         turn = head.delta_root
     offsets = quat.identity((character.num_joints,), q0.dtype)
@@ -277,7 +276,7 @@ def _build(character, prob: _Problem, xz):
     root = prob.pose.root_position + (x - prob.p0[rig.pelvis])  # the root carries the pelvis
     q1, p1 = fk_transforms(character, Pose(root, rot1, prob.pose.translations))
     offsets = quat.identity((character.num_joints,), q0.dtype)
-    feet_end, new_shin = [], []
+    new_shin = []
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
         hinge = _hinge_bend_axis(character, q1, sh)
@@ -285,7 +284,6 @@ def _build(character, prob: _Problem, xz):
         leg = two_bone_ik(p1[th], p1[sh], p1[ft], prob.feet_pos[s], pole, hinge)
         offsets = _set(offsets, character, q1, sh, leg.delta_mid)
         offsets = _set(offsets, character, q1, th, leg.delta_root)
-        feet_end.append(leg.end_world)
         parent = character.skeleton.parents[ft]  # the shin or a joint below it
         new_shin.append(quat.multiply(leg.delta_root, quat.multiply(leg.delta_mid, q1[parent])))
     rot2 = apply_offsets(rot1, offsets)
@@ -293,12 +291,12 @@ def _build(character, prob: _Problem, xz):
         # the foot's local rotation that gives it its planted world rotation
         rot2 = rot2.at[rig.feet[s]].set(quat.normalize(quat.multiply(quat.conjugate(new_shin[s]), prob.feet_rot[s])))
     pose = Pose(root, rot2, prob.pose.translations)
-    return pose, jnp.stack(feet_end) - prob.feet_pos, head.end_world - head_target, head_target
+    return pose, head_target
 
 
 def _residuals(character, prob: _Problem, xz):
     """Projected COM minus its target: two equations in the two unknowns."""
-    pose = _build(character, prob, xz)[0]
+    pose, _ = _build(character, prob, xz)
     return ground(com(character, pose)) - prob.target_com
 
 
@@ -372,14 +370,9 @@ def _bfgs_solve(character, prob, x0, tol, max_steps):
 
 def _limit_excess(character, rotations, reference_rotations):
     """Largest excursion (rad) of any limited joint past its limits widened by the reference."""
-    skel = character.skeleton
-    rv_ref = quat.to_rotvec(reference_rotations)
-    rv = quat.to_rotvec_near(rotations, rv_ref)
-    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv.dtype), rv_ref)
-    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv.dtype), rv_ref)
-    limited = jnp.asarray([t in ("ball", "hinge") for t in skel.joint_types])[:, None]
-    ex = jnp.where(limited, jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), 0.0)
-    return jnp.max(ex)
+    rv, lo, hi = widened_limits(character, reference_rotations, rotations)
+    limited = jnp.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])[:, None]
+    return jnp.max(jnp.where(limited, jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), 0.0))
 
 
 def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0, *,
@@ -432,7 +425,7 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         x, k = _bfgs_solve(character, prob, x0, 0.5 * com_tol_m, int(max_steps))
     ok = jnp.all(jnp.isfinite(x))
     x = jnp.where(ok, x, x0)
-    out, _, _, head_target = _build(character, prob, x)
+    out, head_target = _build(character, prob, x)
     # the outcome, measured on the final pose
     q, p = fk_transforms(character, out)
     com_err = jnp.linalg.norm(ground(com(character, out)) - desired_com)

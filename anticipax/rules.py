@@ -450,16 +450,23 @@ def startle(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     return offsets
 
 
+def widened_limits(character, reference_rotations, rotations):
+    """``(rv, lo, hi)``: the rotation vectors of ``rotations`` (on the branch nearest the
+    reference's, so a joint near a half turn does not wrap) and the character's limits widened to
+    include ``reference_rotations``, all ``(..., J, 3)``."""
+    rv_ref = quat.to_rotvec(reference_rotations)
+    rv = quat.to_rotvec_near(rotations, rv_ref)
+    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv.dtype), rv_ref)
+    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv.dtype), rv_ref)
+    return rv, lo, hi
+
+
 def enforce_limits(character, clip_rotations, rotations):
     """Clamp local rotations into the character's limits (widened to include the clip's own pose,
     which a rule never has to undo); hinges keep only their axis, fixed joints the clip's value,
     the root (free) whatever the rules gave it."""
     skel = character.skeleton
-    lim = character.limits
-    rv_clip = quat.to_rotvec(clip_rotations)
-    rv = quat.to_rotvec_near(rotations, rv_clip)  # a joint near a half turn must not wrap
-    lo = jnp.minimum(jnp.asarray(lim.lo, rv.dtype), rv_clip)
-    hi = jnp.maximum(jnp.asarray(lim.hi, rv.dtype), rv_clip)
+    rv, lo, hi = widened_limits(character, clip_rotations, rotations)
     axes = jnp.asarray(skel.hinge_axes, rv.dtype)
     is_hinge = jnp.asarray([t == "hinge" for t in skel.joint_types])[:, None]
     rv = jnp.where(is_hinge, jnp.sum(rv * axes, -1, keepdims=True) * axes, rv)

@@ -1,5 +1,5 @@
 """A numpy implementation of the balance objective, written from the method (not from the JAX code
-path): the baseline of ``benchmarks/balance.py`` (scipy BFGS loops over it) and a second
+path; it shares only the project's numpy FK, ``Skeleton.world_np``): the baseline of ``benchmarks/balance.py`` (scipy BFGS loops over it) and a second
 implementation that ``tests/test_balance.py`` checks the JAX residuals against.
 
 One problem at a time: ``problem`` holds numpy arrays for the fields of
@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from anticipax.quaternion import _np_mul
+
 
 def qmul(a, b):
-    aw, av = a[0], a[1:]
-    bw, bv = b[0], b[1:]
-    return np.concatenate([[aw * bw - av @ bv], aw * bv + bw * av + np.cross(av, bv)])
+    return _np_mul(a, b)
 
 
 def qconj(q):
@@ -78,18 +78,6 @@ def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4):
     return q_root, q_mid, root + qrot(q_root, bent - root)
 
 
-def fk(parents, offsets, root, rot):
-    J = len(parents)
-    q, p = np.zeros((J, 4)), np.zeros((J, 3))
-    for j, par in enumerate(parents):
-        if par < 0:
-            q[j], p[j] = rot[j], root
-        else:
-            q[j] = qmul(q[par], rot[j])
-            p[j] = p[par] + qrot(q[par], offsets[j])
-    return q, p
-
-
 def softmin(values, tau):
     v = -np.asarray(values) / tau
     m = v.max()
@@ -101,8 +89,8 @@ class NumpyBalance:
 
     def __init__(self, character, problem):
         sk, rig, body = character.skeleton, character.rig, character.body
+        self.skeleton = sk
         self.parents = list(sk.parents)
-        self.offsets = np.asarray(sk.offsets_m if problem["translations"] is None else problem["translations"], float)
         self.masses = np.asarray(body.masses_kg, float)
         self.com_local = np.asarray(body.com_local_m, float)
         self.rig = rig
@@ -110,6 +98,10 @@ class NumpyBalance:
         self.hinge_sign = [(-1.0 if (np.asarray(character.limits.hi)[j] @ np.abs(self.hinge_axes[j])) <= 0 else 1.0)
                            if sk.joint_types[j] == "hinge" else None for j in range(sk.num_joints)]
         self.pr = {k: (None if v is None else np.asarray(v, float)) for k, v in problem.items()}
+
+    def _fk(self, root, rot):
+        q, p, _ = self.skeleton.world_np(rot, root, self.pr["translations"])
+        return q, p
 
     def _set(self, offsets, q_world, j, delta):
         par = self.parents[j]
@@ -150,7 +142,7 @@ class NumpyBalance:
         self._set(off, q0, chest, q_mid)
         rot = np.array([unit(qmul(o, r)) for o, r in zip(off, pr["rotations"])])
         root = pr["root_position"] + (x - p0[rig.pelvis])
-        q1, p1 = fk(self.parents, self.offsets, root, rot)
+        q1, p1 = self._fk(root, rot)
         off = np.tile([1.0, 0, 0, 0], (J, 1))
         shins = []
         for s in range(2):
@@ -167,7 +159,7 @@ class NumpyBalance:
 
     def com(self, xz):
         root, rot = self.pose(xz)
-        q, p = fk(self.parents, self.offsets, root, rot)
+        q, p = self._fk(root, rot)
         c = p + np.array([qrot(qq, cl) for qq, cl in zip(q, self.com_local)])
         return (self.masses @ c) / self.masses.sum()
 
