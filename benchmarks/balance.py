@@ -1,4 +1,4 @@
-"""Balance solves per second: the three anticipax solvers under vmap against scipy BFGS over a numpy
+"""Balance solves per second: the anticipax solvers under vmap against scipy BFGS over a numpy
 objective, on the sustained poses of a 1024-threat sweep (humanoid3d walk; stragglers included).
 
     python benchmarks/balance.py [--x64] [--scipy N] [--solver gauss-newton]
