@@ -13,10 +13,13 @@ from .io import (BVHError, DeepMimicError, load_bvh, load_deepmimic_character, l
                  load_humanoid_urdf, save_bvh)
 from .kinematics import (SupportPolygon, com, com_ground, end_site_positions, fk, fk_transforms,
                          foot_contact_points, segment_coms, signed_distance_to_support, support_polygon)
-from .motion import Motion, Pose
+from .motion import Motion, Pose, cycle, halt
+from .metrics import Metrics
+from .respond import Response, load_response, respond, response_window_s
+from .timeline import Timeline
 from .rig import Rig, RigError, detect_rig
 from .rules import Anticipation, RuleParams, anticipate, anticipation_poses
-from .threat import Threat, ThreatFeatures, threat_features
+from .threat import Threat, ThreatFeatures, aimed_threat, threat_features
 from . import ik
 from .skeleton import Skeleton, make_skeleton
 
@@ -30,4 +33,5 @@ __all__ = [
     "segment_coms", "signed_distance_to_support", "support_polygon", "Anticipation", "RuleParams", "Threat",
     "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik", "BalanceResult",
     "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com", "plant_feet",
+    "aimed_threat", "cycle", "halt", "Metrics", "Response", "load_response", "respond", "response_window_s", "Timeline",
 ]

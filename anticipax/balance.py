@@ -149,10 +149,11 @@ def ground_pose(character, pose: Pose, support: Support) -> Pose:
 class BalanceResult(eqx.Module):
     """The balanced ``pose`` and how the search went (one per element of a batch).
 
-    ``converged``: COM, feet and head within the tolerances given to :func:`balance`; ``steps``:
+    ``converged``: COM, feet, head and (reachable, fully weighted) hands within the tolerances given to :func:`balance`; ``steps``:
     search iterations used; ``com_error_m``: projected COM to the desired point; ``foot_error_m
     (2,)``: largest distance of a sole contact point from where it is planted; ``head_error_m``:
-    head joint to its target; ``limit_excess_rad``: largest excursion of a joint past its limits
+    head joint to its target; ``hand_error_m (2,)``: each hand to its target (zero without
+    targets or at weight 0); ``limit_excess_rad``: largest excursion of a joint past its limits
     (widened to include the input pose, as the rules' limits are); ``pelvis_shift_m (3,)``: how
     far the pelvis moved. An element that did not converge keeps the best pose found.
     """
@@ -163,6 +164,7 @@ class BalanceResult(eqx.Module):
     com_error_m: Float[Array, "*b"]
     foot_error_m: Float[Array, "*b 2"]
     head_error_m: Float[Array, "*b"]
+    hand_error_m: Float[Array, "*b 2"]
     limit_excess_rad: Float[Array, "*b"]
     pelvis_shift_m: Float[Array, "*b 3"]
 
@@ -183,6 +185,9 @@ class _Problem(eqx.Module):
     leg_reach: Float[Array, "2"]
     trunk_reach: Float[Array, ""]
     softness: Float[Array, ""]
+    hand_targets: Float[Array, "2 3"]
+    hand_weights: Float[Array, "2"]
+    arms: bool = eqx.field(static=True, default=False)
 
 
 def _perp(x, a, b):
@@ -192,7 +197,7 @@ def _perp(x, a, b):
     return r - axis * jnp.sum(r * axis, -1, keepdims=True)
 
 
-def _make_problem(character, pose, support, target_com, head_base, head_follow):
+def _make_problem(character, pose, support, target_com, head_base, head_follow, hand_targets=None, hand_weights=None):
     rig = character.rig
     q0, p0 = fk_transforms(character, pose)
     chest = rig.spine[-1]
@@ -209,8 +214,12 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow):
         L = jnp.linalg.norm(p0[sh] - p0[th]) + jnp.linalg.norm(p0[ft] - p0[sh])
         reach.append(L * (1.0 - _LEG_REACH_MARGIN))
     trunk = jnp.linalg.norm(p0[chest] - p0[rig.pelvis]) + jnp.linalg.norm(p0[rig.head] - p0[chest])
+    arms = hand_targets is not None
+    hand_targets = jnp.zeros((2, 3), q0.dtype) if hand_targets is None else hand_targets
+    hand_weights = jnp.zeros((2,), q0.dtype) if hand_weights is None else hand_weights
     return _Problem(pose, q0, p0, support.positions_m, support.rotations, target_com, head_base, head_follow,
-                    head_pole, jnp.stack(knee_poles), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H)
+                    head_pole, jnp.stack(knee_poles), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
+                    hand_targets, hand_weights, arms)
 
 
 def _softmin(values, tau):
@@ -286,6 +295,15 @@ def _build(character, prob: _Problem, xz):
         offsets = _set(offsets, character, q1, th, leg.delta_root)
         parent = character.skeleton.parents[ft]  # the shin or a joint below it
         new_shin.append(quat.multiply(leg.delta_root, quat.multiply(leg.delta_mid, q1[parent])))
+    if prob.arms:  # each hand toward its world target by the smallest change of the arm
+        for s in range(2):
+            ua, fa, hd = rig.upper_arms[s], rig.forearms[s], rig.hands[s]
+            target = p1[hd] + prob.hand_weights[s] * (prob.hand_targets[s] - p1[hd])
+            # the elbow's own direction, and down a little: a straight arm still has a bend plane
+            pole = _perp(p1[fa], p1[ua], p1[hd]) - 0.05 * jnp.asarray([0.0, 1.0, 0.0], q1.dtype) * prob.softness / _SOFTNESS
+            arm = two_bone_ik(p1[ua], p1[fa], p1[hd], target, pole, _hinge_bend_axis(character, q1, fa), swivel=False)
+            offsets = _set(offsets, character, q1, fa, arm.delta_mid)
+            offsets = _set(offsets, character, q1, ua, arm.delta_root)
     rot2 = apply_offsets(rot1, offsets)
     for s in range(2):
         # the foot's local rotation that gives it its planted world rotation
@@ -295,75 +313,84 @@ def _build(character, prob: _Problem, xz):
 
 
 def _residuals(character, prob: _Problem, xz):
-    """Projected COM minus its target: two equations in the two unknowns."""
-    pose, _ = _build(character, prob, xz)
-    return ground(com(character, pose)) - prob.target_com
+    """Projected COM minus its target (two equations in the two unknowns), and the pose there
+    with its head target."""
+    pose, head_target = _build(character, prob, xz)
+    return ground(com(character, pose)) - prob.target_com, (pose, head_target)
 
 
-def _value_and_jac(fn, x):
-    r, lin = jax.linearize(fn, x)
-    return r, jax.vmap(lin, out_axes=-1)(jnp.eye(x.shape[-1], dtype=x.dtype))
+def _gauss_newton(fn, x0, aux0, tol, max_steps):
+    """Levenberg-Marquardt-damped Gauss-Newton on ``fn(x) -> (residuals, aux)``.
 
-
-def _gauss_newton(fn, x0, tol, max_steps):
-    """Levenberg-Marquardt-damped Gauss-Newton: one linearisation per step (a rejected step keeps
-    the previous one), the damping shrinking on success and growing on failure, steps capped at
-    a fifth of a metre. Stops when ``|r| <= tol``, when the damping blows up (no progress) or
-    after ``max_steps``. Returns ``(x, steps)``; ``x`` is the best point found."""
-    r0, J0 = _value_and_jac(fn, x0)
+    One linearisation per step, all of them inside one ``lax.while_loop`` (the start is the
+    first candidate, so the residual graph appears once). A candidate that does not lower the
+    residual is rejected and the damping grows; an accepted one shrinks it. Steps are capped at
+    a fifth of a metre. Stops when ``|r| <= tol``, when the damping blows up (no progress) or after
+    ``max_steps`` steps. Returns ``(x, steps, aux)`` at the best point found; ``aux0`` (and ``x0``)
+    stand where no candidate was finite.
+    """
     dtype = x0.dtype
-    eye = jnp.eye(x0.shape[-1], dtype=dtype)
+    n = x0.shape[-1]
+    eye = jnp.eye(n, dtype=dtype)
+
+    def evaluate(x):
+        r, lin, aux = jax.linearize(fn, x, has_aux=True)
+        return r, jax.vmap(lin, out_axes=-1)(eye), aux
 
     def cond(s):
-        x, r, J, mu, k = s
-        return (k < max_steps) & (jnp.linalg.norm(r) > tol) & (mu < 1e10)
+        x, r, J, aux, x_try, mu, k = s
+        return (k <= max_steps) & (jnp.linalg.norm(r) > tol) & (mu < 1e10)
 
     def body(s):
-        x, r, J, mu, k = s
+        x, r, J, aux, x_try, mu, k = s
+        rn, Jn, auxn = evaluate(x_try)
+        Jn = jnp.where(jnp.isfinite(Jn), Jn, 0.0)  # a lost derivative stalls the step, not the solve
+        accept = jnp.all(jnp.isfinite(rn)) & (jnp.sum(rn * rn) < jnp.sum(r * r))
+        pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(accept, u, v), a, b)
+        x, r, J, aux = pick((x_try, rn, Jn, auxn), (x, r, J, aux))
+        mu = jnp.where(accept, jnp.maximum(mu * 0.1, 1e-12), mu * 10.0)
         JtJ = J.T @ J
         A = JtJ + mu * (jnp.diag(jnp.diag(JtJ)) + 1e-12 * eye)
         dx = -jnp.linalg.solve(A, J.T @ r)
-        n = jnp.linalg.norm(dx)
-        dx = dx * jnp.minimum(1.0, 0.2 / jnp.maximum(n, 1e-30))
-        rn, Jn = _value_and_jac(fn, x + dx)
-        accept = jnp.all(jnp.isfinite(rn)) & jnp.all(jnp.isfinite(Jn)) & (jnp.sum(rn * rn) < jnp.sum(r * r))
-        x = jnp.where(accept, x + dx, x)
-        r = jnp.where(accept, rn, r)
-        J = jnp.where(accept, Jn, J)
-        mu = jnp.where(accept, jnp.maximum(mu * 0.1, 1e-12), mu * 10.0)
-        return x, r, J, mu, k + 1
+        dx = dx * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dx), 1e-30))
+        dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, 0.0)
+        return x, r, J, aux, x + dx, mu, k + 1
 
-    init = (x0, r0, J0, jnp.asarray(1e-6, dtype), jnp.asarray(0, jnp.int32))
-    x, r, J, mu, k = jax.lax.while_loop(cond, body, init)
-    return x, k
+    r_none = jnp.full(jax.eval_shape(lambda: fn(x0)[0]).shape, 1e15, dtype)  # worse than any candidate
+    init = (x0, r_none, jnp.zeros((r_none.shape[-1], n), dtype), aux0, x0, jnp.asarray(1e-5, dtype),
+            jnp.asarray(0, jnp.int32))
+    x, r, J, aux, x_try, mu, k = jax.lax.while_loop(cond, body, init)
+    return x, jnp.maximum(k - 1, 0), aux
 
 
 @eqx.filter_custom_jvp
 def _gauss_newton_solve(prob, x0, *, character, tol, max_steps):
-    x, k = _gauss_newton(lambda x: _residuals(character, prob, x), x0, tol, max_steps)
-    return x, k.astype(x.dtype)
+    x, k, aux = _gauss_newton(lambda x: _residuals(character, prob, x), x0, (prob.pose, prob.head_base), tol,
+                              max_steps)
+    return x, k.astype(x.dtype), aux
 
 
 @_gauss_newton_solve.def_jvp
 def _gauss_newton_solve_jvp(primals, tangents, *, character, tol, max_steps):
     """Implicit differentiation: at the solution ``r(x, prob) = 0``, so
-    ``dx = -(dr/dx)^-1 (dr/dprob . dprob)``."""
+    ``dx = -(dr/dx)^-1 (dr/dprob . dprob)``; the pose follows from ``dprob`` and ``dx``."""
     prob, x0 = primals
     t_prob, _ = tangents
-    x, k = _gauss_newton_solve(prob, x0, character=character, tol=tol, max_steps=max_steps)
+    x, k, aux = _gauss_newton_solve(prob, x0, character=character, tol=tol, max_steps=max_steps)
     if t_prob is None:
         t_prob = jax.tree_util.tree_map(jnp.zeros_like, prob)
     else:  # symbolic zeros (None) become zeros, flattened along the primal's structure
         t_prob = jax.tree_util.tree_map(lambda p, t: jnp.zeros_like(p) if t is None else t, prob, t_prob)
     x = jax.lax.stop_gradient(x)
-    J = jax.jacfwd(lambda xx: _residuals(character, prob, xx))(x)
-    _, dr = jax.jvp(lambda pp: _residuals(character, pp, x), (prob,), (t_prob,))
+    J = jax.jacfwd(lambda xx: _residuals(character, prob, xx)[0])(x)
+    _, dr = jax.jvp(lambda pp: _residuals(character, pp, x)[0], (prob,), (t_prob,))
     dx = -jnp.linalg.solve(J, dr)
-    return (x, k), (dx, jnp.zeros_like(k))
+    _, d_aux = jax.jvp(lambda pp, xx: _build(character, pp, xx), (prob, x), (t_prob, dx))
+    return (x, k, aux), (dx, jnp.zeros_like(k), d_aux)
 
 
 def _bfgs_solve(character, prob, x0, tol, max_steps):
-    sol = optx.minimise(lambda x, p: 0.5 * jnp.sum(_residuals(character, p, x) ** 2),
+    sol = optx.minimise(lambda x, p: 0.5 * jnp.sum(_residuals(character, p, x)[0] ** 2),
                         optx.BFGS(rtol=1e-9, atol=0.1 * tol), x0, prob, max_steps=max_steps, throw=False)
     return sol.value, sol.stats["num_steps"]
 
@@ -375,16 +402,22 @@ def _limit_excess(character, rotations, reference_rotations):
     return jnp.max(jnp.where(limited, jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), 0.0))
 
 
-def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0, *,
-            solver: str = DEFAULT_SOLVER, max_steps: int = 24, com_tol_m: float = 1e-4,
-            foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3, stand: bool = True) -> BalanceResult:
+def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0,
+            hand_targets=None, hand_weights=None, initial_xz=None, *, solver: str = DEFAULT_SOLVER,
+            max_steps: int = 24, com_tol_m: float = 1e-4, foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3,
+            hand_tol_m: float = 1e-3, stand: bool = True) -> BalanceResult:
     """Move the pelvis so the projected COM reaches ``desired_com (2,)`` ``(x, z)`` with both feet
     planted on ``support`` and the head on its target, keeping every other joint's local rotation
     (see the module docstring). The head target is ``head_target (3,)`` if given (held in the
     world), else where ``pose`` has the head, moved ``head_follow`` of the pelvis's displacement.
+    With ``hand_targets (2, 3)`` (left, right; world) the arms are a fourth and fifth chain: each
+    hand goes ``hand_weights (2,)`` (default 1) of the way from where the pose carries it to its
+    target, by two-bone IK that changes the arm least (no swivel), and the COM counts the arms
+    there.
 
     ``pose`` is first stood on the support (:func:`ground_pose`) unless ``stand=False``. The
-    search starts from the pelvis of that pose and is one of :data:`SOLVERS`; ``max_steps`` bounds
+    search starts from ``initial_xz (2,)`` (a warm start: the pelvis's ground position), by default
+    the pelvis of that pose, and is one of :data:`SOLVERS`; ``max_steps`` bounds
     it (under ``vmap`` every element runs until the last one stops). The tolerances decide
     ``converged``. Gradients with respect to every array input (the pose, the support, the targets,
     hence the rule parameters and the threat) come by implicit differentiation at the solution.
@@ -416,16 +449,28 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     else:
         follow = jnp.zeros((), dtype)
         head_base = jnp.asarray(head_target, dtype)
-    prob = _make_problem(character, pose, support, desired_com, head_base, follow)
+    if hand_targets is not None:
+        hand_targets = jnp.asarray(hand_targets, dtype)
+        hand_weights = jnp.ones((2,), dtype) if hand_weights is None else jnp.asarray(hand_weights, dtype)
+        if hand_targets.shape != (2, 3) or hand_weights.shape != (2,):
+            raise ValueError(f"balance: hand_targets must be (2, 3) and hand_weights (2,) (left, right); got shapes "
+                             f"{hand_targets.shape} and {hand_weights.shape}")
+    prob = _make_problem(character, pose, support, desired_com, head_base, follow, hand_targets, hand_weights)
     x0 = prob.p0[rig.pelvis, jnp.asarray([0, 2])]
+    if initial_xz is not None:
+        initial_xz = jnp.asarray(initial_xz, dtype)
+        if initial_xz.shape != (2,):
+            raise ValueError(f"balance: initial_xz must be (x, z): 2 numbers; got shape {initial_xz.shape}")
+        x0 = jnp.where(jnp.all(jnp.isfinite(initial_xz)), initial_xz, x0)
     if solver == "gauss-newton":
-        x, k = _gauss_newton_solve(prob, x0, character=character, tol=0.5 * com_tol_m, max_steps=int(max_steps))
+        x, k, (out, head_target) = _gauss_newton_solve(prob, x0, character=character, tol=0.5 * com_tol_m,
+                                                       max_steps=int(max_steps))
         k = k.astype(jnp.int32)
+        ok = jnp.all(jnp.isfinite(x))
     else:
         x, k = _bfgs_solve(character, prob, x0, 0.5 * com_tol_m, int(max_steps))
-    ok = jnp.all(jnp.isfinite(x))
-    x = jnp.where(ok, x, x0)
-    out, head_target = _build(character, prob, x)
+        ok = jnp.all(jnp.isfinite(x))
+        out, head_target = _build(character, prob, jnp.where(ok, x, x0))
     # the outcome, measured on the final pose
     q, p = fk_transforms(character, out)
     com_err = jnp.linalg.norm(ground(com(character, out)) - desired_com)
@@ -433,8 +478,22 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     foot_err = jnp.max(jnp.linalg.norm(soles - support.contact_points(character), axis=-1), axis=-1)
     head_err = jnp.linalg.norm(p[rig.head] - head_target)
     excess = _limit_excess(character, out.rotations, pose.rotations)
-    converged = ok & (com_err <= com_tol_m) & jnp.all(foot_err <= foot_tol_m) & (head_err <= head_tol_m)
-    return BalanceResult(out, converged, k, com_err, foot_err, head_err, excess, p[rig.pelvis] - prob.p0[rig.pelvis])
+    if prob.arms:
+        hands = jnp.asarray(rig.hands)
+        hand_err = jnp.where(prob.hand_weights > 0, jnp.linalg.norm(p[hands] - prob.hand_targets, axis=-1), 0.0)
+        # a target beyond the arm's reach is missed by design (the arm points at it)
+        ua, fa = jnp.asarray(rig.upper_arms), jnp.asarray(rig.forearms)
+        arm = jnp.linalg.norm(p[fa] - p[ua], axis=-1) + jnp.linalg.norm(p[hands] - p[fa], axis=-1)
+        reach = jnp.linalg.norm(prob.hand_targets - p[ua], axis=-1) < arm - 1e-3
+        # a hand only partly sent to its target (weight < 1) is not held to it
+        hands_ok = jnp.all((hand_err <= hand_tol_m) | ~reach | (prob.hand_weights < 1.0))
+    else:
+        hand_err = jnp.zeros((2,), dtype)
+        hands_ok = jnp.asarray(True)
+    converged = (ok & (com_err <= com_tol_m) & jnp.all(foot_err <= foot_tol_m) & (head_err <= head_tol_m)
+                 & hands_ok)
+    return BalanceResult(out, converged, k, com_err, foot_err, head_err, hand_err, excess,
+                         p[rig.pelvis] - prob.p0[rig.pelvis])
 
 
 class BalancedAnticipation(eqx.Module):

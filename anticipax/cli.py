@@ -1,4 +1,4 @@
-"""Command line: ``anticipax demo`` and ``anticipax info``.
+"""Command line: ``anticipax demo``, ``anticipax respond`` and ``anticipax info``.
 
 Every failure a user can cause (unreadable file, bad option) prints one line to stderr and exits
 with status 2; nothing prints a traceback unless ``ANTICIPAX_DEBUG=1``.
@@ -61,17 +61,208 @@ def _summary(character, motion) -> str:
     return "\n".join(lines)
 
 
-def cmd_demo(args) -> int:
+#: Threat spec keys (JSON): either a full physical description or the shorthand of
+#: :func:`anticipax.aimed_threat`.
+_PHYSICAL = ("position", "velocity", "radius", "mass", "appear_time", "gravity")
+_SHORTHAND = ("direction", "target", "speed", "size", "mass", "appear_time", "flight", "elevation", "thrown")
+
+#: The demo's threats: a ball at the head from the front-left, a large slow object at the chest, a
+#: small fast one from the side.
+DEMO_THREATS = (
+    ("ball at the head, front-left", dict(direction="front-left", target="head", speed=8.0, size=0.11, mass=0.45,
+                                          flight=0.5)),
+    ("large slow object at the chest", dict(direction="front", target="chest", speed=3.0, size=0.35, mass=4.0,
+                                            flight=0.7)),
+    ("fast one from the right", dict(direction="right", target="chest", speed=20.0, size=0.04, mass=0.15,
+                                     flight=0.4)),
+)
+
+
+def _threat_from_spec(spec: dict, where: str, character, motion):
     import anticipax as ax
 
+    if not isinstance(spec, dict):
+        raise ValueError(f"{where}: a threat must be a JSON object; got {type(spec).__name__}")
+    keys = set(spec)
+    if keys & {"position", "velocity"}:
+        unknown = keys - set(_PHYSICAL)
+        if unknown:
+            raise ValueError(f"{where}: unknown key {sorted(unknown)[0]!r} (a physical threat has "
+                             f"{', '.join(_PHYSICAL)})")
+        missing = [k for k in ("position", "velocity", "radius", "mass", "appear_time") if k not in spec]
+        if missing:
+            raise ValueError(f"{where}: missing key {missing[0]!r}")
+        try:
+            return ax.Threat(spec["position"], spec["velocity"], spec["radius"], spec["mass"], spec["appear_time"],
+                             spec.get("gravity", False))
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+    unknown = keys - set(_SHORTHAND)
+    if unknown:
+        raise ValueError(f"{where}: unknown key {sorted(unknown)[0]!r} (expected {', '.join(_PHYSICAL)}, "
+                         f"or the shorthand {', '.join(_SHORTHAND)})")
+    kw = {}
+    for key, arg, conv in (("direction", "direction", None), ("target", "target", None), ("speed", "speed_mps", float),
+                           ("size", "radius_m", float), ("mass", "mass_kg", float),
+                           ("appear_time", "appear_time_s", float), ("flight", "flight_s", float),
+                           ("elevation", "elevation_deg", float), ("thrown", "thrown", bool)):
+        if key in spec:
+            v = spec[key]
+            if key in ("direction", "target") and not isinstance(v, str):
+                conv = float
+            try:
+                kw[arg] = conv(v) if conv else v
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: {key} must be a number; got {v!r}") from None
+    try:
+        return ax.aimed_threat(character, motion, **kw)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def _shorthand_from_args(args) -> dict:
+    spec = {}
+    for key in ("direction", "target", "speed", "size", "mass", "appear_time", "flight", "elevation"):
+        v = getattr(args, key, None)
+        if v is not None:
+            spec[key] = v
+    if args.thrown:
+        spec["thrown"] = True
+    if "direction" in spec:
+        try:
+            spec["direction"] = float(spec["direction"])
+        except ValueError:
+            pass
+    return spec
+
+
+def _clip_for(args, character, motion, appear_s):
+    """The embedded walk is one 1.3 s cycle: repeat it to cover the response."""
+    import anticipax as ax
+
+    if args.motion is not None:
+        return motion
+    need = appear_s + ax.response_window_s() + 0.5
+    return ax.cycle(motion, need) if motion.duration_s < need else motion
+
+
+def _responder(character, motion, startle: bool):
+    import jax
+
+    import anticipax as ax
+
+    return jax.jit(lambda th: ax.respond(character, motion, th, startle=startle))
+
+
+def _write(out_dir, stem, character, response) -> list[str]:
+    import json
+
+    import anticipax as ax
+    from anticipax.metrics import summary
+
+    os.makedirs(out_dir, exist_ok=True)
+    bvh = os.path.join(out_dir, f"{stem}.bvh")
+    npz = os.path.join(out_dir, f"{stem}.npz")
+    js = os.path.join(out_dir, f"{stem}_metrics.json")
+    ax.save_bvh(bvh, character, response.motion)
+    response.save(npz)
+    tl = response.timeline
+    doc = {"metrics": summary(response.metrics),
+           "timeline_s": {k: float(getattr(tl, k)) for k in ("appear_s", "settle_s", "startle_s", "sustain_s",
+                                                              "contact_s", "release_s", "end_s")},
+           "startle": bool(tl.startle_on), "hit": bool(tl.active), "late": bool(tl.late),
+           "compressed": bool(tl.compressed), "root_shift_m": [float(x) for x in response.root_shift_m]}
+    tmp = js + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=2)
+    os.replace(tmp, js)
+    return [bvh, npz, js]
+
+
+def _row(name, r, seconds) -> dict:
+    import numpy as np
+
+    m = r.metrics
+    hit = bool(r.timeline.active)
+    block = np.asarray(m.block_error_m)[np.asarray(m.block_weight) >= 0.5]
+    return {"threat": name, "hits": "yes" if hit else "no",
+            "startle": "yes" if bool(r.timeline.startle_on) and hit else "no",
+            "contact s": f"{float(r.timeline.contact_s):.2f}" if hit else "-",
+            "min margin cm": f"{float(m.min_margin_m) * 100:.1f}", "skate cm": f"{float(m.foot_skate_cm):.2f}",
+            "block err cm": f"{block.min() * 100:.1f}" if block.size and hit else "-",
+            "face away deg": f"{float(m.face_away_deg):.0f}" if hit else "-",
+            "peak w rad/s": f"{float(m.peak_angular_velocity_rps):.1f}",
+            "converged": f"{float(m.converged_fraction):.0%}", "time": seconds}
+
+
+def _table(rows) -> str:
+    cols = list(rows[0])
+    width = {c: max(len(c), *(len(str(r[c])) for r in rows)) for c in cols}
+    line = lambda r: "  ".join(str(r[c]).ljust(width[c]) for c in cols)
+    return "\n".join([line({c: c for c in cols}), line({c: "-" * width[c] for c in cols}), *map(line, rows)])
+
+
+def _run_responses(character, motion, threats, startle, out_dir, stems) -> list[dict]:
+    import jax
+
+    fn = _responder(character, motion, startle)
+    rows = []
+    for (name, th), stem in zip(threats, stems):
+        t0 = time.perf_counter()
+        r = jax.block_until_ready(fn(th))
+        dt = time.perf_counter() - t0
+        rows.append((_row(name, r, f"{dt * 1e3:.0f} ms" if rows else f"{dt:.1f} s (compile)"),
+                     _write(out_dir, stem, character, r)))
+    return rows
+
+
+def cmd_demo(args) -> int:
     t0 = time.perf_counter()
     character, motion = _load(args.motion, args.clip, None, 70.0)
-    t_load = time.perf_counter() - t0
     print(_summary(character, motion))
-    os.makedirs(args.out, exist_ok=True)
-    out = os.path.join(args.out, f"{character.name}_{args.clip if args.motion is None else 'clip'}.bvh")
-    ax.save_bvh(out, character, motion)
-    print(f"wrote {out}  (load {t_load:.2f} s, total {time.perf_counter() - t0:.2f} s)")
+    clip = _clip_for(args, character, motion, 0.3)
+    threats = [(name, _threat_from_spec(spec, f"demo threat {name!r}", character, clip))
+               for name, spec in DEMO_THREATS]
+    print(f"responding to {len(threats)} threats on {clip.num_frames} frames ({clip.duration_s:.2f} s) ...", flush=True)
+    stems = [f"response_{k}" for k in range(len(threats))]
+    done = _run_responses(character, clip, threats, True, args.out, stems)
+    print(_table([r for r, _ in done]))
+    for (row, files) in done:
+        print(f"  {row['threat']}: " + ", ".join(files))
+    print(f"total {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_respond(args) -> int:
+    import json
+
+    character, motion = _load(args.motion, args.clip, args.rig, args.body_mass)
+    shorthand = _shorthand_from_args(args)
+    if args.threat:
+        if shorthand:
+            raise ValueError("give either --threat FILE or the shorthand options (--direction, --speed ...), not both")
+        try:
+            with open(args.threat) as f:
+                spec = json.load(f)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{args.threat}: no such file") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{args.threat}: not valid JSON: line {e.lineno}: {e.msg}") from None
+        where = args.threat
+    else:
+        spec, where = shorthand, "options"
+    appear = spec.get("appear_time", 0.3) if isinstance(spec, dict) else 0.3
+    try:
+        appear = float(appear)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: appear_time must be a number; got {appear!r}") from None
+    clip = _clip_for(args, character, motion, appear)
+    if not 0.0 <= appear < clip.duration_s:
+        raise ValueError(f"{where}: appear_time {appear} s is outside the clip (0 to {clip.duration_s:.2f} s)")
+    threat = _threat_from_spec(spec, where, character, clip)
+    done = _run_responses(character, clip, [("threat", threat)], not args.no_startle, args.out, ["response"])
+    print(_table([r for r, _ in done]))
+    print("wrote " + ", ".join(done[0][1]))
     return 0
 
 
@@ -84,11 +275,30 @@ def cmd_info(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="anticipax", description="Motion-captured characters that anticipate impacts.")
     sub = p.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="run the main job on the embedded default character and clip")
+    d = sub.add_parser("demo", help="respond to three threats on the embedded default character and clip")
     d.add_argument("--motion", help="a BVH file instead of the embedded humanoid3d clip")
     d.add_argument("--clip", default="walk", help="which humanoid3d clip (default: walk)")
     d.add_argument("--out", default="anticipax-demo", help="output folder (default: anticipax-demo)")
     d.set_defaults(func=cmd_demo)
+    r = sub.add_parser("respond", help="the response to one threat: BVH, archive (.npz) and metrics (JSON)")
+    r.add_argument("--motion", help="a BVH file (default: the embedded humanoid3d clip)")
+    r.add_argument("--clip", default="walk", help="which humanoid3d clip without --motion (default: walk)")
+    r.add_argument("--rig", help="JSON file mapping roles to joint names, for rigs not recognised")
+    r.add_argument("--body-mass", type=float, default=70.0, help="body mass in kg for de Leva segments (default 70)")
+    r.add_argument("--threat", help="JSON file: {position, velocity, radius, mass, appear_time, gravity} or the "
+                                    "shorthand keys below")
+    r.add_argument("--direction", help="where it comes from: front, front-left, left, ... or an azimuth in degrees")
+    r.add_argument("--target", help="head, chest, belly, knees (default chest)")
+    r.add_argument("--speed", type=float, help="m/s (default 8)")
+    r.add_argument("--size", type=float, help="radius in m (default 0.1)")
+    r.add_argument("--object-mass", dest="mass", type=float, help="kg (default 0.5)")
+    r.add_argument("--appear", dest="appear_time", type=float, help="when it appears, s on the clip (default 0.3)")
+    r.add_argument("--flight", type=float, help="seconds from appearance to arrival (default 0.5)")
+    r.add_argument("--elevation", type=float, help="degrees above the horizontal it comes from (default 0)")
+    r.add_argument("--thrown", action="store_true", help="a ballistic arc instead of a straight line")
+    r.add_argument("--no-startle", action="store_true", help="leave out the startle pose")
+    r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
+    r.set_defaults(func=cmd_respond)
     i = sub.add_parser("info", help="summarise a BVH file: rig roles, masses, COM and balance")
     i.add_argument("motion", help="a BVH file")
     i.add_argument("--rig", help="JSON file mapping roles to joint names, for rigs not recognised")

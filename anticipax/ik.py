@@ -64,7 +64,7 @@ class TwoBoneResult(eqx.Module):
     end_world: Float[Array, "*b 3"]  # where the end effector lands
 
 
-def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4) -> TwoBoneResult:
+def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4, swivel=True) -> TwoBoneResult:
     """Analytic two-bone IK (shoulder-elbow-wrist, hip-knee-ankle) in world space.
 
     ``root, mid, end, target (..., 3)`` positions; ``pole (..., 3)`` the direction the middle joint
@@ -72,7 +72,9 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     in the world if it is a hinge (then the bend is about that axis only; positive angles bend).
     Unreachable targets get the limb stretched toward them (``reachable`` False). The chain bends
     by the law of cosines, the root aims the end at the target, then swivels about the root-target
-    axis to put the middle joint toward ``pole``.
+    axis to put the middle joint toward ``pole``. With ``swivel=False`` it does not swivel: the
+    limb moves by the smallest rotation that reaches (``pole`` is ignored), which changes a pose
+    least and stays continuous along a path of targets.
     """
     u = mid - root
     f = end - mid
@@ -85,10 +87,13 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     reachable = (dist <= hi) & (dist >= lo)
     d = jnp.clip(dist, lo, hi)
     # current and wanted bend angle (0 = straight)
+    # arccos has an infinite slope at +-1: keep clear of it by a few ulps of the working precision
+    # (1 - 1e-12 is 1 in float32)
+    edge = 1.0 - max(1e-12, 16.0 * float(jnp.finfo(jnp.result_type(u)).eps))
     cos_cur = jnp.sum(safe_normalize(u) * safe_normalize(f), -1)
-    bend_cur = jnp.arccos(jnp.clip(cos_cur, -1.0 + 1e-12, 1.0 - 1e-12))
+    bend_cur = jnp.arccos(jnp.clip(cos_cur, -edge, edge))
     cos_int = (a * a + b * b - d * d) / jnp.maximum(2 * a * b, 1e-12)
-    bend_des = jnp.pi - jnp.arccos(jnp.clip(cos_int, -1.0 + 1e-12, 1.0 - 1e-12))
+    bend_des = jnp.pi - jnp.arccos(jnp.clip(cos_int, -edge, edge))
     n_plane = jnp.cross(u, f)
     if hinge_axis is None:
         fallback = safe_normalize(jnp.cross(u, pole))
@@ -108,11 +113,14 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     axis = safe_normalize(to_t)
     e_perp = (mid_aimed - root) - axis * jnp.sum((mid_aimed - root) * axis, -1, keepdims=True)
     p_perp = pole - axis * jnp.sum(pole * axis, -1, keepdims=True)
-    psi = jnp.arctan2(jnp.sum(axis * jnp.cross(e_perp, p_perp), -1), jnp.sum(e_perp * p_perp, -1))
-    # a hinge keeps its plane: only swivel limbs whose middle joint is a ball
-    ok = (jnp.sum(e_perp * e_perp, -1) > 1e-12) & (jnp.sum(p_perp * p_perp, -1) > 1e-12)
-    psi = jnp.where(ok, psi, 0.0)
-    swivel = quat.from_axis_angle(axis, psi)
-    delta_root = quat.multiply(swivel, aim)
+    if swivel:
+        ok = (jnp.sum(e_perp * e_perp, -1) > 1e-12) & (jnp.sum(p_perp * p_perp, -1) > 1e-12)
+        # arctan2's gradient at (0, 0) is NaN: feed it a safe pair where the swivel is undefined
+        sin_p = jnp.where(ok, jnp.sum(axis * jnp.cross(e_perp, p_perp), -1), 0.0)
+        cos_p = jnp.where(ok, jnp.sum(e_perp * p_perp, -1), 1.0)
+        psi = jnp.where(ok, jnp.arctan2(sin_p, cos_p), 0.0)
+        delta_root = quat.multiply(quat.from_axis_angle(axis, psi), aim)
+    else:
+        delta_root = aim
     end_world = root + quat.rotate(delta_root, end_bent - root)
     return TwoBoneResult(delta_root, delta_mid, reachable, end_world)

@@ -104,3 +104,60 @@ def sample(motion: Motion, t_s) -> Pose:
         tt = jnp.asarray(motion.translations)
         tr = tt[i0] + u[..., None, None] * (tt[i1] - tt[i0])
     return Pose(r, q, tr)
+
+
+def cycle(motion: Motion, duration_s: float) -> Motion:
+    """A cyclic clip (a walk, a run: its last frame is meant to be its first, one cycle on)
+    repeated until it lasts at least ``duration_s``.
+
+    The cycle is first closed: each joint's mismatch between the last and first frames is spread
+    evenly over the cycle, so repeats join without a jump. Each repeat starts where the last one
+    ended on the ground (the root's horizontal displacement over a cycle accumulates; the height
+    and the heading do not drift). Numpy, at the edge; the result has no Euler reference.
+    """
+    duration_s = float(duration_s)
+    if not (np.isfinite(duration_s) and duration_s >= 0):
+        raise ValueError(f"cycle: duration_s must be a non-negative number of seconds; got {duration_s!r}")
+    if motion.num_frames < 3:
+        raise ValueError(f"cycle: a cycle needs at least 3 frames; the clip has {motion.num_frames}")
+    root = np.asarray(motion.root_positions, np.float64)
+    rot = np.asarray(motion.rotations, np.float64)
+    T = motion.num_frames
+    # close the cycle: q'_k = slerp(1, conj(delta), k / (T-1)) * q_k with delta = q_{T-1} conj(q_0)
+    delta = quat._np_mul(rot[-1], rot[0] * np.array([1.0, -1.0, -1.0, -1.0]))
+    inv = delta * np.array([1.0, -1.0, -1.0, -1.0])
+    ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), inv.shape)
+    u = np.linspace(0.0, 1.0, T)
+    fix = np.stack([quat.slerp_np(ident, inv, np.full(inv.shape[:-1], uk)) for uk in u])
+    closed = quat._np_mul(fix, rot)
+    closed /= np.linalg.norm(closed, axis=-1, keepdims=True)
+    step = root[-1] - root[0]
+    step[1] = 0.0
+    drift = np.linspace(0.0, 1.0, T)[:, None] * np.array([0.0, root[-1, 1] - root[0, 1], 0.0])
+    base = root - drift
+    n = max(1, int(np.ceil(duration_s / motion.duration_s - 1e-9))) if motion.duration_s > 0 else 1
+    roots = [base] + [base[1:] + k * step for k in range(1, n)]
+    rots = [closed] + [closed[1:]] * (n - 1)
+    tr = None
+    if motion.translations is not None:
+        t = np.asarray(motion.translations, np.float64)
+        tr = jnp.asarray(np.concatenate([t] + [t[1:]] * (n - 1)), jnp.result_type(motion.rotations))
+    dtype = jnp.result_type(motion.rotations)
+    return Motion(jnp.asarray(np.concatenate(roots), dtype), jnp.asarray(np.concatenate(rots), dtype),
+                  motion.frame_time_s, tr, None)
+
+
+def halt(motion: Motion, t_s, over_s) -> Motion:
+    """The clip with its travel stopped: from ``t_s`` the root's horizontal motion fades out over
+    ``over_s`` seconds (a minimum-jerk ramp) and stays stopped; the joints keep playing and the
+    root keeps its height. A character that stops to face a threat. Pure JAX (``t_s`` traced)."""
+    root = jnp.asarray(motion.root_positions)
+    dtype = root.dtype
+    t = jnp.arange(motion.num_frames, dtype=dtype) * motion.frame_time_s
+    t0 = jnp.asarray(t_s, dtype)
+    u = jnp.clip((t - t0) / jnp.maximum(jnp.asarray(over_s, dtype), 1e-9), 0.0, 1.0)
+    stop = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+    step = (root[1:] - root[:-1]).at[:, 1].set(0.0)
+    held = jnp.cumsum(jnp.broadcast_to(0.5 * (stop[1:] + stop[:-1])[:, None], step.shape) * step, axis=0)
+    new_root = root - jnp.concatenate([jnp.zeros((1, 3), dtype), held], axis=0)
+    return Motion(new_root, motion.rotations, motion.frame_time_s, motion.translations, motion.euler_reference_deg)

@@ -76,6 +76,15 @@ class RuleParams(eqx.Module):
     plant_lookahead_s: Float[Array, ""] = eqx.field(default=0.2, converter=_f)
     brace_shift_m: Float[Array, ""] = eqx.field(default=0.03, converter=_f)
     head_follow: Float[Array, ""] = eqx.field(default=1.0, converter=_f)
+    # timeline: the sustained pose is reached sustain_lead_s before contact and held hold_s past
+    # it, then the clip returns over return_s (each foot stepping back to the clip in turn, lifted
+    # step_height_m at mid-step); the startle is left out when it would come less than startle_min_gap_s
+    # before the sustained pose
+    sustain_lead_s: Float[Array, ""] = eqx.field(default=0.05, converter=_f)
+    hold_s: Float[Array, ""] = eqx.field(default=0.15, converter=_f)
+    return_s: Float[Array, ""] = eqx.field(default=0.6, converter=_f)
+    startle_min_gap_s: Float[Array, ""] = eqx.field(default=0.1, converter=_f)
+    step_height_m: Float[Array, ""] = eqx.field(default=0.06, converter=_f)
 
 
 _UP = (0.0, 1.0, 0.0)

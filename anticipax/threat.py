@@ -24,6 +24,7 @@ from .kinematics import fk_transforms
 from .motion import Motion, sample
 
 __all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "body_capsules", "threat_position",
+           "aimed_threat", "DIRECTIONS", "TARGETS",
            "REGIONS", "GRAVITY_MPS2"]
 
 GRAVITY_MPS2 = 9.81
@@ -273,3 +274,59 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         path_dir_world=safe_normalize(threat_velocity(threat, t_c)),
         will_hit=jnp.min(d_k) <= params.miss_margin_m,
     )
+
+
+#: Named directions a threat can come from, as azimuth degrees in the body frame (forward 0,
+#: right +90).
+DIRECTIONS = {"front": 0.0, "front-right": 45.0, "right": 90.0, "back-right": 135.0, "back": 180.0,
+              "back-left": -135.0, "left": -90.0, "front-left": -45.0}
+#: Named target heights, as fractions of the stature.
+TARGETS = {"head": 0.93, "chest": 0.72, "belly": 0.6, "knees": 0.3}
+
+
+def aimed_threat(character, motion: Motion, direction="front", target="chest", speed_mps=8.0, radius_m=0.1,
+                 mass_kg=0.5, appear_time_s=0.3, flight_s=0.5, elevation_deg=0.0, thrown=False,
+                 halted=True) -> Threat:
+    """A threat described the way people describe one: coming from ``direction`` (a name in
+    :data:`DIRECTIONS` or an azimuth in degrees, in the body frame when it appears) at
+    ``elevation_deg`` above the horizontal, aimed at ``target`` (a name in :data:`TARGETS` or a
+    height in metres) over the character's pelvis, arriving ``flight_s`` after it appears at
+    ``speed_mps`` (``thrown``: on a ballistic arc through the same two points). ``halted`` aims at
+    a character that stops travelling when the threat appears (as :func:`anticipax.respond`
+    has it); otherwise at one that goes on with the clip. Concrete numbers only (numpy)."""
+    from .motion import halt
+
+    if isinstance(direction, str):
+        if direction not in DIRECTIONS:
+            raise ValueError(f"threat direction must be one of {', '.join(DIRECTIONS)} or an azimuth in degrees; "
+                             f"got {direction!r}")
+        az = DIRECTIONS[direction]
+    else:
+        az = float(direction)
+    if isinstance(target, str):
+        if target not in TARGETS:
+            raise ValueError(f"threat target must be one of {', '.join(TARGETS)} or a height in metres; got {target!r}")
+        height = TARGETS[target] * character.body.stature_m
+    else:
+        height = float(target)
+    for name, v, ok in (("speed", speed_mps, lambda x: x > 0), ("flight", flight_s, lambda x: x > 0),
+                        ("azimuth", az, lambda x: True), ("elevation", elevation_deg, lambda x: -90 <= x <= 90),
+                        ("target height", height, lambda x: x >= 0), ("appear time", appear_time_s, lambda x: True)):
+        if not (np.isfinite(float(v)) and ok(float(v))):
+            raise ValueError(f"threat {name} out of range: {v!r}")
+    if halted:
+        from .rules import RuleParams
+
+        motion = halt(motion, appear_time_s, float(RuleParams.__dataclass_fields__["plant_lookahead_s"].default))
+    q, p = fk_transforms(character, sample(motion, appear_time_s))
+    _, axes = body_frame(character, q, p)
+    axes = np.asarray(axes, np.float64)
+    a, e = np.deg2rad(az), np.deg2rad(float(elevation_deg))
+    src = np.cos(e) * np.cos(a) * axes[0] + np.sin(e) * axes[1] + np.cos(e) * np.sin(a) * axes[2]
+    pelvis = np.asarray(fk_transforms(character, sample(motion, appear_time_s + flight_s))[1][character.rig.pelvis])
+    aim = np.array([pelvis[0], height, pelvis[2]])
+    start = aim + src * speed_mps * flight_s
+    v = -src * speed_mps
+    if thrown:
+        v = (aim - start) / flight_s - 0.5 * np.array([0.0, -GRAVITY_MPS2, 0.0]) * flight_s
+    return Threat(start, v, radius_m, mass_kg, appear_time_s, bool(thrown))

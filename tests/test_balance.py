@@ -242,7 +242,7 @@ def test_numpy_objective_agrees():
 
         probs = jax.jit(jax.vmap(problem))(poses, supports, targets)
         rng = np.random.default_rng(0)
-        resid = jax.jit(lambda pr, x: B._residuals(character, pr, x))
+        resid = jax.jit(lambda pr, x: B._residuals(character, pr, x)[0])
         for i in range(6):
             pr = jax.tree_util.tree_map(lambda x: x[i], probs)
             nb = NumpyBalance(character, problem_dict(pr))

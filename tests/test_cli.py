@@ -1,5 +1,6 @@
 """The command line end to end, in a subprocess as a user runs it, including its error paths."""
 
+import json
 import os
 import subprocess
 import sys
@@ -16,16 +17,57 @@ def run(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "anticipax.cli", *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
 
 
-def test_demo_writes_the_clip_back_as_bvh(tmp_path):
-    r = run("demo", "--out", str(tmp_path / "out"), cwd=tmp_path)
+def test_demo_and_respond_end_to_end(tmp_path):
+    """``anticipax demo`` responds to three threats and writes BVH, archive and metrics for each;
+    ``anticipax respond`` does one from a JSON file and one from the shorthand flags (the
+    compiled response comes from the demo's persistent cache)."""
+    r = run("demo", "--out", str(tmp_path / "demo"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "humanoid3d" in r.stdout and "15 joints" in r.stdout and "balance margin" in r.stdout
-    out = tmp_path / "out" / "humanoid3d_walk.bvh"
-    c2, m2 = ax.load_bvh(out)
+    assert "humanoid3d" in r.stdout and "ball at the head, front-left" in r.stdout and "min margin cm" in r.stdout
+    rows = [ln for ln in r.stdout.splitlines() if ln.startswith(("ball", "large", "fast"))]
+    assert len(rows) == 3 and all(" yes " in ln for ln in rows)
     c, m = ax.load_default()
-    assert m2.num_frames == m.num_frames
-    perm = [c2.joint_names.index(n) for n in c.joint_names]
-    np.testing.assert_allclose(np.asarray(ax.fk(c2, m2))[:, perm], np.asarray(ax.fk(c, m)), atol=2e-6)
+    for k in range(3):
+        c2, m2 = ax.load_bvh(tmp_path / "demo" / f"response_{k}.bvh")
+        resp = ax.load_response(tmp_path / "demo" / f"response_{k}.npz")
+        perm = [c2.joint_names.index(n) for n in c.joint_names]
+        np.testing.assert_allclose(np.asarray(ax.fk(c2, m2))[:, perm], np.asarray(ax.fk(c, resp.motion)), atol=2e-5)
+        doc = json.loads((tmp_path / "demo" / f"response_{k}_metrics.json").read_text())
+        assert doc["hit"] and doc["metrics"]["min_margin_m"] >= 0 and doc["metrics"]["foot_skate_cm"] < 1.0
+    spec = {"direction": "front-left", "target": "head", "speed": 8, "size": 0.11, "mass": 0.45, "flight": 0.5}
+    (tmp_path / "threat.json").write_text(json.dumps(spec))
+    r = run("respond", "--threat", str(tmp_path / "threat.json"), "--out", str(tmp_path / "a"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = run("respond", "--direction", "front-left", "--target", "head", "--speed", "8", "--size", "0.11",
+            "--object-mass", "0.45", "--flight", "0.5", "--out", str(tmp_path / "b"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    a = ax.load_response(tmp_path / "a" / "response.npz")
+    b = ax.load_response(tmp_path / "b" / "response.npz")
+    d0 = ax.load_response(tmp_path / "demo" / "response_0.npz")
+    np.testing.assert_array_equal(np.asarray(a.motion.rotations), np.asarray(b.motion.rotations))
+    np.testing.assert_allclose(np.asarray(a.motion.rotations), np.asarray(d0.motion.rotations), atol=1e-6)
+
+
+def test_respond_errors_are_one_line(tmp_path):
+    (tmp_path / "bad.json").write_text("{\"direction\": \"front\",\n \"speed\": }")
+    (tmp_path / "key.json").write_text(json.dumps({"direction": "front", "colour": "red"}))
+    (tmp_path / "neg.json").write_text(json.dumps({"position": [2, 1, 0], "velocity": [-5, 0, 0], "radius": -1,
+                                                    "mass": 1, "appear_time": 0.3}))
+    for args, words in (
+        (("respond", "--threat", str(tmp_path / "missing.json")), "missing.json: no such file"),
+        (("respond", "--threat", str(tmp_path / "bad.json")), "bad.json: not valid JSON: line 2"),
+        (("respond", "--threat", str(tmp_path / "key.json")), "unknown key 'colour'"),
+        (("respond", "--threat", str(tmp_path / "neg.json")), "radius must be a finite number of metres > 0"),
+        (("respond", "--speed", "-3"), "threat speed out of range"),
+        (("respond", "--direction", "up"), "threat direction must be one of"),
+        (("respond", "--appear=-1"), "appear_time -1.0 s is outside the clip"),
+        (("respond", "--threat", str(tmp_path / "key.json"), "--speed", "3"), "not both"),
+        (("respond", "--motion", str(tmp_path / "none.bvh")), "none.bvh: no such file"),
+    ):
+        r = run(*args, "--out", str(tmp_path / "o"), cwd=tmp_path)
+        assert r.returncode == 2, (args, r.stdout, r.stderr)
+        assert "Traceback" not in r.stderr and words in r.stderr, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1
 
 
 def test_info_on_a_cmu_file(tmp_path):

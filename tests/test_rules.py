@@ -18,9 +18,11 @@ N_SWEEP = 1024  # shared with tests/test_balance.py
 G = np.array([0.0, -9.81, 0.0])
 
 
-def make_sweep(character, motion, n, seed=0, t0=0.3):
+def make_sweep(character, motion, n, seed=0, t0=0.3, halted=False):
     """Threats from all directions (azimuth all round, elevation -20..50 deg), aimed at head,
-    chest, belly or knee height, radius 3-35 cm, speed 3-20 m/s, a quarter of them thrown."""
+    chest, belly or knee height, radius 3-35 cm, speed 3-20 m/s, a quarter of them thrown.
+    ``halted``: aimed at a character that stops travelling when the threat appears (as
+    :func:`anticipax.respond` has it) rather than one that goes on with the clip."""
     rng = np.random.default_rng(seed)
     H = character.body.stature_m
     az = rng.uniform(-np.pi, np.pi, n)
@@ -38,6 +40,8 @@ def make_sweep(character, motion, n, seed=0, t0=0.3):
     axes = np.asarray(axes)
     src = (np.cos(el) * np.cos(az))[:, None] * axes[0] + np.sin(el)[:, None] * axes[1] + (np.cos(el) * np.sin(az))[:, None] * axes[2]
     # aim where the pelvis will be when the threat arrives (the clip keeps moving)
+    if halted:
+        motion = ax.halt(motion, t0, RuleParams().plant_lookahead_s)
     pel_then = np.asarray(ax.fk(character, sample(motion, jnp.asarray(t0 + flight))))[:, character.rig.pelvis]
     aim = np.stack([pel_then[:, 0], height, pel_then[:, 2]], 1)
     p0 = aim + src * (speed * flight)[:, None]

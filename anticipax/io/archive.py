@@ -1,0 +1,126 @@
+"""Numpy archives (``.npz``, no pickle) of anticipax results: responses and anything built from
+the library's own modules.
+
+The archive holds one array per leaf, named by its path (``motion/rotations``), and a JSON
+description, ``__tree__``, of the structure: each node's class (from the library's modules only)
+and its static fields. Reading rebuilds the same classes without running their constructors, so a
+saved result loads back exactly, batched or not. Written to a temporary name and renamed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import os
+
+import numpy as np
+
+__all__ = ["save_tree", "load_tree", "ArchiveError", "FORMAT"]
+
+FORMAT = "anticipax-archive/1"
+_MODULES = ("anticipax.",)
+
+
+class ArchiveError(ValueError):
+    """An archive that cannot be read: names the file and what is wrong."""
+
+    def __init__(self, path, message):
+        super().__init__(f"{os.fspath(path)}: {message}")
+
+
+def _static(f) -> bool:
+    return bool(f.metadata.get("static", False))
+
+
+def _encode(obj, name, arrays):
+    if obj is None:
+        return None
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        cls = type(obj)
+        node = {"class": f"{cls.__module__}:{cls.__qualname__}", "fields": {}, "static": {}}
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if _static(f):
+                node["static"][f.name] = v.tolist() if isinstance(v, np.ndarray) else v
+            else:
+                node["fields"][f.name] = _encode(v, f"{name}/{f.name}" if name else f.name, arrays)
+        return node
+    arrays[name] = np.asarray(obj)
+    return {"array": name}
+
+
+def save_tree(path, tree, kind: str) -> None:
+    """Write ``tree`` (a dataclass of the library, arrays at its leaves) to ``path``."""
+    path = os.fspath(path)
+    arrays: dict[str, np.ndarray] = {}
+    node = _encode(tree, "", arrays)
+    meta = json.dumps({"format": FORMAT, "kind": kind, "tree": node})
+    for k, v in arrays.items():
+        if v.dtype == object:
+            raise TypeError(f"save: {k} is not a numeric array")
+    tmp = f"{path}.tmp{os.getpid()}.npz"
+    np.savez(tmp, __tree__=np.asarray(meta), **arrays)
+    os.replace(tmp, path)
+
+
+def _class(path, spec):
+    module, _, qual = spec.partition(":")
+    if not module.startswith(_MODULES):
+        raise ArchiveError(path, f"refusing to rebuild class {spec!r}: not part of anticipax")
+    try:
+        obj = importlib.import_module(module)
+        for part in qual.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError):
+        raise ArchiveError(path, f"class {spec!r} does not exist in this version of anticipax") from None
+    return obj
+
+
+def _decode(path, node, data):
+    if node is None:
+        return None
+    if "array" in node:
+        key = node["array"]
+        if key not in data:
+            raise ArchiveError(path, f"array {key!r} is missing")
+        return data[key]
+    cls = _class(path, node["class"])
+    obj = object.__new__(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    given = set(node["fields"]) | set(node["static"])
+    if names != given:
+        raise ArchiveError(path, f"{node['class']} has fields {sorted(names)}, the archive {sorted(given)}")
+    for k, v in node["static"].items():
+        object.__setattr__(obj, k, v)
+    for k, v in node["fields"].items():
+        object.__setattr__(obj, k, _decode(path, v, data))
+    return obj
+
+
+def load_tree(path, kind: str):
+    """Read an archive written by :func:`save_tree` (``kind`` must match)."""
+    try:
+        data = np.load(os.fspath(path), allow_pickle=False)
+    except FileNotFoundError:
+        raise ArchiveError(path, "no such file") from None
+    except (OSError, ValueError) as e:
+        raise ArchiveError(path, f"not a numpy archive ({e})") from None
+    with data:
+        if "__tree__" not in data:
+            raise ArchiveError(path, "not an anticipax archive (no __tree__ entry)")
+        try:
+            meta = json.loads(str(data["__tree__"]))
+        except json.JSONDecodeError as e:
+            raise ArchiveError(path, f"its __tree__ entry is not JSON ({e})") from None
+        if meta.get("format") != FORMAT:
+            raise ArchiveError(path, f"format {meta.get('format')!r}, expected {FORMAT!r}")
+        if meta.get("kind") != kind:
+            raise ArchiveError(path, f"holds a {meta.get('kind')!r}, expected a {kind!r}")
+        arrays = {k: data[k] for k in data.files if k != "__tree__"}
+    import jax.numpy as jnp
+
+    tree = _decode(path, meta["tree"], arrays)
+    import jax
+
+    return jax.tree_util.tree_map(jnp.asarray, tree)

@@ -1,0 +1,293 @@
+"""The response: the anticipation turned into motion, every frame re-balanced.
+
+:func:`respond` runs the whole kinematic pipeline for one threat: the rules' key poses
+(:func:`~anticipax.rules.anticipate`), the feet planted when the threat appears
+(:func:`~anticipax.balance.plant_feet`), the timeline (:mod:`anticipax.timeline`), and then, for
+every frame of a fixed-length response window, the blended pose re-balanced with the feet on
+their paths, the hands on theirs and the COM on its target (:func:`~anticipax.balance.balance`,
+``vmap`` over frames, each warm-started from a prediction of its pelvis shift). Frames outside the
+response are the clip itself. It is one pure function of arrays: ``jit`` it, ``vmap`` it over
+threats or parameters, differentiate it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import quaternion as quat
+from .balance import DEFAULT_SOLVER, BalanceResult, Support, balance, desired_com, ground_pose, plant_feet
+from .ik import apply_offsets
+from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, signed_distance_to_support
+from .metrics import Metrics, _frame, measure
+from .motion import Motion, Pose, halt
+from .rules import Anticipation, RuleParams, anticipate, enforce_limits, widened_limits
+from .threat import Threat
+from .timeline import Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, weights
+
+__all__ = ["Response", "respond", "load_response", "response_window_s", "window_frames"]
+
+
+class Response(eqx.Module):
+    """One response (or a batch, with leading axes, from ``vmap``).
+
+    ``motion``: the clip with the response in it (same frames, rate and skeleton); ``threat`` and
+    ``params`` as given; ``timeline``: the phase times; ``anticipation``: the rules' key poses and
+    block diagnostics; ``support``: the feet planted when the threat appears; ``root_shift_m
+    (3,)``: the ground-plane shift of the clip after the response (the character stopped to
+    respond: a travelling clip resumes from where it stands, so frames after the return are the
+    clip moved by this; near zero for a clip that stays in place, zero for a miss).
+
+    Per frame of the response window (``W`` frames from ``window_start``; times
+    ``frame_times_s (W,)``): ``weights`` (the blend), ``com_m (W, 3)``, ``support_polygon`` (the
+    feet on the ground), ``margin_m (W,)`` (signed distance of the projected COM inside the
+    support's boundary), ``planted (W,)`` (both feet held by the response: the frames whose margin
+    counts), ``hand_targets_m (W, 2, 3)`` and ``outcomes`` (the balance solve of every frame, as
+    :class:`~anticipax.balance.BalanceResult`, its pose before frames outside the response are put
+    back to the clip). ``metrics``: see :class:`~anticipax.metrics.Metrics`.
+    """
+
+    motion: Motion
+    threat: Threat
+    params: RuleParams
+    timeline: Timeline
+    anticipation: Anticipation
+    support: Support
+    root_shift_m: Float[Array, " 3"]
+    window_start: Int[Array, ""]
+    frame_times_s: Float[Array, " W"]
+    weights: Weights
+    com_m: Float[Array, "W 3"]
+    support_polygon: SupportPolygon
+    margin_m: Float[Array, " W"]
+    planted: Bool[Array, " W"]
+    hand_targets_m: Float[Array, "W 2 3"]
+    outcomes: BalanceResult
+    metrics: Metrics
+
+    def save(self, path) -> None:
+        """Write the response as a numpy archive (``.npz``, no pickle); see :func:`load_response`."""
+        from .io.archive import save_tree
+
+        save_tree(path, self, kind="response")
+
+
+def load_response(path) -> Response:
+    """Read a response written by :meth:`Response.save`."""
+    from .io.archive import load_tree
+
+    return load_tree(path, kind="response")
+
+
+def response_window_s(params: RuleParams | None = None) -> float:
+    """The longest response the parameters allow, in seconds: ``lookahead_s + startle_latency_s +
+    hold_s + return_s`` (contact comes within the look-ahead). Needs concrete parameters."""
+    names = ("lookahead_s", "startle_latency_s", "hold_s", "return_s")
+    try:
+        if params is None:  # the defaults, as Python numbers (RuleParams() inside jit is traced)
+            return sum(float(RuleParams.__dataclass_fields__[k].default) for k in names)
+        return sum(float(getattr(params, k)) for k in names)
+    except (jax.errors.ConcretizationTypeError, TypeError):
+        raise ValueError("respond: the parameters are traced (vmap or grad over params): pass window_s, "
+                         "the response window in seconds") from None
+
+
+def window_frames(motion: Motion, params: RuleParams | None = None, window_s: float | None = None) -> int:
+    """Static length of the response window in frames: ``window_s`` seconds (default
+    :func:`response_window_s`) plus two frames, at most the clip's length."""
+    window_s = response_window_s(params) if window_s is None else window_s
+    try:
+        window_s = float(window_s)
+    except (TypeError, ValueError):
+        raise ValueError(f"respond: window_s must be a number of seconds; got {window_s!r}") from None
+    if not (math.isfinite(window_s) and window_s > 0):
+        raise ValueError(f"respond: window_s must be a positive number of seconds; got {window_s!r}")
+    return int(min(motion.num_frames, math.ceil(window_s / motion.frame_time_s) + 2))
+
+
+def _moving_fraction(character) -> float:
+    """Share of the body's mass that moves with the pelvis when balance shifts it (the legs, whose
+    feet stay put, count half): turns a wanted COM shift into a pelvis shift (the warm start)."""
+    masses = np.asarray(character.body.masses_kg, np.float64)
+    legs = [j for t in character.rig.thighs for j in (t, *character.skeleton.descendants(t))]
+    return float(1.0 - 0.5 * masses[legs].sum() / masses.sum())
+
+
+def _offsets(key: Pose, clip: Pose):
+    """Local offsets ``o`` with ``key = o * clip``, joint by joint."""
+    return quat.normalize(quat.multiply(key.rotations, quat.conjugate(clip.rotations)))
+
+
+_ARM_LIMIT_SOFTNESS_RAD = 0.2  # past-limit excess at which an arm is ~60 % back to its blended pose
+
+
+def _arms_within_limits(character, blended, solved):
+    """Arm rotations ``solved (W, J, 4)`` slerped back toward ``blended`` by ``exp(-(e/0.2)^2)``,
+    ``e`` the arm's excursion past its limits (rad; limits widened to include ``blended``)."""
+    rig = character.rig
+    rv, lo, hi = jax.vmap(lambda b, q: widened_limits(character, b, q))(blended, solved)
+    excess = jnp.sum(jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), -1)  # (W, J)
+    out = solved
+    for s in range(2):
+        joints = jnp.asarray([rig.upper_arms[s], rig.forearms[s]])
+        e = jnp.max(excess[:, joints], axis=-1)  # (W,)
+        keep = jnp.exp(-jnp.square(e / _ARM_LIMIT_SOFTNESS_RAD))
+        mixed = quat.slerp(blended[:, joints], solved[:, joints], jnp.broadcast_to(keep[:, None], (keep.shape[0], 2)))
+        out = out.at[:, joints].set(mixed)
+    return out
+
+
+def _despike(character, rotations, threshold_rad=0.3):
+    """Arm rotations ``(W, J, 4)`` with pops of one or two frames taken out: frames whose
+    shoulder or elbow are all more than ``threshold_rad`` from the slerp between the frames around
+    them move onto it (fully at twice that). Frames solved one by one can land on another IK
+    branch for a frame or two."""
+    rig = character.rig
+    joints = jnp.asarray([*rig.upper_arms, *rig.forearms])
+    q = rotations[:, joints]  # (W, 4 joints, 4)
+    half = lambda x, f: jnp.full(x.shape[:-1], f, x.dtype)
+    ramp = lambda d: jnp.clip((d - threshold_rad) / threshold_rad, 0.0, 1.0)
+    # two-frame pops: frames j, j+1 against the slerp between j-1 and j+2
+    m1 = quat.slerp(q[:-3], q[3:], half(q[:-3], 1.0 / 3.0))
+    m2 = quat.slerp(q[:-3], q[3:], half(q[:-3], 2.0 / 3.0))
+    w = ramp(jnp.minimum(quat.angle_between(q[1:-2], m1), quat.angle_between(q[2:-1], m2)))
+    w = w * w * (3.0 - 2.0 * w)
+    q = q.at[1:-2].set(quat.slerp(q[1:-2], m1, w)).at[2:-1].set(quat.slerp(q[2:-1], m2, w))
+    # one-frame pops
+    mid = quat.slerp(q[:-2], q[2:], half(q[:-2], 0.5))
+    w = ramp(quat.angle_between(q[1:-1], mid))
+    q = q.at[1:-1].set(quat.slerp(q[1:-1], mid, w * w * (3.0 - 2.0 * w)))
+    return rotations.at[:, joints].set(q)
+
+
+def _predicted_shift(character, pose: Pose, support: Support, target_xz, fraction):
+    """Where balance will move ``pose``: the drop that stands it on the support and the
+    horizontal shift that takes its COM to ``target_xz``."""
+    stood = ground_pose(character, pose, support)
+    c = ground(com(character, stood))
+    dxz = (target_xz - c) / fraction
+    dy = stood.root_position[1] - pose.root_position[1]
+    return jnp.stack([dxz[0], dy, dxz[1]])
+
+
+def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
+            window_s: float | None = None, solver: str = DEFAULT_SOLVER, max_steps: int = 12) -> Response:
+    """The response of ``character`` playing ``motion`` to ``threat`` (see the module docstring
+    and :mod:`anticipax.timeline` for the phases).
+
+    ``startle``: include the startle pose (if there is time). ``window_s``: the response window
+    (static; see :func:`window_frames`), needed when ``params`` are traced. ``solver`` and
+    ``max_steps`` go to the per-frame balance. One threat: batch with ``jax.vmap``.
+    """
+    W = window_frames(motion, params, window_s)
+    params = RuleParams() if params is None else params
+    T = motion.num_frames
+    rig = character.rig
+    dtype = jnp.result_type(motion.rotations)
+    dt = motion.frame_time_s
+    # the character stops travelling when the threat appears (the joints keep playing): the
+    # threat is judged, and the feet planted, against that
+    t_a = jnp.asarray(threat.appear_time_s, dtype)
+    halted = halt(motion, t_a, params.plant_lookahead_s)
+    a = anticipate(character, halted, threat, params)
+    feats = a.features
+
+    # the window: W clip frames from the one at (or just before) the appearance
+    i0 = jnp.clip(jnp.floor(t_a / dt).astype(jnp.int32), 0, T - W)
+    idx = i0 + jnp.arange(W, dtype=jnp.int32)
+    times = idx.astype(dtype) * dt
+    window = lambda m: Pose(jnp.asarray(m.root_positions)[idx], jnp.asarray(m.rotations)[idx],
+                            None if m.translations is None else jnp.asarray(m.translations)[idx])
+    clip_travel, clip_halted = window(motion), window(halted)
+    clip_soles = foot_contact_points(character, clip_travel)
+    feet, hands = jnp.asarray(rig.feet), jnp.asarray(rig.hands)
+
+    tl = make_timeline(t_a, feats.contact_time_s, feats.will_hit, params, startle, end_limit_s=times[-1])
+    w = weights(tl, times)
+    support = plant_feet(character, halted, t_a, params)
+    # a travelling clip (a walk) resumes from where the character stands: the clip underneath goes
+    # over the return from the halted clip to the clip moved by the ground-plane shift that puts
+    # its feet at the end of the return over the planted ones (near zero for a clip in place)
+    k_end = jnp.argmin(jnp.abs(times - tl.end_s))
+    end_feet = fk_transforms(character, _frame(clip_travel, k_end))[1][feet]
+    shift = jnp.mean(support.positions_m - end_feet, axis=0) * jnp.asarray([1.0, 0.0, 1.0], dtype)
+    shift = jnp.where(tl.active, shift, 0.0)
+    def resumed(r_halted, r_clip, u):
+        back = r_clip + jnp.broadcast_to(shift, r_clip.shape)
+        return jnp.where(u[:, None] >= 1.0, back, r_halted + u[:, None] * (back - r_halted))  # exact once back
+
+    clip = Pose(resumed(clip_halted.root_position, clip_travel.root_position, w.resume), clip_travel.rotations,
+                clip_travel.translations)
+    q_c, p_c = fk_transforms(character, clip)
+
+    # joint rotations: the key poses' offsets on the clip, blended, limits enforced
+    offsets = blend_offsets(w, _offsets(a.startle, a.clip_startle), _offsets(a.sustained, a.clip_sustained))
+    rot0 = jax.vmap(lambda c, o: enforce_limits(character, c, apply_offsets(c, o)))(clip.rotations, offsets)
+    pose0 = Pose(clip.root_position, rot0, clip.translations)
+
+    # feet on their paths, the COM on its target
+    p_back = fk_transforms(character, Pose(clip_travel.root_position + jnp.broadcast_to(shift, (W, 3)), clip.rotations,
+                                           clip.translations))[1]
+    foot_rot, foot_pos = foot_paths(tl, times, support, q_c[:, feet], p_c[:, feet], params, p_back[:, feet])
+    supports = Support(foot_pos, foot_rot, jnp.broadcast_to(support.placed, (W, 2)))
+    centre = support.polygon(character).centre
+    braced = desired_com(character, support, feats, params)
+    clip_com = ground(com(character, clip))
+    key_target = centre[None] + w.sustained[:, None] * (braced - centre)[None]
+    targets = clip_com + w.balance[:, None] * (key_target - clip_com)
+
+    # hands: straight lines between the key poses' hands (where balance will carry them)
+    frac = _moving_fraction(character)
+    w_s = weights(tl, tl.startle_s)
+    target_s = ground(com(character, a.clip_startle))
+    target_s = target_s + w_s.balance * (centre + w_s.sustained * (braced - centre) - target_s)
+    hands_s = fk_transforms(character, a.startle)[1][hands] + _predicted_shift(character, a.startle, support, target_s, frac)[None]
+    # a blocking hand stays where the rules put it (on the threat's path, inside the arm's limits);
+    # the other moves with the body
+    hands_p = a.hands_m + (1.0 - a.block.weights[:, None]) * _predicted_shift(character, a.sustained, support, braced, frac)[None]
+    hand_targets = hand_paths(w, p_c[:, hands], hands_s, hands_p)
+
+    # every frame re-balanced, warm-started at its predicted pelvis shift
+    x_init = ground(fk_transforms(character, pose0)[1][:, rig.pelvis]) + (targets - ground(com(character, pose0))) / frac
+    # a blocking hand follows its straight path as the sustained pose comes in (from the startle
+    # through the hold), handing back to the joint-space blend over the return; an arm that does
+    # not block keeps the blend (the rules' recoil and startle already place it)
+    hand_weights = w.sustained[:, None] * a.block.weights[None, :]
+    solve = lambda p, s, d, h, hw, x: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
+                                              hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps)
+    out = jax.vmap(solve)(pose0, supports, targets, hand_targets, hand_weights, x_init)
+    # an arm the straight path would take past its joint limits goes back toward its blended
+    # (limit-respecting) pose, smoothly with the excess, so nothing jumps between frames
+    arms_rot = _despike(character, _arms_within_limits(character, pose0.rotations, out.pose.rotations))
+    out = eqx.tree_at(lambda o: o.pose.rotations, out, arms_rot)
+    pick = lambda x, y: jnp.where(jnp.reshape(w.engaged, (W,) + (1,) * (x.ndim - 1)), x, y)
+    final = Pose(pick(out.pose.root_position, clip.root_position), pick(out.pose.rotations, clip.rotations),
+                 clip.translations)
+
+    all_times = jnp.arange(T, dtype=dtype) * dt
+    shifted = resumed(jnp.asarray(halted.root_positions, dtype), jnp.asarray(motion.root_positions, dtype),
+                      weights(tl, all_times).resume)
+    full_root = jax.lax.dynamic_update_slice(shifted, final.root_position, (i0, jnp.zeros((), jnp.int32)))
+    full_rot = jax.lax.dynamic_update_slice(jnp.asarray(motion.rotations, dtype), final.rotations, (i0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)))
+    new_motion = Motion(full_root, full_rot, motion.frame_time_s, motion.translations, motion.euler_reference_deg)
+
+    # per-frame balance: both feet count while the response holds them, else a foot near the ground
+    c = com(character, final)
+    soles = foot_contact_points(character, final)  # (W, 2, P, 3)
+    low = jnp.min(soles[..., 1], axis=-1) <= params.free_foot_height_m
+    planted = w.engaged & (times >= tl.settle_s) & (times <= tl.release_s)
+    bearing = low | planted[:, None]
+    P = soles.shape[-2]
+    polygon = SupportPolygon(ground(soles).reshape(W, 2 * P, 2),
+                             jnp.broadcast_to(bearing[:, :, None], (W, 2, P)).reshape(W, 2 * P))
+    margin = -signed_distance_to_support(ground(c), polygon)
+    margin = jnp.where(jnp.isfinite(margin), margin, -1.0)  # no foot on the ground: 1 m outside
+
+    metrics = measure(character, clip, final, times, tl, a, threat, w, planted, margin, out, soles, clip_soles)
+    return Response(new_motion, threat, params, tl, a, support, shift, i0, times, w, c, polygon, margin, planted,
+                    hand_targets, out, metrics)

@@ -1,0 +1,239 @@
+"""The response (anticipax.respond) over threat sweeps on humanoid3d and the CMU rig: its timing,
+the clip outside it, balance, feet, blocks and smoothness, checked against independent
+recomputation from the output motion; BVH (through bvhio) and archive output."""
+
+import functools
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import anticipax as ax
+from anticipax.io.archive import ArchiveError
+from anticipax.rules import RuleParams
+from anticipax.timeline import make_timeline, minimum_jerk, weights
+from test_bvh import bvhio_world_positions
+from test_rules import make_sweep
+
+N = {"humanoid3d": 96, "cmu": 32}
+WINDOW_S = 2.4  # covers the longest response of the default parameters (2.33 s)
+#: Peak joint angular speed may exceed the clip's own peak by this much (rad/s). The typical
+#: median excess is 6 rad/s on humanoid3d and 21 on the CMU rig (its knees in the return step, at
+#: 60 fps; the startle is reached in 80 ms, a block in as little as 0.2 s); the worst
+#: are blocking arms whose per-frame IK switches branch for two or three frames (measured up to
+#: 48 rad/s on humanoid3d, 54 on the CMU rig after the despike filter). README, "The response".
+PEAK_SPEED_BOUND_RPS = 60.0
+TYPICAL_SPEED_EXCESS_RPS = 25.0
+
+
+def _stack(tree, n):
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), tree)
+
+
+@functools.lru_cache(maxsize=None)
+def _responses(which):
+    import conftest
+
+    if which == "humanoid3d":
+        character, motion = ax.load_default()
+        motion = ax.cycle(motion, 3.0)
+    else:
+        character, motion = ax.load_bvh(conftest.shared_path("cmu-iclone", "002_01.bvh"))
+    n = N[which]
+    sweep = make_sweep(character, motion, n, seed=3, halted=True)
+    # the first threat passes 5 m to the side of the character: a clear miss
+    pos, vel = np.array(sweep.position_m), np.array(sweep.velocity_mps)
+    pos[0] += [0.0, 0.0, 5.0]
+    vel[0] = [-8.0, 0.0, 0.0]
+    threats = ax.Threat(pos, vel, sweep.radius_m, sweep.mass_kg, sweep.appear_time_s, np.array(sweep.gravity))
+    fn = jax.jit(jax.vmap(lambda th, p: ax.respond(character, motion, th, p, window_s=WINDOW_S)))
+    params = jax.tree_util.tree_map(lambda x: jnp.full((n,), float(x), jnp.float64), RuleParams())
+    return character, motion, threats, fn, params, fn(threats, params)
+
+
+@pytest.fixture(params=["humanoid3d", "cmu"])
+def sweep(request):
+    return _responses(request.param)
+
+
+def _one(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def test_timing_and_the_clip_outside_the_response(sweep):
+    """Startle at appear + 80 ms to within a frame; frames before the appearance are the clip,
+    frames after the return the clip moved by the reported ground-plane shift."""
+    character, motion, threats, fn, params, r = sweep
+    dt = motion.frame_time_s
+    tl = r.timeline
+    active = np.asarray(tl.active)
+    assert not active[0] and active[1:].mean() > 0.9
+    on = active & np.asarray(tl.startle_on)
+    assert on.mean() > 0.8
+    lat = np.asarray(r.metrics.startle_latency_s)[on]
+    assert np.all(np.abs(lat - 0.08) <= dt + 1e-9), np.abs(lat - 0.08).max()
+    t = np.arange(motion.num_frames) * dt
+    clip_rot, clip_root = np.asarray(motion.rotations), np.asarray(motion.root_positions)
+    rot, root = np.asarray(r.motion.rotations), np.asarray(r.motion.root_positions)
+    shift = np.asarray(r.root_shift_m)
+    for i in range(len(active)):
+        before = t < float(tl.appear_s[i])
+        assert np.array_equal(rot[i, before], clip_rot[before]) and np.array_equal(root[i, before], clip_root[before])
+        after = t > float(tl.end_s[i]) + 1e-9
+        assert np.max(np.abs(rot[i, after] - clip_rot[after]), initial=0.0) <= 1e-12
+        assert np.max(np.abs(root[i, after] - clip_root[after] - shift[i]), initial=0.0) <= 1e-9
+    # a miss is the clip, untouched, and no shift
+    assert np.array_equal(rot[0], clip_rot) and np.array_equal(root[0], clip_root) and np.all(shift[0] == 0)
+
+
+def test_balance_feet_block_and_smoothness(sweep):
+    character, motion, threats, fn, params, r = sweep
+    m = r.metrics
+    active = np.asarray(r.timeline.active)
+    margin = np.asarray(m.min_margin_m)[active]
+    assert np.mean(margin >= 0) >= 0.99, np.sort(margin)[:5]
+    assert np.asarray(m.planted_frames)[active].min() > 0
+    skate = np.asarray(m.foot_skate_cm)[active]
+    assert skate.max() < 1.0, skate.max()
+    reach = np.asarray(m.block_reachable) & active[:, None]
+    assert reach.sum() >= 3
+    err = np.asarray(m.block_error_m)[reach]
+    assert err.max() < 0.03, np.sort(err)[-3:]
+    excess = (np.asarray(m.peak_angular_velocity_rps) - np.asarray(m.clip_peak_angular_velocity_rps))[active]
+    assert excess.max() <= PEAK_SPEED_BOUND_RPS, excess.max()
+    assert np.median(excess) <= TYPICAL_SPEED_EXCESS_RPS, np.median(excess)
+    assert np.asarray(m.untouched_deviation_rad).max() <= 1e-9
+    assert np.asarray(m.converged_fraction)[active].mean() >= 0.99
+    assert np.all(np.isfinite(np.asarray(r.motion.rotations))) and np.all(np.isfinite(np.asarray(r.margin_m)))
+
+
+def test_per_frame_quantities_match_the_output_motion(sweep):
+    """COM, support and margin recomputed from the output motion by the kinematics module; planted
+    feet do not move; a blocking hand goes in a straight line from the startle to the block."""
+    character, motion, threats, fn, params, r = sweep
+    rig = character.rig
+    active = np.flatnonzero(np.asarray(r.timeline.active))
+    straight = []
+    for i in active[:12]:
+        ri = _one(r, i)
+        i0, W = int(ri.window_start), ri.frame_times_s.shape[0]
+        frames = ri.motion.slice(i0, i0 + W).poses
+        np.testing.assert_allclose(np.asarray(ax.com(character, frames)), np.asarray(ri.com_m), atol=1e-9)
+        planted = np.asarray(ri.planted)
+        poly = ax.support_polygon(character, frames)
+        margin = -np.asarray(ax.signed_distance_to_support(ax.com_ground(character, frames), poly))
+        np.testing.assert_allclose(margin[planted], np.asarray(ri.margin_m)[planted], atol=1e-9)
+        feet = np.asarray(ax.fk(character, frames))[:, list(rig.feet)]
+        assert np.abs(feet[planted] - feet[planted][:1]).max() < 1e-6
+        # hands from the startle to the sustained pose: on the chord between their ends
+        t = np.asarray(ri.frame_times_s)
+        seg = (t >= float(ri.timeline.startle_s)) & (t <= float(ri.timeline.sustain_s))
+        hands = np.asarray(ax.fk(character, frames))[:, list(rig.hands)][seg]
+        for s in range(2):
+            if not bool(ri.metrics.block_reachable[s]) or len(hands) < 3:
+                continue
+            a, b = hands[0, s], hands[-1, s]
+            d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+            rel = hands[:, s] - a
+            straight.append(np.linalg.norm(rel - np.outer(rel @ d, d), axis=-1).max())
+    if straight:
+        assert max(straight) < 0.01, max(straight)
+
+
+def test_vmap_over_params():
+    """The same compiled response, other parameters: the hold and the startle latency move."""
+    character, motion, threats, fn, params, r0 = _responses("humanoid3d")
+    n = threats.radius_m.shape[0]
+    hold = jnp.asarray(np.linspace(0.05, 0.3, n), jnp.float64)
+    p = eqx.tree_at(lambda q: (q.hold_s, q.startle_latency_s), params, (hold, jnp.full((n,), 0.12, jnp.float64)))
+    r = fn(threats, p)
+    tl = r.timeline
+    active = np.asarray(tl.active & ~tl.compressed)
+    held = np.asarray(tl.release_s - jnp.maximum(tl.contact_s, tl.sustain_s))
+    np.testing.assert_allclose(held[active], np.asarray(hold)[active], atol=1e-12)
+    on = active & np.asarray(tl.startle_on)
+    assert np.all(np.abs(np.asarray(r.metrics.startle_latency_s)[on] - 0.12) <= motion.frame_time_s + 1e-9)
+
+
+def test_timeline_weights_are_smooth_and_phased():
+    p = RuleParams()
+    assert float(minimum_jerk(0.0)) == 0.0 and float(minimum_jerk(1.0)) == 1.0
+    for u in (0.0, 1.0):
+        assert abs(float(jax.grad(minimum_jerk)(u))) < 1e-12
+        assert abs(float(jax.grad(jax.grad(minimum_jerk))(u))) < 1e-9
+    tl = make_timeline(jnp.asarray(0.3), jnp.asarray(1.0), jnp.asarray(True), p)
+    assert bool(tl.startle_on) and float(tl.startle_s) == pytest.approx(0.38)
+    assert float(tl.sustain_s) == pytest.approx(0.95) and float(tl.release_s) == pytest.approx(1.15)
+    assert float(tl.end_s) == pytest.approx(1.75)
+    t = jnp.linspace(0.0, 2.0, 20001)
+    w = weights(tl, t)
+    for name in ("sustained", "balance", "resume"):
+        x = np.asarray(getattr(w, name))
+        assert np.abs(np.diff(x)).max() < 1e-2, name  # continuous: no jump between samples
+        assert x.min() >= 0 and x.max() <= 1
+    # the startle weight drops at release, where the sustained weight is 1 and hides it: the
+    # blended offsets slerp(slerp(1, S, ws), P, wp) are continuous
+    ws, wp = np.asarray(w.startle), np.asarray(w.sustained)
+    jump = np.abs(np.diff(ws)) > 1e-2
+    assert np.all(wp[1:][jump] > 1.0 - 1e-6) and np.all(wp[:-1][jump] > 1.0 - 1e-6)
+    # no time for a startle: it is left out
+    fast = make_timeline(jnp.asarray(0.3), jnp.asarray(0.5), jnp.asarray(True), p)
+    assert not bool(fast.startle_on)
+    late = make_timeline(jnp.asarray(0.3), jnp.asarray(0.35), jnp.asarray(True), p)
+    assert bool(late.late)
+
+
+def test_bvh_export_reimports_with_bvhio(tmp_path):
+    character, motion, threats, fn, params, r = _responses("cmu")
+    i = int(np.flatnonzero(np.asarray(r.timeline.active))[0])
+    ri = _one(r, i)
+    out = tmp_path / "response.bvh"
+    ax.save_bvh(out, character, ri.motion)
+    assert character.file_up == "y"
+    names, pos = bvhio_world_positions(out, range(ri.motion.num_frames))
+    assert names == list(character.joint_names)
+    ours = np.asarray(ax.fk(character, ri.motion))
+    # bvhio composes in float32: 2e-6 m on these files (tests/test_bvh.py), the file 6 decimals
+    assert np.abs(pos * character.file_scale_m - ours).max() < 5e-6
+    c2, m2 = ax.load_bvh(out)
+    np.testing.assert_allclose(np.asarray(ax.fk(c2, m2)), ours, atol=2e-6)
+
+
+def test_archive_round_trip_and_errors(tmp_path):
+    character, motion, threats, fn, params, r = _responses("humanoid3d")
+    ri = _one(r, 1)
+    path = tmp_path / "r.npz"
+    ri.save(path)
+    back = ax.load_response(path)
+    a, b = jax.tree_util.tree_leaves(ri), jax.tree_util.tree_leaves(back)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
+    assert back.motion.frame_time_s == ri.motion.frame_time_s
+    with np.load(path, allow_pickle=False) as z:  # numpy alone reads it
+        assert "motion/rotations" in z.files and json.loads(str(z["__tree__"]))["kind"] == "response"
+    bad = tmp_path / "bad.npz"
+    bad.write_text("not an archive")
+    with pytest.raises(ArchiveError, match="bad.npz: not a numpy archive"):
+        ax.load_response(bad)
+    np.savez(tmp_path / "plain.npz", x=np.zeros(3))
+    with pytest.raises(ArchiveError, match="no __tree__"):
+        ax.load_response(tmp_path / "plain.npz")
+    with pytest.raises(ArchiveError, match="no such file"):
+        ax.load_response(tmp_path / "missing.npz")
+
+
+def test_bad_options_are_clear():
+    character, motion = ax.load_default()
+    th = ax.Threat([2.0, 1.4, 0.5], [-8.0, 0.0, -2.0], 0.1, 0.5, 0.3)
+    with pytest.raises(ValueError, match="window_s must be a positive number"):
+        ax.respond(character, motion, th, window_s=-1.0)
+    with pytest.raises(ValueError, match="pass window_s"):
+        jax.vmap(lambda p: ax.respond(character, motion, th, p))(_stack(RuleParams(), 2))
+    with pytest.raises(ValueError, match="threat direction must be one of"):
+        ax.aimed_threat(character, motion, direction="sideways")
+    with pytest.raises(ValueError, match="threat speed out of range"):
+        ax.aimed_threat(character, motion, speed_mps=-3.0)
