@@ -37,9 +37,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .ik import aim_rotation, apply_offsets, safe_normalize, two_bone_ik
-from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points
+from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points, support_from_soles
 from .motion import Motion, Pose, sample
-from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, anticipate, widened_limits
+from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, anticipate, limit_excess
 from .threat import Threat, ThreatFeatures
 
 __all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "BalanceResult",
@@ -74,10 +74,7 @@ class Support(eqx.Module):
 
     def polygon(self, character) -> SupportPolygon:
         """The support polygon of both planted feet."""
-        pts = self.contact_points(character)
-        batch = pts.shape[:-3]
-        n = pts.shape[-3] * pts.shape[-2]
-        return SupportPolygon(ground(pts).reshape(*batch, n, 2), jnp.ones((*batch, n), bool))
+        return support_from_soles(self.contact_points(character))
 
 
 def _sole_heights(character, q, p):
@@ -300,7 +297,8 @@ def _build(character, prob: _Problem, xz):
             ua, fa, hd = rig.upper_arms[s], rig.forearms[s], rig.hands[s]
             target = p1[hd] + prob.hand_weights[s] * (prob.hand_targets[s] - p1[hd])
             # the elbow's own direction, and down a little: a straight arm still has a bend plane
-            pole = _perp(p1[fa], p1[ua], p1[hd]) - 0.05 * jnp.asarray([0.0, 1.0, 0.0], q1.dtype) * prob.softness / _SOFTNESS
+            down = jnp.asarray([0.0, -0.05 * character.body.stature_m, 0.0], q1.dtype)
+            pole = _perp(p1[fa], p1[ua], p1[hd]) + down
             arm = two_bone_ik(p1[ua], p1[fa], p1[hd], target, pole, _hinge_bend_axis(character, q1, fa), swivel=False)
             offsets = _set(offsets, character, q1, fa, arm.delta_mid)
             offsets = _set(offsets, character, q1, ua, arm.delta_root)
@@ -397,9 +395,8 @@ def _bfgs_solve(character, prob, x0, tol, max_steps):
 
 def _limit_excess(character, rotations, reference_rotations):
     """Largest excursion (rad) of any limited joint past its limits widened by the reference."""
-    rv, lo, hi = widened_limits(character, reference_rotations, rotations)
     limited = jnp.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])[:, None]
-    return jnp.max(jnp.where(limited, jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), 0.0))
+    return jnp.max(jnp.where(limited, limit_excess(character, reference_rotations, rotations), 0.0))
 
 
 def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0,

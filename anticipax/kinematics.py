@@ -25,6 +25,7 @@ __all__ = [
     "sole_points",
     "SupportPolygon",
     "support_polygon",
+    "support_from_soles",
     "signed_distance_to_support",
     "ground",
 ]
@@ -151,7 +152,12 @@ class SupportPolygon(eqx.Module):
 @eqx.filter_jit
 def support_polygon(character, poses, planted: Bool[Array, "... 2"] | None = None) -> SupportPolygon:
     """Support polygon of a pose: the sole points of the ``planted`` feet (default both)."""
-    pts = foot_contact_points(character, poses)
+    return support_from_soles(foot_contact_points(character, poses), planted)
+
+
+def support_from_soles(pts: Float[Array, "... 2 P 3"], planted: Bool[Array, "... 2"] | None = None) -> SupportPolygon:
+    """Support polygon of sole points ``(..., 2, P, 3)`` (left, right): those of the ``planted``
+    feet (default both) bear weight."""
     batch, P = pts.shape[:-3], pts.shape[-2]
     if planted is None:
         planted = jnp.ones((*batch, 2), bool)

@@ -14,7 +14,7 @@ from . import quaternion as quat
 from .ik import safe_normalize
 from .kinematics import fk_transforms, ground
 from .motion import Pose
-from .threat import body_frame, threat_velocity
+from .threat import body_frame
 
 __all__ = ["Metrics", "measure", "touched_joints", "CONTACT_HEIGHT_M", "summary"]
 
@@ -106,7 +106,7 @@ def _face_away(character, q, p, q_ref, toward):
     return jnp.degrees(jnp.arccos(c))
 
 
-def measure(character, clip, final, times, tl, anticipation, threat, w, planted, margin, outcomes, soles,
+def measure(character, clip, final, times, tl, anticipation, w, planted, margin, outcomes, soles,
             clip_soles) -> Metrics:
     """The :class:`Metrics` of a response window (see :func:`~anticipax.respond.respond`): ``clip``
     the poses underneath, ``final`` the response's, ``soles`` its sole points and ``clip_soles``
@@ -135,7 +135,7 @@ def measure(character, clip, final, times, tl, anticipation, threat, w, planted,
     kc = jnp.argmin(jnp.abs(times - tl.contact_s))
     q, p = fk_transforms(character, _frame(final, kc))
     q_clip, p_clip = fk_transforms(character, _frame(clip, kc))
-    path_dir = safe_normalize(threat_velocity(threat, tl.contact_s))
+    path_dir = anticipation.features.path_dir_world  # the threat's direction at contact
     hands = p[jnp.asarray(rig.hands)]
     block = anticipation.block
     # off the hand's intercept line: the path itself, or for a two-handed block the parallel line

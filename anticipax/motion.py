@@ -147,6 +147,12 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
                   motion.frame_time_s, tr, None)
 
 
+def minimum_jerk(u):
+    """``10u^3 - 15u^4 + 6u^5`` on ``[0, 1]`` (clipped): the minimum-jerk profile from 0 to 1."""
+    u = jnp.clip(u, 0.0, 1.0)
+    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+
+
 def halt(motion: Motion, t_s, over_s) -> Motion:
     """The clip with its travel stopped: from ``t_s`` the root's horizontal motion fades out over
     ``over_s`` seconds (a minimum-jerk ramp) and stays stopped; the joints keep playing and the
@@ -155,8 +161,7 @@ def halt(motion: Motion, t_s, over_s) -> Motion:
     dtype = root.dtype
     t = jnp.arange(motion.num_frames, dtype=dtype) * motion.frame_time_s
     t0 = jnp.asarray(t_s, dtype)
-    u = jnp.clip((t - t0) / jnp.maximum(jnp.asarray(over_s, dtype), 1e-9), 0.0, 1.0)
-    stop = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+    stop = minimum_jerk((t - t0) / jnp.maximum(jnp.asarray(over_s, dtype), 1e-9))
     step = (root[1:] - root[:-1]).at[:, 1].set(0.0)
     held = jnp.cumsum(jnp.broadcast_to(0.5 * (stop[1:] + stop[:-1])[:, None], step.shape) * step, axis=0)
     new_root = root - jnp.concatenate([jnp.zeros((1, 3), dtype), held], axis=0)

@@ -23,10 +23,11 @@ from jaxtyping import Array, Bool, Float, Int
 from . import quaternion as quat
 from .balance import DEFAULT_SOLVER, BalanceResult, Support, balance, desired_com, ground_pose, plant_feet
 from .ik import apply_offsets
-from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, signed_distance_to_support
-from .metrics import Metrics, _frame, measure
+from .kinematics import (SupportPolygon, com, fk_transforms, foot_contact_points, ground, signed_distance_to_support,
+                         sole_points, support_from_soles)
+from .metrics import Metrics, measure
 from .motion import Motion, Pose, halt
-from .rules import Anticipation, RuleParams, anticipate, enforce_limits, widened_limits
+from .rules import Anticipation, RuleParams, _smoothstep, _upper_mask, anticipate, enforce_limits, limit_excess
 from .threat import Threat
 from .timeline import Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, weights
 
@@ -114,8 +115,7 @@ def _moving_fraction(character) -> float:
     """Share of the body's mass that moves with the pelvis when balance shifts it (the legs, whose
     feet stay put, count half): turns a wanted COM shift into a pelvis shift (the warm start)."""
     masses = np.asarray(character.body.masses_kg, np.float64)
-    legs = [j for t in character.rig.thighs for j in (t, *character.skeleton.descendants(t))]
-    return float(1.0 - 0.5 * masses[legs].sum() / masses.sum())
+    return float(1.0 - 0.5 * masses[~_upper_mask(character)].sum() / masses.sum())
 
 
 def _offsets(key: Pose, clip: Pose):
@@ -130,8 +130,7 @@ def _arms_within_limits(character, blended, solved):
     """Arm rotations ``solved (W, J, 4)`` slerped back toward ``blended`` by ``exp(-(e/0.2)^2)``,
     ``e`` the arm's excursion past its limits (rad; limits widened to include ``blended``)."""
     rig = character.rig
-    rv, lo, hi = jax.vmap(lambda b, q: widened_limits(character, b, q))(blended, solved)
-    excess = jnp.sum(jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), -1)  # (W, J)
+    excess = jnp.sum(jax.vmap(lambda b, q: limit_excess(character, b, q))(blended, solved), -1)  # (W, J)
     out = solved
     for s in range(2):
         joints = jnp.asarray([rig.upper_arms[s], rig.forearms[s]])
@@ -151,17 +150,15 @@ def _despike(character, rotations, threshold_rad=0.3):
     joints = jnp.asarray([*rig.upper_arms, *rig.forearms])
     q = rotations[:, joints]  # (W, 4 joints, 4)
     half = lambda x, f: jnp.full(x.shape[:-1], f, x.dtype)
-    ramp = lambda d: jnp.clip((d - threshold_rad) / threshold_rad, 0.0, 1.0)
+    ramp = lambda d: _smoothstep((d - threshold_rad) / threshold_rad)
     # two-frame pops: frames j, j+1 against the slerp between j-1 and j+2
     m1 = quat.slerp(q[:-3], q[3:], half(q[:-3], 1.0 / 3.0))
     m2 = quat.slerp(q[:-3], q[3:], half(q[:-3], 2.0 / 3.0))
     w = ramp(jnp.minimum(quat.angle_between(q[1:-2], m1), quat.angle_between(q[2:-1], m2)))
-    w = w * w * (3.0 - 2.0 * w)
     q = q.at[1:-2].set(quat.slerp(q[1:-2], m1, w)).at[2:-1].set(quat.slerp(q[2:-1], m2, w))
     # one-frame pops
     mid = quat.slerp(q[:-2], q[2:], half(q[:-2], 0.5))
-    w = ramp(quat.angle_between(q[1:-1], mid))
-    q = q.at[1:-1].set(quat.slerp(q[1:-1], mid, w * w * (3.0 - 2.0 * w)))
+    q = q.at[1:-1].set(quat.slerp(q[1:-1], mid, ramp(quat.angle_between(q[1:-1], mid))))
     return rotations.at[:, joints].set(q)
 
 
@@ -204,8 +201,9 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     window = lambda m: Pose(jnp.asarray(m.root_positions)[idx], jnp.asarray(m.rotations)[idx],
                             None if m.translations is None else jnp.asarray(m.translations)[idx])
     clip_travel, clip_halted = window(motion), window(halted)
-    clip_soles = foot_contact_points(character, clip_travel)
     feet, hands = jnp.asarray(rig.feet), jnp.asarray(rig.hands)
+    q_t, p_t = fk_transforms(character, clip_travel)
+    clip_soles = sole_points(character, q_t[:, feet], p_t[:, feet])
 
     tl = make_timeline(t_a, feats.contact_time_s, feats.will_hit, params, startle, end_limit_s=times[-1])
     w = weights(tl, times)
@@ -214,7 +212,7 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     # over the return from the halted clip to the clip moved by the ground-plane shift that puts
     # its feet at the end of the return over the planted ones (near zero for a clip in place)
     k_end = jnp.argmin(jnp.abs(times - tl.end_s))
-    end_feet = fk_transforms(character, _frame(clip_travel, k_end))[1][feet]
+    end_feet = p_t[k_end, feet]
     shift = jnp.mean(support.positions_m - end_feet, axis=0) * jnp.asarray([1.0, 0.0, 1.0], dtype)
     shift = jnp.where(tl.active, shift, 0.0)
     def resumed(r_halted, r_clip, u):
@@ -231,9 +229,8 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     pose0 = Pose(clip.root_position, rot0, clip.translations)
 
     # feet on their paths, the COM on its target
-    p_back = fk_transforms(character, Pose(clip_travel.root_position + jnp.broadcast_to(shift, (W, 3)), clip.rotations,
-                                           clip.translations))[1]
-    foot_rot, foot_pos = foot_paths(tl, times, support, q_c[:, feet], p_c[:, feet], params, p_back[:, feet])
+    back_feet = p_t[:, feet] + jnp.broadcast_to(shift, (W, 2, 3))  # the clip moved by the shift
+    foot_rot, foot_pos = foot_paths(tl, times, support, q_c[:, feet], p_c[:, feet], params, back_feet)
     supports = Support(foot_pos, foot_rot, jnp.broadcast_to(support.placed, (W, 2)))
     centre = support.polygon(character).centre
     braced = desired_com(character, support, feats, params)
@@ -281,13 +278,10 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     soles = foot_contact_points(character, final)  # (W, 2, P, 3)
     low = jnp.min(soles[..., 1], axis=-1) <= params.free_foot_height_m
     planted = w.engaged & (times >= tl.settle_s) & (times <= tl.release_s)
-    bearing = low | planted[:, None]
-    P = soles.shape[-2]
-    polygon = SupportPolygon(ground(soles).reshape(W, 2 * P, 2),
-                             jnp.broadcast_to(bearing[:, :, None], (W, 2, P)).reshape(W, 2 * P))
+    polygon = support_from_soles(soles, low | planted[:, None])
     margin = -signed_distance_to_support(ground(c), polygon)
     margin = jnp.where(jnp.isfinite(margin), margin, -1.0)  # no foot on the ground: 1 m outside
 
-    metrics = measure(character, clip, final, times, tl, a, threat, w, planted, margin, out, soles, clip_soles)
+    metrics = measure(character, clip, final, times, tl, a, w, planted, margin, out, soles, clip_soles)
     return Response(new_motion, threat, params, tl, a, support, shift, i0, times, w, c, polygon, margin, planted,
                     hand_targets, out, metrics)

@@ -23,7 +23,7 @@ from .motion import Motion, Pose, sample
 from .threat import Threat, ThreatFeatures, body_frame, threat_features
 
 __all__ = ["RuleParams", "lean", "turn", "recoil", "block", "startle", "enforce_limits", "Anticipation",
-           "anticipate", "anticipation_poses", "mirror_pose"]
+           "anticipate", "anticipation_poses", "mirror_pose", "widened_limits", "limit_excess"]
 
 
 def _f(x):
@@ -468,6 +468,13 @@ def widened_limits(character, reference_rotations, rotations):
     lo = jnp.minimum(jnp.asarray(character.limits.lo, rv.dtype), rv_ref)
     hi = jnp.maximum(jnp.asarray(character.limits.hi, rv.dtype), rv_ref)
     return rv, lo, hi
+
+
+def limit_excess(character, reference_rotations, rotations):
+    """How far (rad) each rotation-vector component of ``rotations (J, 4)`` lies past the
+    character's limits widened to include ``reference_rotations``: ``(J, 3)``, zero inside."""
+    rv, lo, hi = widened_limits(character, reference_rotations, rotations)
+    return jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi)
 
 
 def enforce_limits(character, clip_rotations, rotations):

@@ -317,7 +317,7 @@ def aimed_threat(character, motion: Motion, direction="front", target="chest", s
     if halted:
         from .rules import RuleParams
 
-        motion = halt(motion, appear_time_s, float(RuleParams.__dataclass_fields__["plant_lookahead_s"].default))
+        motion = halt(motion, appear_time_s, float(RuleParams().plant_lookahead_s))
     q, p = fk_transforms(character, sample(motion, appear_time_s))
     _, axes = body_frame(character, q, p)
     axes = np.asarray(axes, np.float64)

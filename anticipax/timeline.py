@@ -30,18 +30,13 @@ from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
 from .kinematics import ground
+from .motion import minimum_jerk
 
 __all__ = ["Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "hand_paths",
            "foot_paths"]
 
 
 _LANDING_CLEARANCE_M = 0.03  # a landing foot keeps this much of the ground until over its spot
-
-
-def minimum_jerk(u):
-    """``10u^3 - 15u^4 + 6u^5`` on ``[0, 1]`` (clipped): the minimum-jerk profile from 0 to 1."""
-    u = jnp.clip(u, 0.0, 1.0)
-    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
 
 
 def _ramp(t, t0, t1):
