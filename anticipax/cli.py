@@ -128,11 +128,12 @@ def _shorthand_from_args(args) -> dict:
             spec[key] = v
     if args.thrown:
         spec["thrown"] = True
-    if "direction" in spec:
-        try:
-            spec["direction"] = float(spec["direction"])
-        except ValueError:
-            pass
+    for key in ("direction", "target"):  # a name, or a number (azimuth in degrees, height in metres)
+        if key in spec:
+            try:
+                spec[key] = float(spec[key])
+            except ValueError:
+                pass
     return spec
 
 
