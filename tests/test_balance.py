@@ -174,8 +174,9 @@ def test_gradient_matches_finite_differences(default_character):
         return jnp.concatenate([res.pose.root_position, res.pose.rotations[knee]])
 
     theta = jnp.asarray([0.03, 0.0, 0.0])
-    f = jax.jit(out)
-    J_rev = np.asarray(jax.jit(jax.jacrev(out))(theta))
+    both = jax.jit(lambda th: (out(th), jax.jacrev(out)(th)))  # one program: values and reverse mode
+    f = lambda th: both(th)[0]
+    J_rev = np.asarray(both(theta)[1])
     h = 1e-5
     J_fd = np.stack([(np.asarray(f(theta.at[i].add(h))) - np.asarray(f(theta.at[i].add(-h)))) / (2 * h) for i in range(3)], -1)
     assert np.abs(J_fd).max() > 1e-1  # the outputs do move

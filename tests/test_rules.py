@@ -300,11 +300,13 @@ def test_gradients_match_finite_differences(default_character):
         a = anticipate(character, motion, Threat(p0, v0, radius, 1.0, 0.2), params)
         return jnp.sum(ax.fk(character, a.sustained) * w) + jnp.sum(ax.fk(character, a.startle) * w)
 
-    loss = jax.jit(loss)
+    # one compiled program gives the gradient and the values the differences are taken of
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))
+    loss = lambda *a: value_and_grad(*a)[0]
     params = RuleParams()
     for p0, v0, r in (([2.5, 1.4, -0.6], [-7.0, 0.2, 1.5], 0.12), ([0.5, 1.1, 2.5], [-0.5, 0.0, -6.0], 0.25)):
-        args = (params, jnp.asarray(p0), jnp.asarray(v0), jnp.asarray(r))
-        g = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
+        args = (params, *(jnp.asarray(x, jnp.float64) for x in (p0, v0, r)))  # strong types: one compile
+        g = value_and_grad(*args)[1]
         leaves = jax.tree_util.tree_leaves(g)
         assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
         # every RuleParams field, one at a time, against central differences
