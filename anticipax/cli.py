@@ -1,4 +1,4 @@
-"""Command line: ``anticipax demo``, ``anticipax respond`` and ``anticipax info``.
+"""Command line: ``anticipax demo``, ``respond``, ``view``, ``plot`` and ``info``.
 
 Every failure a user can cause (unreadable file, bad option) prints one line to stderr and exits
 with status 2; nothing prints a traceback unless ``ANTICIPAX_DEBUG=1``.
@@ -155,7 +155,7 @@ def _responder(character, motion, startle: bool):
     return jax.jit(lambda th: ax.respond(character, motion, th, startle=startle))
 
 
-def _write(out_dir, stem, character, response) -> list[str]:
+def _write(out_dir, stem, character, clip, response) -> list[str]:
     import json
 
     import anticipax as ax
@@ -166,7 +166,7 @@ def _write(out_dir, stem, character, response) -> list[str]:
     npz = os.path.join(out_dir, f"{stem}.npz")
     js = os.path.join(out_dir, f"{stem}_metrics.json")
     ax.save_bvh(bvh, character, response.motion)
-    response.save(npz)
+    response.save(npz, character, clip)
     tl = response.timeline
     doc = {"metrics": summary(response.metrics),
            "timeline_s": {k: float(getattr(tl, k)) for k in ("appear_s", "settle_s", "startle_s", "sustain_s",
@@ -213,7 +213,7 @@ def _run_responses(character, motion, threats, startle, out_dir, stems) -> list[
         r = jax.block_until_ready(fn(th))
         dt = time.perf_counter() - t0
         rows.append((_row(name, r, f"{dt * 1e3:.0f} ms" if rows else f"{dt:.1f} s (compile)"),
-                     _write(out_dir, stem, character, r)))
+                     _write(out_dir, stem, character, motion, r)))
     return rows
 
 
@@ -230,7 +230,72 @@ def cmd_demo(args) -> int:
     print(_table([r for r, _ in done]))
     for (row, files) in done:
         print(f"  {row['threat']}: " + ", ".join(files))
+    print(_pictures([files[1] for _, files in done], args.out, [row["threat"] for row, _ in done]))
     print(f"total {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _pictures(archives, out_dir, labels=None) -> str:
+    """The plots of each response and one page showing them side by side."""
+    from anticipax import viz
+
+    import dataclasses
+
+    scenes = viz.scenes_from_files(archives)
+    stems = [os.path.splitext(os.path.basename(p))[0] for p in archives]
+    if labels:
+        scenes = [dataclasses.replace(s, label=f"{stem}: {label}") for s, stem, label in zip(scenes, stems, labels)]
+    files = [f for scene, stem in zip(scenes, stems) for f in viz.plot_response(scene, out_dir, stem)]
+    page = viz.write_viewer(os.path.join(out_dir, "view.html"), scenes, title="anticipax demo")
+    return "  pictures: " + ", ".join(files) + f"\n  viewer (open in a browser): {page}"
+
+
+def cmd_view(args) -> int:
+    import tempfile
+    import webbrowser
+
+    import math
+
+    from anticipax import viz
+
+    if args.per_page < 1:
+        raise ValueError(f"--per-page must be at least 1 (got {args.per_page})")
+    if not (math.isfinite(args.time) and args.time >= 0):
+        raise ValueError(f"--time must be a finite number of seconds >= 0 (got {args.time})")
+    scenes = viz.scenes_from_files(args.responses)
+    names = [os.path.basename(os.path.normpath(p)) for p in args.responses]
+    title = args.title or "anticipax: " + ", ".join(names if len(names) < 4 else names[:3] + ["..."])
+    if args.html:
+        print(f"wrote {viz.write_viewer(args.html, scenes, title=title, per_page=args.per_page, start_s=args.time)}")
+        return 0
+    fd, path = tempfile.mkstemp(prefix="anticipax-view-", suffix=".html")
+    os.close(fd)
+    viz.write_viewer(path, scenes, title=title, per_page=args.per_page, start_s=args.time)
+    opened = webbrowser.open("file://" + os.path.abspath(path))
+    print(f"{'opened' if opened else 'no browser here: open'} {path}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from anticipax import viz
+
+    target = args.responses
+    if os.path.isdir(target):
+        from anticipax.metrics import summary
+        from anticipax.respond import load_response
+
+        docs = []
+        for p in viz.response_files([target]):
+            r = load_response(p)
+            docs.append(dict(summary(r.metrics), hit=bool(r.timeline.active)))
+        out = args.out or target
+        os.makedirs(out, exist_ok=True)
+        print(f"wrote {viz.metrics_plot(docs, os.path.join(out, 'metrics.png'), title=f'{target}: {len(docs)} responses')}")
+        return 0
+    scene, = viz.scenes_from_files([target])
+    stem = os.path.splitext(os.path.basename(target))[0]
+    files = viz.plot_response(scene, args.out or os.path.dirname(os.path.abspath(target)), stem)
+    print("wrote " + ", ".join(files))
     return 0
 
 
@@ -300,6 +365,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-startle", action="store_true", help="leave out the startle pose")
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
     r.set_defaults(func=cmd_respond)
+    v = sub.add_parser("view", help="show responses in the browser (or write one standalone HTML page)")
+    v.add_argument("responses", nargs="+", help="response archives (.npz), or folders of them to page through")
+    v.add_argument("--html", help="write a standalone page here instead of opening a browser")
+    v.add_argument("--per-page", type=int, default=3, help="responses side by side (default 3)")
+    v.add_argument("--time", type=float, default=0.0, help="clip time to start at, s (default 0)")
+    v.add_argument("--title", help="page title")
+    v.set_defaults(func=cmd_view)
+    pl = sub.add_parser("plot", help="PNG pictures of a response, or metric distributions of a folder of them")
+    pl.add_argument("responses", help="a response archive (.npz), or a folder of them")
+    pl.add_argument("--out", help="output folder (default: beside the archive, or the folder itself)")
+    pl.set_defaults(func=cmd_plot)
     i = sub.add_parser("info", help="summarise a BVH file: rig roles, masses, COM and balance")
     i.add_argument("motion", help="a BVH file")
     i.add_argument("--rig", help="JSON file mapping roles to joint names, for rigs not recognised")

@@ -71,18 +71,24 @@ class Response(eqx.Module):
     outcomes: BalanceResult
     metrics: Metrics
 
-    def save(self, path) -> None:
-        """Write the response as a numpy archive (``.npz``, no pickle); see :func:`load_response`."""
+    def save(self, path, character=None, clip: Motion | None = None) -> None:
+        """Write the response as a numpy archive (``.npz``, no pickle); see :func:`load_response`.
+        With the ``character`` and the ``clip`` it was made from, the archive is self-contained:
+        ``anticipax view`` and ``anticipax plot`` need nothing else."""
         from .io.archive import save_tree
 
-        save_tree(path, self, kind="response")
+        save_tree(path, self, kind="response", extras={"character": character, "clip": clip})
 
 
-def load_response(path) -> Response:
-    """Read a response written by :meth:`Response.save`."""
+def load_response(path, *, with_context: bool = False):
+    """Read a response written by :meth:`Response.save`. With ``with_context``, return
+    ``(response, character, clip)``, each of the last two None where the archive has none."""
     from .io.archive import load_tree
 
-    return load_tree(path, kind="response")
+    response = load_tree(path, kind="response")
+    if not with_context:
+        return response
+    return response, load_tree(path, "response", "character"), load_tree(path, "response", "clip")
 
 
 def response_window_s(params: RuleParams | None = None) -> float:

@@ -3,6 +3,8 @@ and the real data in ../shared/data (skipped, with the reason, in a clone that l
 
 import os
 import pathlib
+import subprocess
+import sys
 
 import jax
 
@@ -52,3 +54,19 @@ def cmu_walk():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def run_cli(*args, cwd, cache=None):
+    """``anticipax ARGS`` in a subprocess, as a user runs it (persistent cache in ``cache``, by
+    default ``cwd/.cache``)."""
+    env = dict(os.environ, ANTICIPAX_CACHE=str(cache or pathlib.Path(cwd) / ".cache"))
+    return subprocess.run([sys.executable, "-m", "anticipax.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=600)
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory):
+    """``anticipax demo`` once per session: ``(folder it ran in, CompletedProcess)``; its output
+    is in ``folder/demo`` and its compilation cache in ``folder/.cache`` (later runs there reuse it)."""
+    root = tmp_path_factory.mktemp("demo-run")
+    return root, run_cli("demo", "--out", root / "demo", cwd=root)

@@ -1,27 +1,19 @@
 """The command line end to end, in a subprocess as a user runs it, including its error paths."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 
 import anticipax as ax
 
-from conftest import shared_path
+from conftest import run_cli as run, shared_path
 
 
-def run(*args, cwd=None):
-    env = dict(os.environ, ANTICIPAX_CACHE=os.path.join(str(cwd), ".cache"))
-    return subprocess.run([sys.executable, "-m", "anticipax.cli", *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
-
-
-def test_demo_and_respond_end_to_end(tmp_path):
-    """``anticipax demo`` responds to three threats and writes BVH, archive and metrics for each;
-    ``anticipax respond`` does one from a JSON file and one from the shorthand flags (the
+def test_demo_and_respond_end_to_end(demo_run):
+    """``anticipax demo`` responds to three threats and writes BVH, archive, metrics and pictures
+    for each; ``anticipax respond`` does one from a JSON file and one from the shorthand flags (the
     compiled response comes from the demo's persistent cache)."""
-    r = run("demo", "--out", str(tmp_path / "demo"), cwd=tmp_path)
+    tmp_path, r = demo_run
     assert r.returncode == 0, r.stderr
     assert "humanoid3d" in r.stdout and "ball at the head, front-left" in r.stdout and "min margin cm" in r.stdout
     rows = [ln for ln in r.stdout.splitlines() if ln.startswith(("ball", "large", "fast"))]
@@ -34,6 +26,10 @@ def test_demo_and_respond_end_to_end(tmp_path):
         np.testing.assert_allclose(np.asarray(ax.fk(c2, m2))[:, perm], np.asarray(ax.fk(c, resp.motion)), atol=2e-5)
         doc = json.loads((tmp_path / "demo" / f"response_{k}_metrics.json").read_text())
         assert doc["hit"] and doc["metrics"]["min_margin_m"] >= 0 and doc["metrics"]["foot_skate_cm"] < 1.0
+        for kind in ("filmstrip", "balance", "offsets"):
+            png = tmp_path / "demo" / f"response_{k}_{kind}.png"
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000, png
+    assert "view.html" in r.stdout and (tmp_path / "demo" / "view.html").stat().st_size > 10_000
     spec = {"direction": "front-left", "target": "head", "speed": 8, "size": 0.11, "mass": 0.45, "flight": 0.5}
     (tmp_path / "threat.json").write_text(json.dumps(spec))
     r = run("respond", "--threat", str(tmp_path / "threat.json"), "--out", str(tmp_path / "a"), cwd=tmp_path)

@@ -5,6 +5,10 @@ The archive holds one array per leaf, named by its path (``motion/rotations``), 
 description, ``__tree__``, of the structure: each node's class (from the library's modules only)
 and its static fields. Reading rebuilds the same classes without running their constructors, so a
 saved result loads back exactly, batched or not. Written to a temporary name and renamed.
+
+An archive may carry named ``extras`` beside its main tree (a response carries the character and
+the clip it was made from, so it can be viewed and plotted on its own); their arrays are named
+``@name/path``.
 """
 
 from __future__ import annotations
@@ -50,12 +54,14 @@ def _encode(obj, name, arrays):
     return {"array": name}
 
 
-def save_tree(path, tree, kind: str) -> None:
-    """Write ``tree`` (a dataclass of the library, arrays at its leaves) to ``path``."""
+def save_tree(path, tree, kind: str, extras: dict | None = None) -> None:
+    """Write ``tree`` (a dataclass of the library, arrays at its leaves) to ``path``, with any
+    ``extras`` (name to tree; None values are left out)."""
     path = os.fspath(path)
     arrays: dict[str, np.ndarray] = {}
     node = _encode(tree, "", arrays)
-    meta = json.dumps({"format": FORMAT, "kind": kind, "tree": node})
+    more = {k: _encode(v, f"@{k}", arrays) for k, v in (extras or {}).items() if v is not None}
+    meta = json.dumps({"format": FORMAT, "kind": kind, "tree": node, "extras": more})
     for k, v in arrays.items():
         if v.dtype == object:
             raise TypeError(f"save: {k} is not a numeric array")
@@ -77,6 +83,11 @@ def _class(path, spec):
     return obj
 
 
+def _tuples(v):
+    """Static fields are hashable: JSON gives lists back where the library had tuples."""
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
 def _decode(path, node, data):
     if node is None:
         return None
@@ -92,14 +103,15 @@ def _decode(path, node, data):
     if names != given:
         raise ArchiveError(path, f"{node['class']} has fields {sorted(names)}, the archive {sorted(given)}")
     for k, v in node["static"].items():
-        object.__setattr__(obj, k, v)
+        object.__setattr__(obj, k, _tuples(v))
     for k, v in node["fields"].items():
         object.__setattr__(obj, k, _decode(path, v, data))
     return obj
 
 
-def load_tree(path, kind: str):
-    """Read an archive written by :func:`save_tree` (``kind`` must match)."""
+def load_tree(path, kind: str, extra: str | None = None):
+    """Read an archive written by :func:`save_tree` (``kind`` must match): its main tree, or the
+    extra called ``extra`` (None where the archive has none of that name)."""
     try:
         data = np.load(os.fspath(path), allow_pickle=False)
     except FileNotFoundError:
@@ -117,10 +129,13 @@ def load_tree(path, kind: str):
             raise ArchiveError(path, f"format {meta.get('format')!r}, expected {FORMAT!r}")
         if meta.get("kind") != kind:
             raise ArchiveError(path, f"holds a {meta.get('kind')!r}, expected a {kind!r}")
+        node = meta["tree"] if extra is None else meta.get("extras", {}).get(extra)
+        if node is None:
+            return None
         arrays = {k: data[k] for k in data.files if k != "__tree__"}
     import jax.numpy as jnp
 
-    tree = _decode(path, meta["tree"], arrays)
+    tree = _decode(path, node, arrays)
     import jax
 
     return jax.tree_util.tree_map(jnp.asarray, tree)

@@ -1,0 +1,204 @@
+"""A response as something to draw: per-frame world geometry in plain numpy, shared by the browser
+viewer and the plots (one place decides what a picture shows).
+
+Everything is computed from the response's own output motion with :mod:`anticipax.kinematics`, so
+what is drawn is what was saved. Times are the clip's clock (s), positions world metres (Y up).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..kinematics import (com_ground, end_site_positions, fk_transforms, foot_contact_points,
+                          signed_distance_to_support, support_from_soles)
+from ..metrics import summary
+from ..quaternion import angle_between
+from ..threat import body_capsules, capsule_segments, threat_position
+
+__all__ = ["Phase", "Scene", "make_scene", "phases", "convex_hull", "FOOT_CONTACT_M"]
+
+#: a foot outside the response bears weight when its lowest sole point is this close to the ground
+FOOT_CONTACT_M = 0.03
+
+
+@dataclasses.dataclass(frozen=True)
+class Phase:
+    """A named stretch of the response on the clip's clock (``start_s == end_s`` for an instant)."""
+
+    name: str
+    start_s: float
+    end_s: float
+
+
+def phases(timeline) -> list[Phase]:
+    """The phases to show for a timeline: appearance, startle (to the startle pose), sustained (to
+    contact: the pose is reached at ``sustain_s`` and held), contact, hold, recovery (a miss has
+    only its appearance)."""
+    tl = {k: float(getattr(timeline, k)) for k in ("appear_s", "startle_s", "sustain_s", "contact_s",
+                                                     "release_s", "end_s")}
+    out = [Phase("appearance", tl["appear_s"], tl["appear_s"])]
+    if not bool(timeline.active):
+        return out
+    start = tl["appear_s"]
+    if bool(timeline.startle_on):
+        out.append(Phase("startle", start, tl["startle_s"]))
+        start = tl["startle_s"]
+    out += [Phase("sustained", start, max(start, tl["contact_s"])),
+            Phase("contact", tl["contact_s"], tl["contact_s"]),
+            Phase("hold", tl["contact_s"], tl["release_s"]),
+            Phase("recovery", tl["release_s"], tl["end_s"])]
+    return out
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull of 2-D points ``(N, 2)``, counter-clockwise, without repeats (Andrew's monotone
+    chain); fewer than three distinct points come back as they are."""
+    pts = np.unique(np.asarray(points, float), axis=0)
+    if len(pts) < 3:
+        return pts
+    cross = lambda o, a, b: (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    lower, upper = [], []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    for p in pts[::-1]:
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """One response, frame by frame (``T`` frames of the whole output motion).
+
+    ``joints (T, J, 3)`` and ``end_sites (T, E, 3)`` with ``parents (J,)`` and ``end_parents (E,)``;
+    ``capsules (T, C, 2, 3)`` with ``radii (C,)`` and ``sides (C,)`` (0 left, 1 right, -1 middle);
+    ``ball (T, 3)`` (NaN while the object is not in flight), ``ball_radius``, ``after_contact (T,)``;
+    ``floor_m`` the ground height under the feet, ``com (T, 2)`` the projected COM as ``(x, z)``, ``hulls`` the support polygon of every frame,
+    ``margin_m (T,)`` (NaN where no foot bears weight), ``planted (T, 2)``; ``offsets_deg (T, J)``
+    each joint's rotation away from the clip (None without the clip); ``key`` marks each frame
+    ``0`` clip, ``1`` interpolated (inside the response), ``2`` the pose at impact.
+    """
+
+    label: str
+    character: str
+    names: tuple[str, ...]
+    times_s: np.ndarray
+    joints: np.ndarray
+    parents: np.ndarray
+    end_sites: np.ndarray
+    end_parents: np.ndarray
+    capsules: np.ndarray
+    radii: np.ndarray
+    sides: np.ndarray
+    ball: np.ndarray
+    ball_radius: float
+    after_contact: np.ndarray
+    floor_m: float
+    com: np.ndarray
+    hulls: list
+    margin_m: np.ndarray
+    planted: np.ndarray
+    offsets_deg: np.ndarray | None
+    key: np.ndarray
+    phases: list
+    hit: bool
+    metrics: dict
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.times_s)
+
+    @property
+    def impact_frame(self) -> int | None:
+        k = np.flatnonzero(self.key == 2)
+        return int(k[0]) if k.size else None
+
+
+def _sides(character) -> np.ndarray:
+    rig = character.rig
+    chains = [(rig.upper_arms[s], rig.forearms[s], rig.hands[s], rig.thighs[s], rig.shins[s], rig.feet[s])
+              for s in range(2)]
+    ends, _, _ = body_capsules(character)
+    return np.asarray([next((s for s in range(2) if e[0][0] in chains[s]), -1) for e in ends])
+
+
+def _ball(threat, times, tl, joints) -> tuple[np.ndarray, np.ndarray]:
+    """The object while it flies: from its appearance until it is as far from the body as it
+    started (or reaches the ground, or the clip ends)."""
+    ball = np.array(threat_position(threat, times), float)
+    appear = float(tl.appear_s)
+    centre = joints.mean(axis=1)
+    dist = np.linalg.norm(ball - centre, axis=-1)
+    start = dist[np.argmin(np.abs(times - appear))]
+    flying = times >= appear - 1e-9
+    gone = flying & (dist > start + 1e-6) & (times > appear + 0.1) | (ball[:, 1] < -0.05)
+    if gone.any():
+        flying &= times < times[np.argmax(gone)]
+    ball[~flying] = np.nan
+    after = bool(tl.active) & (times > float(tl.contact_s))
+    return ball, after
+
+
+def _one_dtype(tree):
+    """Floating arrays in this session's default precision (an archive written in float32 drawn in
+    a float64 session, or the other way round)."""
+    dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
+    cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def make_scene(character, response, clip=None, label: str = "") -> Scene:
+    """The scene of one (unbatched) response; ``clip``, the motion it was made from, adds the
+    per-joint offsets."""
+    if np.ndim(response.window_start) != 0:
+        raise ValueError("make_scene: one response at a time (this one is batched)")
+    if response.motion.rotations.shape[-2] != character.num_joints:
+        raise ValueError(f"make_scene: the response has {response.motion.rotations.shape[-2]} joints, the character "
+                         f"{character.name!r} {character.num_joints}: not the character it was made with")
+    character, response, clip = _one_dtype((character, response, clip))
+    m = response.motion
+    T, dt = m.num_frames, m.frame_time_s
+    times = np.arange(T) * dt
+    q, p = fk_transforms(character, m)
+    joints = np.asarray(p, float)
+    ends = np.asarray(end_site_positions(character, m), float)
+    caps = np.asarray(capsule_segments(character, q, p), float)
+    _, radii, _ = body_capsules(character)
+    tl = response.timeline
+
+    soles = np.asarray(foot_contact_points(character, m), float)  # (T, 2, P, 3)
+    floor = soles[..., 1].min()
+    planted = soles[..., 1].min(-1) < floor + FOOT_CONTACT_M
+    w0, W = int(response.window_start), len(np.asarray(response.frame_times_s))
+    held = np.asarray(response.planted, bool)
+    planted[w0:w0 + W][held] = True  # the response holds both feet there
+    sdf = np.asarray(signed_distance_to_support(com_ground(character, m), support_from_soles(soles, planted)))
+    margin = np.where(np.isfinite(sdf), -sdf, np.nan)
+    ground = soles[..., [0, 2]]
+    hulls = [convex_hull(ground[t][planted[t]].reshape(-1, 2)) for t in range(T)]
+
+    key = np.zeros(T, np.int8)
+    if bool(tl.active):
+        key[(times > float(tl.appear_s)) & (times < float(tl.end_s))] = 1
+        key[int(np.argmin(np.abs(times - float(tl.contact_s))))] = 2
+    offsets = None
+    if clip is not None:
+        if clip.rotations.shape != m.rotations.shape:
+            raise ValueError(f"make_scene: the clip has shape {tuple(clip.rotations.shape)}, the response "
+                             f"{tuple(m.rotations.shape)}: not the clip it was made from")
+        offsets = np.degrees(np.asarray(angle_between(m.rotations, clip.rotations), float))
+    ball, after = _ball(response.threat, times, tl, joints)
+    return Scene(
+        label=label, character=character.name, names=tuple(character.joint_names), times_s=times,
+        joints=joints, parents=np.asarray(character.skeleton.parents), end_sites=ends,
+        end_parents=np.asarray(character.skeleton.end_site_parents, int), capsules=caps, radii=np.asarray(radii),
+        sides=_sides(character), ball=ball, ball_radius=float(response.threat.radius_m), after_contact=after,
+        floor_m=float(floor), com=np.asarray(com_ground(character, m), float), hulls=hulls, margin_m=margin, planted=planted,
+        offsets_deg=offsets, key=key, phases=phases(tl), hit=bool(tl.active), metrics=summary(response.metrics))

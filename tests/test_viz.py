@@ -1,0 +1,212 @@
+"""Seeing responses: the scene against kinematics and the response's own diagnostics, the convex
+hull against scipy, the PNG plots, ``anticipax view`` and ``anticipax plot``, and the standalone
+viewer page in headless Chromium (console clean, canvas drawn, scrubbing changes the picture).
+
+The responses are the demo's (the ``demo_run`` fixture runs ``anticipax demo`` once per session)."""
+
+import dataclasses
+import io
+import os
+import shutil
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+import anticipax as ax
+from anticipax import viz
+from anticipax.cli import main
+from anticipax.threat import threat_position
+
+BACKGROUND = (0xF4, 0xF5, 0xF7)  # the viewer's panel background (viewer.js)
+
+
+@pytest.fixture(scope="module")
+def demo(demo_run):
+    root, r = demo_run
+    assert r.returncode == 0, r.stderr
+    return root / "demo"
+
+
+@pytest.fixture(scope="module")
+def loaded(demo):
+    return [ax.load_response(demo / f"response_{k}.npz", with_context=True) for k in range(3)]
+
+
+@pytest.fixture(scope="module")
+def scenes(loaded):
+    return [viz.make_scene(c, r, clip, label=f"response {k}") for k, (r, c, clip) in enumerate(loaded)]
+
+
+def _area(h):
+    x, y = h[:, 0], h[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def test_convex_hull_matches_scipy(rng):
+    for n in (3, 4, 8, 20, 200):
+        pts = rng.normal(size=(n, 2))
+        h, ref = viz.convex_hull(pts), ConvexHull(pts)
+        assert {tuple(p) for p in h} == {tuple(p) for p in pts[ref.vertices]}
+        assert _area(h) == pytest.approx(ref.volume, rel=1e-12)  # counter-clockwise: positive area
+    # repeated and collinear points: the hull keeps the extremes only
+    line = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [1.0, 1.0]])
+    assert {tuple(p) for p in viz.convex_hull(line)} == {(0.0, 0.0), (2.0, 2.0)}
+
+
+def test_phases_follow_the_timeline():
+    """Hit with a startle, hit without one (the sustained phase starts at the appearance), miss."""
+    b = lambda x: np.asarray(x)
+    tl = ax.Timeline(appear_s=b(0.3), settle_s=b(0.4), startle_s=b(0.38), sustain_s=b(0.7), contact_s=b(0.8),
+                     release_s=b(0.95), end_s=b(1.55), startle_on=b(True), late=b(False), compressed=b(False),
+                     active=b(True))
+    got = [(p.name, p.start_s, p.end_s) for p in viz.phases(tl)]
+    assert got == [("appearance", 0.3, 0.3), ("startle", 0.3, 0.38), ("sustained", 0.38, 0.8), ("contact", 0.8, 0.8),
+                   ("hold", 0.8, 0.95), ("recovery", 0.95, 1.55)]
+    quiet = dataclasses.replace(tl, startle_on=b(False))
+    assert [(p.name, p.start_s) for p in viz.phases(quiet)][:2] == [("appearance", 0.3), ("sustained", 0.3)]
+    assert [p.name for p in viz.phases(dataclasses.replace(tl, active=b(False)))] == ["appearance"]
+
+
+def test_scene_agrees_with_kinematics_and_the_response(loaded, scenes):
+    """What is drawn is what was computed: joints are FK of the output motion; in the frames where
+    the response holds both feet, the margin is the response's own and the support hull has the
+    area scipy gives its bearing points; the offsets from the clip are zero outside the response;
+    the ball is on the threat's path while it flies. The demo's archives are float32 and the scene
+    is computed in float64, so the tolerance is float32 rounding: 2e-6 m (2e-6 m^2 for areas)."""
+    tol = 2e-6
+    for (r, c, _), s in zip(loaded, scenes):
+        np.testing.assert_allclose(s.joints, np.asarray(ax.fk(c, r.motion)), atol=tol)
+        w0, held = int(r.window_start), np.asarray(r.planted)
+        frames = w0 + np.flatnonzero(held)
+        assert frames.size >= 5
+        np.testing.assert_allclose(s.margin_m[frames], np.asarray(r.margin_m)[held], atol=tol)
+        pts, mask = np.asarray(r.support_polygon.points), np.asarray(r.support_polygon.mask)
+        for k in np.flatnonzero(held)[::5]:
+            assert _area(s.hulls[w0 + k]) == pytest.approx(ConvexHull(pts[k][mask[k]]).volume, abs=tol)
+        assert np.all(s.planted[frames])
+        tl = r.timeline
+        outside = (s.times_s < float(tl.appear_s)) | (s.times_s > float(tl.end_s) + 1e-9)
+        assert np.max(s.offsets_deg[outside]) < 1e-6 and np.max(s.offsets_deg) > 5.0
+        assert np.count_nonzero(s.key == 2) == 1
+        assert abs(s.times_s[s.impact_frame] - float(tl.contact_s)) <= 0.5 * r.motion.frame_time_s + 1e-9
+        flying = np.all(np.isfinite(s.ball), axis=1)
+        assert flying.any() and not flying[s.times_s < float(tl.appear_s) - 1e-9].any()
+        np.testing.assert_allclose(s.ball[flying], np.asarray(threat_position(r.threat, s.times_s[flying])), atol=1e-5)
+        starts = [p.start_s for p in s.phases]
+        assert [p.name for p in s.phases][0] == "appearance" and starts == sorted(starts)
+        assert s.phases[-1].name == "recovery" and s.phases[-1].end_s == pytest.approx(float(tl.end_s))
+
+
+def _pixels(png) -> np.ndarray:
+    import matplotlib.image
+
+    return matplotlib.image.imread(io.BytesIO(png) if isinstance(png, bytes) else png)[..., :3]
+
+
+def test_plots_are_pictures_that_differ_between_responses(scenes, tmp_path):
+    a = viz.plot_response(scenes[0], tmp_path / "a", "r0")
+    b = viz.plot_response(scenes[1], tmp_path / "b", "r1")
+    assert [os.path.basename(p) for p in a] == ["r0_filmstrip.png", "r0_balance.png", "r0_offsets.png"]
+    for pa, pb in zip(a, b):
+        ia, ib = _pixels(pa), _pixels(pb)
+        assert ia.std() > 0.05 and ib.std() > 0.05, (pa, pb)  # not a blank page
+        assert ia.shape != ib.shape or np.mean(np.abs(ia - ib)) > 1e-3, (pa, pb)
+    summaries = [dict(s.metrics, hit=s.hit) for s in scenes]
+    m = viz.metrics_plot(summaries, tmp_path / "metrics.png")
+    assert _pixels(m).std() > 0.05
+    with pytest.raises(ValueError, match="no clip to compare with"):
+        viz.offsets_plot(dataclasses.replace(scenes[0], offsets_deg=None), tmp_path / "x.png")
+
+
+def test_view_and_plot_commands(demo, loaded, tmp_path, capsys):
+    page = tmp_path / "two.html"
+    assert main(["view", str(demo / "response_0.npz"), str(demo / "response_1.npz"), "--html", str(page)]) == 0
+    text = page.read_text()
+    assert "<script src" not in text and "http" not in text.split('id="anticipax-data"')[0].lower()
+    assert text.count('"label":') == 2
+    assert main(["plot", str(demo / "response_2.npz"), "--out", str(tmp_path / "p")]) == 0
+    assert sorted(os.listdir(tmp_path / "p")) == ["response_2_balance.png", "response_2_filmstrip.png",
+                                                  "response_2_offsets.png"]
+    assert main(["plot", str(demo), "--out", str(tmp_path / "d")]) == 0
+    assert _pixels(str(tmp_path / "d" / "metrics.png")).std() > 0.05
+    capsys.readouterr()
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "junk.npz").write_text("not an archive")
+    loaded[0][0].save(tmp_path / "bare.npz")  # no character, no clip
+    for args, words in ((["view", str(tmp_path / "nope.npz"), "--html", str(page)], "nope.npz: no such file"),
+                        (["view", str(tmp_path / "empty"), "--html", str(page)], "no response archives"),
+                        (["plot", str(tmp_path / "junk.npz")], "junk.npz: not a numpy archive"),
+                        (["view", str(tmp_path / "bare.npz"), "--html", str(page)], "bare.npz: saved without its character"),
+                        (["view", str(demo), "--per-page", "0", "--html", str(page)], "--per-page must be"),
+                        (["view", str(demo), "--time", "nan", "--html", str(page)], "--time must be")):
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1, (args, err)
+
+
+def _chromium() -> str:
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        if os.environ.get("ANTICIPAX_REQUIRE_BROWSER") == "1":
+            pytest.fail("ANTICIPAX_REQUIRE_BROWSER=1 but no chromium on PATH (.ci/run installs Debian's chromium)")
+        pytest.skip("needs Chromium for the browser test (Debian: apt-get install chromium; .ci/run installs it)")
+    return path
+
+
+def _canvas_stats(page, selector, index=0):
+    """Share of a canvas's pixels that differ from the panel background, and the pixels."""
+    return page.evaluate(
+        """([sel, i, bg]) => {
+            const c = document.querySelectorAll(sel)[i];
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let k = 0; k < d.length; k += 4)
+                if (Math.abs(d[k] - bg[0]) + Math.abs(d[k + 1] - bg[1]) + Math.abs(d[k + 2] - bg[2]) > 24) n++;
+            return n / (d.length / 4);
+        }""", [selector, index, list(BACKGROUND)])
+
+
+def test_viewer_page_in_headless_chromium(demo, scenes, tmp_path):
+    """The demo's page (three responses side by side) loads with no console errors, draws every
+    panel, and scrubbing the timeline or playing changes the picture; a one-per-page view of two
+    responses pages to the second."""
+    from playwright.sync_api import sync_playwright
+
+    exe = _chromium()
+    viz.write_viewer(tmp_path / "paged.html", scenes[:2], per_page=1, title="paged")
+    flags = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+             "--disable-sync", "--no-first-run", "--disable-quic"]
+    errors = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=flags, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("console", lambda m: errors.append(m.text) if m.type in ("error", "warning") else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto((demo / "view.html").as_uri())
+            page.wait_for_function("window.anticipaxViewer && window.anticipaxViewer.ready")
+            assert page.locator("#panels canvas").count() == 3
+            for i in range(3):
+                assert _canvas_stats(page, "#panels canvas", i) > 0.02  # skeleton, ground, support drawn
+            before = _pixels(page.locator("#panels canvas").first.screenshot())
+            box = page.locator("#timeline").bounding_box()
+            page.mouse.click(box["x"] + 0.45 * box["width"], box["y"] + 0.5 * box["height"])
+            t = page.evaluate("window.anticipaxViewer.time()")
+            assert t == pytest.approx(0.45 * page.evaluate("window.anticipaxViewer.duration()"), abs=0.05)
+            after = _pixels(page.locator("#panels canvas").first.screenshot())
+            assert np.mean(np.any(np.abs(before - after) > 0.1, axis=-1)) > 0.002
+            assert "frame" in page.locator(".panel .info").first.inner_text()
+            page.keyboard.press("Space")
+            page.wait_for_timeout(400)
+            page.keyboard.press("Space")
+            assert page.evaluate("window.anticipaxViewer.time()") > t + 0.1
+            page.goto((tmp_path / "paged.html").as_uri())
+            page.wait_for_function("window.anticipaxViewer && window.anticipaxViewer.ready")
+            assert page.locator(".panel .title").all_inner_texts() == ["response 0"]
+            page.click("#next")
+            assert page.locator(".panel .title").all_inner_texts() == ["response 1"]
+            assert "samples 2–2 of 2" in page.inner_text("#page")
+        finally:
+            browser.close()
+    assert errors == []
