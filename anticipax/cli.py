@@ -13,10 +13,13 @@ import time
 
 
 def _enable_compilation_cache() -> None:
-    """Persist compiled programs across runs (``$ANTICIPAX_CACHE`` or ``~/.cache/anticipax/jax``)."""
+    """Persist compiled programs across runs (``$ANTICIPAX_CACHE`` or ``~/.cache/anticipax/jax``;
+    ``ANTICIPAX_CACHE=off`` runs without)."""
     import jax
 
     path = os.environ.get("ANTICIPAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "anticipax", "jax")
+    if path == "off":
+        return
     try:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", path)

@@ -70,3 +70,20 @@ def demo_run(tmp_path_factory):
     is in ``folder/demo`` and its compilation cache in ``folder/.cache`` (later runs there reuse it)."""
     root = tmp_path_factory.mktemp("demo-run")
     return root, run_cli("demo", "--out", root / "demo", cwd=root)
+
+
+@pytest.fixture
+def cli(monkeypatch, capsys):
+    """``anticipax ARGS`` in this process (no subprocess start-up, no persistent cache):
+    returns ``(exit status, stdout, stderr)``."""
+    from anticipax.cli import main
+
+    monkeypatch.setenv("ANTICIPAX_CACHE", "off")
+
+    def run(*args):
+        capsys.readouterr()
+        rc = main([str(a) for a in args])
+        out = capsys.readouterr()
+        return rc, out.out, out.err
+
+    return run

@@ -1,4 +1,5 @@
-"""The command line end to end, in a subprocess as a user runs it, including its error paths."""
+"""The command line end to end, in a subprocess as a user runs it (the error paths in this
+process through ``main``, one of them in a subprocess too)."""
 
 import json
 
@@ -44,7 +45,13 @@ def test_demo_and_respond_end_to_end(demo_run):
     np.testing.assert_allclose(np.asarray(a.motion.rotations), np.asarray(d0.motion.rotations), atol=1e-6)
 
 
-def test_respond_errors_are_one_line(tmp_path):
+def test_an_error_in_a_real_process_is_one_line_and_exit_2(tmp_path):
+    r = run("respond", "--threat", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "missing.json: no such file" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_respond_errors_are_one_line(tmp_path, cli):
     (tmp_path / "bad.json").write_text("{\"direction\": \"front\",\n \"speed\": }")
     (tmp_path / "key.json").write_text(json.dumps({"direction": "front", "colour": "red"}))
     (tmp_path / "neg.json").write_text(json.dumps({"position": [2, 1, 0], "velocity": [-5, 0, 0], "radius": -1,
@@ -60,10 +67,10 @@ def test_respond_errors_are_one_line(tmp_path):
         (("respond", "--threat", str(tmp_path / "key.json"), "--speed", "3"), "not both"),
         (("respond", "--motion", str(tmp_path / "none.bvh")), "none.bvh: no such file"),
     ):
-        r = run(*args, "--out", str(tmp_path / "o"), cwd=tmp_path)
-        assert r.returncode == 2, (args, r.stdout, r.stderr)
-        assert "Traceback" not in r.stderr and words in r.stderr, (args, r.stderr)
-        assert len(r.stderr.strip().splitlines()) == 1
+        rc, out, err = cli(*args, "--out", tmp_path / "o")
+        assert rc == 2, (args, out, err)
+        assert "Traceback" not in err and words in err, (args, err)
+        assert len(err.strip().splitlines()) == 1
 
 
 def test_info_on_a_cmu_file(tmp_path):
@@ -72,7 +79,7 @@ def test_info_on_a_cmu_file(tmp_path):
     assert "101 joints" in r.stdout and "character-creator" in r.stdout and "157 frames" in r.stdout
 
 
-def test_errors_are_one_line_and_exit_2(tmp_path):
+def test_errors_are_one_line_and_exit_2(tmp_path, cli):
     bad = tmp_path / "bad.bvh"
     bad.write_text("HIERARCHY\nROOT a\n{\nOFFSET 0 0\n")
     for args, words in (
@@ -81,7 +88,7 @@ def test_errors_are_one_line_and_exit_2(tmp_path):
         (("demo", "--clip", "moonwalk", "--out", str(tmp_path)), "no humanoid3d clip named 'moonwalk'"),
         (("info", str(bad), "--rig", str(tmp_path / "nope.json")), "nope.json"),
     ):
-        r = run(*args, cwd=tmp_path)
-        assert r.returncode == 2, (args, r.stdout, r.stderr)
-        assert "Traceback" not in r.stderr and words in r.stderr, r.stderr
-        assert len(r.stderr.strip().splitlines()) == 1
+        rc, out, err = cli(*args)
+        assert rc == 2, (args, out, err)
+        assert "Traceback" not in err and words in err, err
+        assert len(err.strip().splitlines()) == 1

@@ -24,11 +24,9 @@ def test_fk_and_com_gradients_match_finite_differences(which, default_character,
     character, motion = default_character if which == "humanoid3d" else cmu_walk
     pose = _perturbed_pose(character, motion, 3, rng)
 
-    def f_fk(root, rot):
-        return ax.fk(character, ax.Pose(root, rot))
-
-    def f_com(root, rot):
-        return ax.com(character, ax.Pose(root, rot))
+    # jitted: check_grads differentiates them several times, and op by op that is slow
+    f_fk = jax.jit(lambda root, rot: ax.fk(character, ax.Pose(root, rot)))
+    f_com = jax.jit(lambda root, rot: ax.com(character, ax.Pose(root, rot)))
 
     # directional finite differences in float64 (check_grads picks random directions)
     check_grads(f_fk, (pose.root_position, pose.rotations), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6, eps=1e-6)

@@ -332,10 +332,11 @@ def test_gradients_match_finite_differences(default_character):
 def test_clear_miss_leaves_the_clip(default_character):
     character, motion = default_character
     th = Threat([2.0, 1.4, 3.0], [-8.0, 0.0, 0.0], 0.1, 0.5, 0.2)  # passes 3 m to the side
-    a = jax.jit(anticipate)(character, motion, th)
+    # the public pose pair from the same compiled program as the full anticipation (one compile)
+    a, (s, u) = jax.jit(lambda *x: (anticipate(*x), ax.anticipation_poses(*x)))(character, motion, th)
     assert not bool(a.features.will_hit)
     assert float(a.features.closest_distance_m) > 2.0
     np.testing.assert_array_equal(np.asarray(a.sustained.rotations), np.asarray(a.clip_sustained.rotations))
     np.testing.assert_array_equal(np.asarray(a.startle.rotations), np.asarray(a.clip_startle.rotations))
-    s, u = jax.jit(ax.anticipation_poses)(character, motion, th)
-    np.testing.assert_allclose(np.asarray(u.rotations), np.asarray(a.clip_sustained.rotations), atol=1e-12)  # eager vs jit
+    np.testing.assert_allclose(np.asarray(u.rotations), np.asarray(a.clip_sustained.rotations), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s.rotations), np.asarray(a.clip_startle.rotations), atol=1e-12)

@@ -15,7 +15,6 @@ from scipy.spatial import ConvexHull
 
 import anticipax as ax
 from anticipax import viz
-from anticipax.cli import main
 from anticipax.threat import threat_position
 
 BACKGROUND = (0xF4, 0xF5, 0xF7)  # the viewer's panel background (viewer.js)
@@ -119,18 +118,17 @@ def test_plots_are_pictures_that_differ_between_responses(scenes, tmp_path):
         viz.offsets_plot(dataclasses.replace(scenes[0], offsets_deg=None), tmp_path / "x.png")
 
 
-def test_view_and_plot_commands(demo, loaded, tmp_path, capsys):
+def test_view_and_plot_commands(demo, loaded, tmp_path, cli):
     page = tmp_path / "two.html"
-    assert main(["view", str(demo / "response_0.npz"), str(demo / "response_1.npz"), "--html", str(page)]) == 0
+    assert cli("view", demo / "response_0.npz", demo / "response_1.npz", "--html", page)[0] == 0
     text = page.read_text()
     assert "<script src" not in text and "http" not in text.split('id="anticipax-data"')[0].lower()
     assert text.count('"label":') == 2
-    assert main(["plot", str(demo / "response_2.npz"), "--out", str(tmp_path / "p")]) == 0
+    assert cli("plot", demo / "response_2.npz", "--out", tmp_path / "p")[0] == 0
     assert sorted(os.listdir(tmp_path / "p")) == ["response_2_balance.png", "response_2_filmstrip.png",
                                                   "response_2_offsets.png"]
-    assert main(["plot", str(demo), "--out", str(tmp_path / "d")]) == 0
+    assert cli("plot", demo, "--out", tmp_path / "d")[0] == 0
     assert _pixels(str(tmp_path / "d" / "metrics.png")).std() > 0.05
-    capsys.readouterr()
     (tmp_path / "empty").mkdir()
     (tmp_path / "junk.npz").write_text("not an archive")
     loaded[0][0].save(tmp_path / "bare.npz")  # no character, no clip
@@ -140,8 +138,8 @@ def test_view_and_plot_commands(demo, loaded, tmp_path, capsys):
                         (["view", str(tmp_path / "bare.npz"), "--html", str(page)], "bare.npz: saved without its character"),
                         (["view", str(demo), "--per-page", "0", "--html", str(page)], "--per-page must be"),
                         (["view", str(demo), "--time", "nan", "--html", str(page)], "--time must be")):
-        assert main(args) == 2, args
-        err = capsys.readouterr().err
+        rc, _, err = cli(*args)
+        assert rc == 2, args
         assert words in err and len(err.strip().splitlines()) == 1, (args, err)
 
 
