@@ -67,6 +67,24 @@ def test_phases_follow_the_timeline():
     assert [p.name for p in viz.phases(dataclasses.replace(tl, active=b(False)))] == ["appearance"]
 
 
+def test_a_thrown_object_is_drawn_from_its_appearance_until_it_lands():
+    """A ballistic path extends below the ground before the object appears and after it lands:
+    it is drawn from the appearance until its centre goes under the floor."""
+    from anticipax.viz.scene import _ball
+
+    times = np.arange(0.0, 3.0, 1 / 30)
+    th = ax.Threat([3.0, 1.0, 0.0], [-4.0, 3.0, 0.0], 0.1, 0.5, 0.5, gravity=True)
+    tl = ax.Timeline(*(np.asarray(x) for x in (0.5, 0.6, 0.58, 0.9, 1.0, 1.2, 1.8)), *(np.asarray(b) for b in (True, False, False, True)))
+    ball, after = _ball(th, times, tl, np.zeros((len(times), 2, 3)), 0.0)
+    shown = np.flatnonzero(np.all(np.isfinite(ball), axis=1))
+    assert shown[0] == np.argmin(np.abs(times - 0.5)) and np.all(np.diff(shown) == 1)
+    path = np.asarray(threat_position(th, times))
+    np.testing.assert_allclose(ball[shown], path[shown], atol=1e-12)
+    assert path[: shown[0], 1].min() < -0.05  # the path before the appearance is under the floor: not drawn
+    assert ball[shown, 1].min() >= -0.05 and path[shown[-1] + 1, 1] < -0.05
+    assert not after[times <= 1.0].any() and after[times > 1.0 + 1e-9].all()
+
+
 def test_scene_agrees_with_kinematics_and_the_response(loaded, scenes):
     """What is drawn is what was computed: joints are FK of the output motion; in the frames where
     the response holds both feet, the margin is the response's own and the support hull has the

@@ -72,6 +72,8 @@ def viewer_html(scenes: list[Scene], title: str = "anticipax", per_page: int = 3
     rest), starting at clip time ``start_s``."""
     if not scenes:
         raise ValueError("viewer: no responses to show")
+    if int(per_page) < 1:
+        raise ValueError(f"viewer: per_page must be at least 1 (got {per_page})")
     data = {"scenes": [scene_json(s) for s in scenes], "per_page": int(per_page), "start_s": float(start_s)}
     payload = json.dumps(data, allow_nan=False, separators=(",", ":")).replace("</", "<\\/")
     legend = "".join(f'<span style="background:{c}"></span>{n}' for n, c in _LEGEND)

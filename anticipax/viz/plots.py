@@ -59,7 +59,7 @@ def _key_frames(scene: Scene, n: int = 9) -> list[int]:
     before = [max(0, a - round(span * 0.25)), a - 1] if a > 0 else []
     after = [min(T - 1, b + 1), min(T - 1, b + round(span * 0.25))] if b < T - 1 else []
     mid = np.linspace(a, b, n - len(before) - len(after)).round().astype(int).tolist()
-    frames = sorted(set([f for f in before + mid + after if 0 <= f < T] + [impact]))
+    frames = sorted({f for f in before + mid + after if 0 <= f < T} | ({impact} if impact is not None else set()))
     return frames
 
 

@@ -80,8 +80,8 @@ class Scene:
     ``joints (T, J, 3)`` and ``end_sites (T, E, 3)`` with ``parents (J,)`` and ``end_parents (E,)``;
     ``capsules (T, C, 2, 3)`` with ``radii (C,)`` and ``sides (C,)`` (0 left, 1 right, -1 middle);
     ``ball (T, 3)`` (NaN while the object is not in flight), ``ball_radius``, ``after_contact (T,)``;
-    ``floor_m`` the ground height under the feet, ``com (T, 2)`` the projected COM as ``(x, z)``, ``hulls`` the support polygon of every frame,
-    ``margin_m (T,)`` (NaN where no foot bears weight), ``planted (T, 2)``; ``offsets_deg (T, J)``
+    ``floor_m`` the ground height under the feet, ``com (T, 2)`` the projected COM as ``(x, z)``,
+    ``hulls`` the support polygon of every frame, ``margin_m (T,)`` (NaN where no foot bears weight), ``planted (T, 2)``; ``offsets_deg (T, J)``
     each joint's rotation away from the clip (None without the clip); ``key`` marks each frame
     ``0`` clip, ``1`` interpolated (inside the response), ``2`` the pose at impact.
     """
@@ -129,16 +129,16 @@ def _sides(character) -> np.ndarray:
     return np.asarray([next((s for s in range(2) if e[0][0] in chains[s]), -1) for e in ends])
 
 
-def _ball(threat, times, tl, joints) -> tuple[np.ndarray, np.ndarray]:
+def _ball(threat, times, tl, joints, floor) -> tuple[np.ndarray, np.ndarray]:
     """The object while it flies: from its appearance until it is as far from the body as it
-    started (or reaches the ground, or the clip ends)."""
+    started, or goes below the ground, or the clip ends."""
     ball = np.array(threat_position(threat, times), float)
     appear = float(tl.appear_s)
     centre = joints.mean(axis=1)
     dist = np.linalg.norm(ball - centre, axis=-1)
     start = dist[np.argmin(np.abs(times - appear))]
     flying = times >= appear - 1e-9
-    gone = flying & (dist > start + 1e-6) & (times > appear + 0.1) | (ball[:, 1] < -0.05)
+    gone = flying & (((dist > start + 1e-6) & (times > appear + 0.1)) | (ball[:, 1] < floor - 0.05))
     if gone.any():
         flying &= times < times[np.argmax(gone)]
     ball[~flying] = np.nan
@@ -194,7 +194,7 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
             raise ValueError(f"make_scene: the clip has shape {tuple(clip.rotations.shape)}, the response "
                              f"{tuple(m.rotations.shape)}: not the clip it was made from")
         offsets = np.degrees(np.asarray(angle_between(m.rotations, clip.rotations), float))
-    ball, after = _ball(response.threat, times, tl, joints)
+    ball, after = _ball(response.threat, times, tl, joints, floor)
     return Scene(
         label=label, character=character.name, names=tuple(character.joint_names), times_s=times,
         joints=joints, parents=np.asarray(character.skeleton.parents), end_sites=ends,
