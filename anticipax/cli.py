@@ -254,18 +254,26 @@ def _pictures(archives, out_dir, labels=None) -> str:
 
 
 def cmd_view(args) -> int:
+    import math
     import tempfile
     import webbrowser
-
-    import math
 
     from anticipax import viz
 
     if args.per_page < 1:
         raise ValueError(f"--per-page must be at least 1 (got {args.per_page})")
+    if args.first < 0 or args.limit < 1:
+        raise ValueError(f"--first must be >= 0 and --limit >= 1 (got {args.first} and {args.limit})")
     if not (math.isfinite(args.time) and args.time >= 0):
         raise ValueError(f"--time must be a finite number of seconds >= 0 (got {args.time})")
-    scenes = viz.scenes_from_files(args.responses)
+    files = viz.response_files(args.responses)
+    chosen = files[args.first:args.first + args.limit]
+    if not chosen:
+        raise ValueError(f"--first {args.first}: there are only {len(files)} responses")
+    if len(chosen) < len(files):
+        print(f"showing responses {args.first + 1} to {args.first + len(chosen)} of {len(files)} "
+              f"(--first and --limit choose others)")
+    scenes = viz.scenes_from_files(chosen)
     names = [os.path.basename(os.path.normpath(p)) for p in args.responses]
     title = args.title or "anticipax: " + ", ".join(names if len(names) < 4 else names[:3] + ["..."])
     if args.html:
@@ -373,6 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--html", help="write a standalone page here instead of opening a browser")
     v.add_argument("--per-page", type=int, default=3, help="responses side by side (default 3)")
     v.add_argument("--time", type=float, default=0.0, help="clip time to start at, s (default 0)")
+    v.add_argument("--first", type=int, default=0, help="from a folder: the first response to show, from 0")
+    v.add_argument("--limit", type=int, default=48, help="at most this many responses in one page (default 48)")
     v.add_argument("--title", help="page title")
     v.set_defaults(func=cmd_view)
     pl = sub.add_parser("plot", help="PNG pictures of a response, or metric distributions of a folder of them")

@@ -142,6 +142,8 @@ def test_view_and_plot_commands(demo, loaded, tmp_path, cli):
     text = page.read_text()
     assert "<script src" not in text and "http" not in text.split('id="anticipax-data"')[0].lower()
     assert text.count('"label":') == 2
+    rc, out, _ = cli("view", demo, "--first", 1, "--limit", 1, "--html", page)
+    assert rc == 0 and "showing responses 2 to 2 of 3" in out and page.read_text().count('"label":"response_1"') == 1
     assert cli("plot", demo / "response_2.npz", "--out", tmp_path / "p")[0] == 0
     assert sorted(os.listdir(tmp_path / "p")) == ["response_2_balance.png", "response_2_filmstrip.png",
                                                   "response_2_offsets.png"]
@@ -155,7 +157,8 @@ def test_view_and_plot_commands(demo, loaded, tmp_path, cli):
                         (["plot", str(tmp_path / "junk.npz")], "junk.npz: not a numpy archive"),
                         (["view", str(tmp_path / "bare.npz"), "--html", str(page)], "bare.npz: saved without its character"),
                         (["view", str(demo), "--per-page", "0", "--html", str(page)], "--per-page must be"),
-                        (["view", str(demo), "--time", "nan", "--html", str(page)], "--time must be")):
+                        (["view", str(demo), "--time", "nan", "--html", str(page)], "--time must be"),
+                        (["view", str(demo), "--first", "7", "--html", str(page)], "there are only 3 responses")):
         rc, _, err = cli(*args)
         assert rc == 2, args
         assert words in err and len(err.strip().splitlines()) == 1, (args, err)
