@@ -39,16 +39,20 @@ from . import quaternion as quat
 from .ik import aim_rotation, apply_offsets, safe_normalize, two_bone_ik
 from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points, support_from_soles
 from .motion import Motion, Pose, sample
-from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, anticipate, limit_excess
+from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, _upper_mask, anticipate, limit_excess
 from .threat import Threat, ThreatFeatures
 
 __all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "BalanceResult",
-           "BalancedAnticipation", "balance_anticipation", "balanced_poses", "SOLVERS", "DEFAULT_SOLVER"]
+           "BalancedAnticipation", "balance_anticipation", "balanced_poses", "moving_fraction", "SOLVERS",
+           "DEFAULT_SOLVER"]
 
 #: The pelvis searches on offer: ``"gauss-newton"`` (Levenberg-Marquardt-damped Gauss-Newton on
-#: the residuals, one linearisation per step, written here) and ``"bfgs"`` (optimistix's
-#: quasi-Newton on half the squared residual norm, as the method describes).
-SOLVERS = ("gauss-newton", "bfgs")
+#: the residuals, one linearisation per step, written here), ``"broyden"`` (the same damped
+#: steps with the Jacobian estimated by Broyden's secant updates from the moving mass fraction:
+#: no derivatives in the loop, so about half the program and half the compile time; what
+#: :func:`~anticipax.respond` uses) and ``"bfgs"`` (optimistix's quasi-Newton on half the squared
+#: residual norm, as the method describes).
+SOLVERS = ("gauss-newton", "broyden", "bfgs")
 DEFAULT_SOLVER = "gauss-newton"
 
 #: Number of clip samples in the foot-planting look-ahead (static).
@@ -317,21 +321,27 @@ def _residuals(character, prob: _Problem, xz):
     return ground(com(character, pose)) - prob.target_com, (pose, head_target)
 
 
-def _gauss_newton(fn, x0, aux0, tol, max_steps):
-    """Levenberg-Marquardt-damped Gauss-Newton on ``fn(x) -> (residuals, aux)``.
+def _gauss_newton(fn, x0, aux0, tol, max_steps, m, J0=None):
+    """Levenberg-Marquardt-damped Gauss-Newton on ``fn(x) -> (residuals (m,), aux)``.
 
     One linearisation per step, all of them inside one ``lax.while_loop`` (the start is the
-    first candidate, so the residual graph appears once). A candidate that does not lower the
-    residual is rejected and the damping grows; an accepted one shrinks it. Steps are capped at
-    a fifth of a metre. Stops when ``|r| <= tol``, when the damping blows up (no progress) or after
-    ``max_steps`` steps. Returns ``(x, steps, aux)`` at the best point found; ``aux0`` (and ``x0``)
-    stand where no candidate was finite.
+    first candidate, so the residual graph appears once). With ``J0 (m, n)`` the Jacobian is not
+    differentiated but estimated: it starts at ``J0`` and every candidate, kept or not, corrects
+    it by Broyden's rank-one secant update. A candidate that does not lower the residual is
+    rejected and the damping grows; an accepted one shrinks it. Steps are capped at a fifth of a
+    metre. Stops when ``|r| <= tol``, when the damping blows up (no progress) or after
+    ``max_steps`` steps. Returns ``(x, steps, aux)`` at the best point found; ``aux0`` (and
+    ``x0``) stand where no candidate was finite.
     """
     dtype = x0.dtype
     n = x0.shape[-1]
     eye = jnp.eye(n, dtype=dtype)
+    secant = J0 is not None
 
     def evaluate(x):
+        if secant:
+            r, aux = fn(x)
+            return r, None, aux
         r, lin, aux = jax.linearize(fn, x, has_aux=True)
         return r, jax.vmap(lin, out_axes=-1)(eye), aux
 
@@ -342,8 +352,16 @@ def _gauss_newton(fn, x0, aux0, tol, max_steps):
     def body(s):
         x, r, J, aux, x_try, mu, k = s
         rn, Jn, auxn = evaluate(x_try)
-        Jn = jnp.where(jnp.isfinite(Jn), Jn, 0.0)  # a lost derivative stalls the step, not the solve
-        accept = jnp.all(jnp.isfinite(rn)) & (jnp.sum(rn * rn) < jnp.sum(r * r))
+        finite = jnp.all(jnp.isfinite(rn))
+        if secant:  # the secant through the last base point and the candidate (none at the start)
+            dx, dr = x_try - x, rn - r
+            ss = jnp.sum(dx * dx)
+            upd = jnp.outer(dr - J @ dx, dx) / jnp.maximum(ss, 1e-30)
+            J = jnp.where((k > 0) & finite & (ss > 1e-24), J + upd, J)
+            Jn = J
+        else:
+            Jn = jnp.where(jnp.isfinite(Jn), Jn, 0.0)  # a lost derivative stalls the step, not the solve
+        accept = finite & (jnp.sum(rn * rn) < jnp.sum(r * r))
         pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(accept, u, v), a, b)
         x, r, J, aux = pick((x_try, rn, Jn, auxn), (x, r, J, aux))
         mu = jnp.where(accept, jnp.maximum(mu * 0.1, 1e-12), mu * 10.0)
@@ -354,27 +372,37 @@ def _gauss_newton(fn, x0, aux0, tol, max_steps):
         dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, 0.0)
         return x, r, J, aux, x + dx, mu, k + 1
 
-    r_none = jnp.full(jax.eval_shape(lambda: fn(x0)[0]).shape, 1e15, dtype)  # worse than any candidate
-    init = (x0, r_none, jnp.zeros((r_none.shape[-1], n), dtype), aux0, x0, jnp.asarray(1e-5, dtype),
-            jnp.asarray(0, jnp.int32))
+    r_none = jnp.full((m,), 1e15, dtype)  # worse than any candidate
+    J_start = jnp.zeros((m, n), dtype) if J0 is None else jnp.asarray(J0, dtype)
+    init = (x0, r_none, J_start, aux0, x0, jnp.asarray(1e-5, dtype), jnp.asarray(0, jnp.int32))
     x, r, J, aux, x_try, mu, k = jax.lax.while_loop(cond, body, init)
     return x, jnp.maximum(k - 1, 0), aux
 
 
+def moving_fraction(character):
+    """Share of the body's mass that moves with the pelvis when balance shifts it, the legs
+    (whose feet stay put) counting half: about how far the projected COM moves per metre of
+    pelvis shift."""
+    masses = jnp.asarray(character.body.masses_kg)
+    legs = jnp.asarray(~_upper_mask(character))
+    return 1.0 - 0.5 * jnp.sum(jnp.where(legs, masses, 0.0)) / jnp.sum(masses)
+
+
 @eqx.filter_custom_jvp
-def _gauss_newton_solve(prob, x0, *, character, tol, max_steps):
+def _gauss_newton_solve(prob, x0, *, character, tol, max_steps, secant=False):
+    J0 = moving_fraction(character).astype(x0.dtype) * jnp.eye(2, dtype=x0.dtype) if secant else None
     x, k, aux = _gauss_newton(lambda x: _residuals(character, prob, x), x0, (prob.pose, prob.head_base), tol,
-                              max_steps)
+                              max_steps, prob.target_com.shape[-1], J0)
     return x, k.astype(x.dtype), aux
 
 
 @_gauss_newton_solve.def_jvp
-def _gauss_newton_solve_jvp(primals, tangents, *, character, tol, max_steps):
+def _gauss_newton_solve_jvp(primals, tangents, *, character, tol, max_steps, secant=False):
     """Implicit differentiation: at the solution ``r(x, prob) = 0``, so
     ``dx = -(dr/dx)^-1 (dr/dprob . dprob)``; the pose follows from ``dprob`` and ``dx``."""
     prob, x0 = primals
     t_prob, _ = tangents
-    x, k, aux = _gauss_newton_solve(prob, x0, character=character, tol=tol, max_steps=max_steps)
+    x, k, aux = _gauss_newton_solve(prob, x0, character=character, tol=tol, max_steps=max_steps, secant=secant)
     if t_prob is None:
         t_prob = jax.tree_util.tree_map(jnp.zeros_like, prob)
     else:  # symbolic zeros (None) become zeros, flattened along the primal's structure
@@ -459,9 +487,9 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         if initial_xz.shape != (2,):
             raise ValueError(f"balance: initial_xz must be (x, z): 2 numbers; got shape {initial_xz.shape}")
         x0 = jnp.where(jnp.all(jnp.isfinite(initial_xz)), initial_xz, x0)
-    if solver == "gauss-newton":
+    if solver in ("gauss-newton", "broyden"):
         x, k, (out, head_target) = _gauss_newton_solve(prob, x0, character=character, tol=0.5 * com_tol_m,
-                                                       max_steps=int(max_steps))
+                                                       max_steps=int(max_steps), secant=solver == "broyden")
         k = k.astype(jnp.int32)
         ok = jnp.all(jnp.isfinite(x))
     else:

@@ -17,21 +17,25 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
-from .balance import DEFAULT_SOLVER, BalanceResult, Support, balance, desired_com, ground_pose, plant_feet
+from .balance import BalanceResult, Support, balance, desired_com, ground_pose, moving_fraction, plant_feet
 from .ik import apply_offsets
 from .kinematics import (SupportPolygon, com, fk_transforms, foot_contact_points, ground, signed_distance_to_support,
                          sole_points, support_from_soles)
 from .metrics import Metrics, measure
 from .motion import Motion, Pose, halt
-from .rules import Anticipation, RuleParams, _smoothstep, _upper_mask, anticipate, enforce_limits, limit_excess
+from .rules import Anticipation, RuleParams, _smoothstep, anticipate, enforce_limits, limit_excess
 from .threat import Threat
 from .timeline import Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, weights
 
-__all__ = ["Response", "respond", "load_response", "response_window_s", "window_frames"]
+__all__ = ["Response", "respond", "load_response", "response_window_s", "window_frames", "RESPONSE_SOLVER"]
+
+#: The per-frame balance search of a response (see :data:`anticipax.balance.SOLVERS`): every
+#: frame starts next to its solution, where secant steps converge as fast as Gauss-Newton's and
+#: the program, without derivatives in its loop, compiles in half the time.
+RESPONSE_SOLVER = "broyden"
 
 
 class Response(eqx.Module):
@@ -117,13 +121,6 @@ def window_frames(motion: Motion, params: RuleParams | None = None, window_s: fl
     return int(min(motion.num_frames, math.ceil(window_s / motion.frame_time_s) + 2))
 
 
-def _moving_fraction(character) -> float:
-    """Share of the body's mass that moves with the pelvis when balance shifts it (the legs, whose
-    feet stay put, count half): turns a wanted COM shift into a pelvis shift (the warm start)."""
-    masses = np.asarray(character.body.masses_kg, np.float64)
-    return float(1.0 - 0.5 * masses[~_upper_mask(character)].sum() / masses.sum())
-
-
 def _offsets(key: Pose, clip: Pose):
     """Local offsets ``o`` with ``key = o * clip``, joint by joint."""
     return quat.normalize(quat.multiply(key.rotations, quat.conjugate(clip.rotations)))
@@ -179,7 +176,7 @@ def _predicted_shift(character, pose: Pose, support: Support, target_xz, fractio
 
 
 def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
-            window_s: float | None = None, solver: str = DEFAULT_SOLVER, max_steps: int = 12) -> Response:
+            window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
     """The response of ``character`` playing ``motion`` to ``threat`` (see the module docstring
     and :mod:`anticipax.timeline` for the phases).
 
@@ -245,7 +242,7 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     targets = clip_com + w.balance[:, None] * (key_target - clip_com)
 
     # hands: straight lines between the key poses' hands (where balance will carry them)
-    frac = _moving_fraction(character)
+    frac = moving_fraction(character).astype(dtype)  # turns a wanted COM shift into a pelvis shift
     w_s = weights(tl, tl.startle_s)
     target_s = ground(com(character, a.clip_startle))
     target_s = target_s + w_s.balance * (centre + w_s.sustained * (braced - centre) - target_s)

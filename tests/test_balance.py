@@ -190,10 +190,11 @@ def _sub_batch(which, n):
 
 
 def test_solvers_agree():
-    """optimistix BFGS reaches the same pelvis as the Gauss-Newton default (to 0.2 mm, which
-    bounds both tolerances) on 16 sweep problems."""
+    """optimistix BFGS and the secant (Broyden) search reach the same pelvis as the Gauss-Newton
+    default (to 0.2 mm, which bounds both tolerances) on 16 sweep problems, from the rules' pose
+    (no warm start)."""
     character, poses, supports, targets, ref = _sub_batch("humanoid3d", 16)
-    for solver in ("bfgs",):
+    for solver in ("bfgs", "broyden"):
         res = jax.jit(jax.vmap(lambda p, s, d: B.balance(character, p, s, d, solver=solver)))(poses, supports, targets)
         assert np.all(np.asarray(res.converged))
         np.testing.assert_allclose(np.asarray(res.pose.root_position), np.asarray(ref.pose.root_position), atol=2e-4)
