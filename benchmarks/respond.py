@@ -1,11 +1,13 @@
 """Responses per second: the whole kinematic response (rules, timeline, every frame re-balanced,
 metrics) on the default clip, batched over threats, against a scipy baseline in the same process.
 
-    python benchmarks/respond.py [--x64] [--batches 1,64,1024] [--scipy N]
+    python benchmarks/respond.py [--x64] [--batches 1,64,1024] [--solvers broyden,gauss-newton] [--scipy N]
 
 The clip is humanoid3d's walk repeated to 3.8 s; threats from a sweep (all directions, 3-20 m/s,
 arriving 0.35-0.8 s after they appear), a response window of 1.6 s (49 frames at 30 fps). For
-each batch: compile time, median run time, responses per second, frames balanced per second.
+each batch and per-frame balance search (the response's default, Broyden's secant steps, and
+damped Gauss-Newton): compile time, median run time, responses per second, frames balanced per
+second.
 The cold start is a fresh Python process (no compilation cache) timed from launch to its first
 response. The baseline balances the same number of frames one by one with
 ``scipy.optimize.minimize(method="BFGS")`` over the numpy objective of
@@ -44,6 +46,7 @@ def main():
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
     ap.add_argument("--batches", default="1,64,1024", help="comma-separated batch sizes")
     ap.add_argument("--scipy", type=int, default=16, help="frame problems in the scipy loop")
+    ap.add_argument("--solvers", default="broyden,gauss-newton", help="per-frame balance searches to time")
     args = ap.parse_args()
     import jax
 
@@ -70,22 +73,25 @@ def main():
     batches = [int(b) for b in args.batches.split(",")]
     threats = make_sweep(character, motion, max(batches), seed=1, halted=True)
     take = lambda tree, k: jax.tree_util.tree_map(lambda x: x[:k], tree)
-    fn = jax.jit(jax.vmap(lambda th: ax.respond(character, motion, th, window_s=WINDOW_S)))
+    make = lambda solver: jax.jit(jax.vmap(lambda th: ax.respond(character, motion, th, window_s=WINDOW_S,
+                                                                  solver=solver)))
+    solvers = args.solvers.split(",")
     rows, per_response = [], {}
-    for batch in batches:
+    for solver, batch in [(s, b) for s in solvers for b in batches]:
+        fn = make(solver)
         ins = take(threats, batch)
         t_c, t_r = time_compiled(fn, ins, repeats=5)
         r = fn(ins)
         m = r.metrics
         active = np.asarray(r.timeline.active)
-        rows.append({"batch": batch, "compile s": f"{t_c:.1f}", "run ms": f"{t_r * 1e3:.1f}",
+        rows.append({"solver": solver, "batch": batch, "compile s": f"{t_c:.1f}", "run ms": f"{t_r * 1e3:.1f}",
                      "responses/s": f"{batch / t_r:,.0f}", "frames/s": f"{batch * W / t_r:,.0f}",
                      "hits": f"{active.mean():.0%}", "margin >= 0": f"{np.mean(np.asarray(m.min_margin_m)[active] >= 0):.0%}",
                      "max skate cm": f"{np.asarray(m.foot_skate_cm).max():.2f}",
                      "converged": f"{np.asarray(m.converged_fraction)[active].mean():.1%}"})
-        per_response[batch] = t_r / batch
+        per_response[solver, batch] = t_r / batch
     # scipy baseline: frame problems of the first responses, solved one by one
-    r = fn(take(threats, 4))
+    r = make(solvers[0])(take(threats, 4))
     probs = []
     for i in range(4):
         ri = jax.tree_util.tree_map(lambda x: x[i], r)
@@ -104,7 +110,7 @@ def main():
         scipy.optimize.minimize(nb.cost, x0, method="BFGS", options={"gtol": 1e-10})
         times.append(time.perf_counter() - t0)
     t_frame = statistics.median(times)
-    rows.append({"batch": f"scipy BFGS, {len(times)} frames", "compile s": "-",
+    rows.append({"solver": "scipy BFGS", "batch": f"{len(times)} frames", "compile s": "-",
                  "run ms": f"{t_frame * 1e3:.1f} per frame", "responses/s": f"{1.0 / (t_frame * W):,.2f}",
                  "frames/s": f"{1.0 / t_frame:,.0f}"})
     print(table(rows, list(rows[0])))
@@ -117,8 +123,8 @@ def main():
     print(f"cold start (fresh process, no cache, import to first response): {cold:.1f} s "
           f"(wall {time.perf_counter() - t0:.1f} s)")
     print("time per response against the scipy per-frame balance loop (median):")
-    for batch, t in per_response.items():
-        print(f"  batch {batch}: {t * 1e3:.3f} ms per response, {t_frame * W / t:,.0f}x scipy")
+    for (solver, batch), t in per_response.items():
+        print(f"  {solver}, batch {batch}: {t * 1e3:.3f} ms per response, {t_frame * W / t:,.0f}x scipy")
 
 
 if __name__ == "__main__":
