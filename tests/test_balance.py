@@ -218,7 +218,7 @@ def test_bad_arguments_are_named(default_character):
     character, motion = default_character
     pose = sample(motion, 0.5)
     sup = B.plant_feet(character, motion, 0.5)
-    with pytest.raises(ValueError, match="solver must be one of gauss-newton, bfgs; got 'newton'"):
+    with pytest.raises(ValueError, match="solver must be one of gauss-newton, broyden, bfgs; got 'newton'"):
         B.balance(character, pose, sup, jnp.zeros(2), solver="newton")
     with pytest.raises(ValueError, match="max_steps must be a positive integer; got 0"):
         B.balance(character, pose, sup, jnp.zeros(2), max_steps=0)
