@@ -240,9 +240,9 @@ def cmd_demo(args) -> int:
 
 def _pictures(archives, out_dir, labels=None) -> str:
     """The plots of each response and one page showing them side by side."""
-    from anticipax import viz
-
     import dataclasses
+
+    from anticipax import viz
 
     scenes = viz.scenes_from_files(archives)
     stems = [os.path.splitext(os.path.basename(p))[0] for p in archives]

@@ -16,10 +16,19 @@ from .kinematics import fk_transforms, ground
 from .motion import Pose
 from .threat import body_frame
 
-__all__ = ["Metrics", "measure", "touched_joints", "CONTACT_HEIGHT_M", "summary"]
+__all__ = ["Metrics", "measure", "touched_joints", "CONTACT_HEIGHT_M", "sole_contacts", "summary"]
 
 #: A foot whose lowest sole point is this close to the ground counts as touching it (foot skate).
 CONTACT_HEIGHT_M = 0.02
+
+
+def sole_contacts(soles, height_m: float = CONTACT_HEIGHT_M):
+    """``(floor, on_ground)`` of a motion's sole points ``(T, 2, P, 3)`` (numpy, outside jit): the
+    floor is the lowest sole point of the whole motion, and a point is on the ground within
+    ``height_m`` of it, ``(T, 2, P)``."""
+    soles = np.asarray(soles)
+    floor = float(soles[..., 1].min())
+    return floor, soles[..., 1] <= floor + height_m
 
 
 class Metrics(eqx.Module):
@@ -170,8 +179,6 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
     steps = jnp.max(jnp.where(engaged, outcomes.steps, 0))
     return Metrics(min_margin, n_planted, skate, block_err, block.weights, reachable, face, clip_face, latency,
                    av, av_clip, jerk, jerk_clip, untouched_dev, excess, conv, steps)
-
-
 
 
 def summary(metrics: Metrics) -> dict:

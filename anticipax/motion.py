@@ -126,9 +126,9 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
     # close the cycle: q'_k = slerp(1, conj(delta), k / (T-1)) * q_k with delta = q_{T-1} conj(q_0)
     delta = quat._np_mul(rot[-1], rot[0] * np.array([1.0, -1.0, -1.0, -1.0]))
     inv = delta * np.array([1.0, -1.0, -1.0, -1.0])
-    ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), inv.shape)
-    u = np.linspace(0.0, 1.0, T)
-    fix = np.stack([quat.slerp_np(ident, inv, np.full(inv.shape[:-1], uk)) for uk in u])
+    ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), (T, *inv.shape))
+    u = np.broadcast_to(np.linspace(0.0, 1.0, T)[:, None], (T, inv.shape[0]))
+    fix = quat.slerp_np(ident, np.broadcast_to(inv, ident.shape), u)
     closed = quat._np_mul(fix, rot)
     closed /= np.linalg.norm(closed, axis=-1, keepdims=True)
     step = root[-1] - root[0]

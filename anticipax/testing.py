@@ -20,10 +20,27 @@ embedded humanoid3d character and walk clip), ``anticipax_character`` and ``anti
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = ["assert_balanced", "assert_feet_planted", "assert_within_limits", "assert_smooth",
            "assert_finite_gradients"]
+
+
+@functools.cache
+def _compiled_limit_excess():
+    import jax
+
+    from .rules import limit_excess
+
+    return jax.jit(jax.vmap(limit_excess, in_axes=(None, 0, 0)))
+
+
+def _frame_limit_excess(character, reference, rotations):
+    """:func:`~anticipax.rules.limit_excess` frame by frame, one compiled program for every call
+    (the character is an argument, not a closure)."""
+    return _compiled_limit_excess()(character, reference, rotations)
 
 
 def _motion(obj):
@@ -72,13 +89,12 @@ def assert_balanced(character, motion_or_response, frames=None, min_margin_m: fl
     (indices or a mask; default: every frame of a motion, and the frames where a response holds
     both feet). Frames where no foot is on the ground fail."""
     from .kinematics import com_ground, foot_contact_points, signed_distance_to_support, support_from_soles
-    from .metrics import CONTACT_HEIGHT_M
+    from .metrics import sole_contacts
 
     motion, response = _motion(motion_or_response)
     T = motion.num_frames
     soles = np.asarray(foot_contact_points(character, motion))  # (T, 2, P, 3)
-    floor = soles[..., 1].min()
-    down = soles[..., 1].min(-1) <= floor + CONTACT_HEIGHT_M
+    down = sole_contacts(soles)[1].any(axis=-1)  # (T, 2)
     if frames is None and response is not None:
         held = np.zeros(T, bool)
         w0, held_w = int(response.window_start), np.asarray(response.planted, bool)
@@ -117,15 +133,14 @@ def assert_feet_planted(character, motion_or_response, tol_cm: float = 1.0, fram
     frames a response changes; ``height_m`` default
     :data:`~anticipax.metrics.CONTACT_HEIGHT_M`."""
     from .kinematics import foot_contact_points
-    from .metrics import CONTACT_HEIGHT_M
+    from .metrics import CONTACT_HEIGHT_M, sole_contacts
 
     motion, response = _motion(motion_or_response)
     T = motion.num_frames
     if frames is None and response is not None:
         frames = _window(response, T)
     soles = np.asarray(foot_contact_points(character, motion))  # (T, 2, P, 3)
-    floor = soles[..., 1].min()
-    down = soles[..., 1] <= floor + (CONTACT_HEIGHT_M if height_m is None else height_m)  # (T, 2, P)
+    _, down = sole_contacts(soles, CONTACT_HEIGHT_M if height_m is None else height_m)  # (T, 2, P)
     step = np.linalg.norm(np.diff(soles[..., [0, 2]], axis=0), axis=-1) * 100.0  # (T-1, 2, P) cm
     keep = _pairs(frames, T)
     slide = np.where(down[1:] & down[:-1] & keep[:, None, None], step, 0.0).max(axis=-1)  # (T-1, 2)
@@ -141,14 +156,14 @@ def assert_feet_planted(character, motion_or_response, tol_cm: float = 1.0, fram
 def assert_within_limits(character, motion_or_response, tol_rad: float = 1e-6, reference=None, frames=None) -> None:
     """Every limited joint's rotation lies inside the character's limits (widened to include
     ``reference``, a motion of the same frames such as the clip a response was made from: its own
-    poses never count as past a limit), to ``tol_rad``."""
-    import jax
+    poses never count as past a limit; without one, widened only to include the rest pose), to
+    ``tol_rad``."""
+    import jax.numpy as jnp
 
     from .quaternion import identity
-    from .rules import limit_excess
 
     motion, _ = _motion(motion_or_response)
-    rot = motion.rotations
+    rot = jnp.asarray(motion.rotations)  # a clip's numpy float64 in a float32 session too
     if reference is None:
         ref = identity(rot.shape[:-1], rot.dtype)
     else:
@@ -156,7 +171,7 @@ def assert_within_limits(character, motion_or_response, tol_rad: float = 1e-6, r
         if np.shape(ref) != np.shape(rot):
             raise ValueError(f"assert_within_limits: reference rotations have shape {np.shape(ref)}, "
                              f"the motion {np.shape(rot)}")
-    excess = np.asarray(jax.jit(jax.vmap(lambda r, q: limit_excess(character, r, q)))(ref, rot)).max(axis=-1)  # (T, J)
+    excess = np.asarray(_frame_limit_excess(character, ref, rot)).max(axis=-1)  # (T, J)
     limited = np.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])
     excess = np.where(limited[None], excess, 0.0)
     idx = _frames(frames, motion.num_frames)

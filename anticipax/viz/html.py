@@ -46,7 +46,7 @@ def scene_json(scene: Scene) -> dict:
     after = np.flatnonzero(scene.after_contact)
     ball = [[round(float(x), 4) for x in b] if np.all(np.isfinite(b)) else None for b in scene.ball]
     k = scene.impact_frame if scene.impact_frame is not None else T // 2
-    stature = float(np.max(scene.joints[..., 1]) - scene.floor_m)
+    stature = scene.stature_m
     return {
         "label": scene.label, "character": scene.character, "T": T,
         "dt": float(scene.times_s[1] - scene.times_s[0]) if T > 1 else 1 / 30,

@@ -84,7 +84,7 @@ def filmstrip(scene: Scene, path, frames: list[int] | None = None) -> str:
     """Key frames of the response side by side (Figure 1 of the seed), written to ``path``."""
     frames = _key_frames(scene) if frames is None else list(frames)
     h_axis, v_axis = _view_axes(scene)
-    stature = float(np.max(scene.joints[..., 1]) - scene.floor_m)
+    stature = scene.stature_m
     gap = 0.75 * stature
     fig = _figure(1.25 * len(frames) + 1.0, 3.4)
     ax = fig.add_subplot()

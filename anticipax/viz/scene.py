@@ -15,14 +15,11 @@ import numpy as np
 
 from ..kinematics import (com_ground, end_site_positions, fk_transforms, foot_contact_points,
                           signed_distance_to_support, support_from_soles)
-from ..metrics import summary
+from ..metrics import sole_contacts, summary
 from ..quaternion import angle_between
 from ..threat import body_capsules, capsule_segments, threat_position
 
-__all__ = ["Phase", "Scene", "make_scene", "phases", "convex_hull", "FOOT_CONTACT_M"]
-
-#: a foot outside the response bears weight when its lowest sole point is this close to the ground
-FOOT_CONTACT_M = 0.03
+__all__ = ["Phase", "Scene", "make_scene", "phases", "convex_hull"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,6 +113,11 @@ class Scene:
         return len(self.times_s)
 
     @property
+    def stature_m(self) -> float:
+        """Height of the highest joint over the floor in the whole motion."""
+        return float(np.max(self.joints[..., 1]) - self.floor_m)
+
+    @property
     def impact_frame(self) -> int | None:
         k = np.flatnonzero(self.key == 2)
         return int(k[0]) if k.size else None
@@ -174,8 +176,8 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
     tl = response.timeline
 
     soles = np.asarray(foot_contact_points(character, m), float)  # (T, 2, P, 3)
-    floor = soles[..., 1].min()
-    planted = soles[..., 1].min(-1) < floor + FOOT_CONTACT_M
+    floor, on_ground = sole_contacts(soles)  # a foot outside the response bears weight where it touches
+    planted = on_ground.any(axis=-1)
     w0, W = int(response.window_start), len(np.asarray(response.frame_times_s))
     held = np.asarray(response.planted, bool)
     planted[w0:w0 + W][held] = True  # the response holds both feet there
@@ -200,5 +202,5 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
         joints=joints, parents=np.asarray(character.skeleton.parents), end_sites=ends,
         end_parents=np.asarray(character.skeleton.end_site_parents, int), capsules=caps, radii=np.asarray(radii),
         sides=_sides(character), ball=ball, ball_radius=float(response.threat.radius_m), after_contact=after,
-        floor_m=float(floor), com=np.asarray(com_ground(character, m), float), hulls=hulls, margin_m=margin, planted=planted,
+        floor_m=floor, com=np.asarray(com_ground(character, m), float), hulls=hulls, margin_m=margin, planted=planted,
         offsets_deg=offsets, key=key, phases=phases(tl), hit=bool(tl.active), metrics=summary(response.metrics))
