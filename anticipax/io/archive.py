@@ -4,7 +4,11 @@ the library's own modules.
 The archive holds one array per leaf, named by its path (``motion/rotations``), and a JSON
 description, ``__tree__``, of the structure: each node's class (from the library's modules only)
 and its static fields. Reading rebuilds the same classes without running their constructors, so a
-saved result loads back exactly, batched or not. Written to a temporary name and renamed.
+saved result loads back exactly, batched or not.
+
+Every archive is written by :func:`write_npz`: to a temporary name, then renamed, so a reader never
+sees half a file; and byte for byte the same for the same arrays (members in name order, stored
+uncompressed, with fixed dates), so archives can be compared and checksummed.
 
 An archive may carry named ``extras`` beside its main tree (a response carries the character and
 the clip it was made from, so it can be viewed and plotted on its own); their arrays are named
@@ -14,13 +18,16 @@ the clip it was made from, so it can be viewed and plotted on its own); their ar
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib
+import io
 import json
 import os
+import zipfile
 
 import numpy as np
 
-__all__ = ["save_tree", "load_tree", "ArchiveError", "FORMAT"]
+__all__ = ["save_tree", "load_tree", "encode_tree", "npz_bytes", "write_bytes", "write_npz", "sha256_file", "ArchiveError", "FORMAT"]
 
 FORMAT = "anticipax-archive/1"
 _MODULES = ("anticipax.",)
@@ -54,20 +61,78 @@ def _encode(obj, name, arrays):
     return {"array": name}
 
 
-def save_tree(path, tree, kind: str, extras: dict | None = None) -> None:
-    """Write ``tree`` (a dataclass of the library, arrays at its leaves) to ``path``, with any
-    ``extras`` (name to tree; None values are left out)."""
-    path = os.fspath(path)
+def encode_tree(tree, kind: str, extras: dict | None = None) -> dict:
+    """The arrays of an archive of ``tree`` (see :func:`save_tree`), ``__tree__`` included, for
+    :func:`npz_bytes`."""
     arrays: dict[str, np.ndarray] = {}
     node = _encode(tree, "", arrays)
     more = {k: _encode(v, f"@{k}", arrays) for k, v in (extras or {}).items() if v is not None}
     meta = json.dumps({"format": FORMAT, "kind": kind, "tree": node, "extras": more})
-    for k, v in arrays.items():
-        if v.dtype == object:
-            raise TypeError(f"save: {k} is not a numeric array")
-    tmp = f"{path}.tmp{os.getpid()}.npz"
-    np.savez(tmp, __tree__=np.asarray(meta), **arrays)
-    os.replace(tmp, path)
+    return {"__tree__": np.asarray(meta), **arrays}
+
+
+def save_tree(path, tree, kind: str, extras: dict | None = None) -> str:
+    """Write ``tree`` (a dataclass of the library, arrays at its leaves) to ``path``, with any
+    ``extras`` (name to tree; None values are left out). Returns the file's SHA-256."""
+    return write_npz(path, encode_tree(tree, kind, extras))
+
+
+_EPOCH = (1980, 1, 1, 0, 0, 0)  # the zip format's earliest date: no clock in the bytes
+
+
+def npz_bytes(arrays: dict) -> bytes:
+    """``arrays`` (name to array; no object arrays) as the bytes of an ``.npz`` that
+    ``numpy.load`` reads: members in name order, stored, with fixed dates (the same arrays give the
+    same bytes)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name in sorted(arrays):
+            a = np.asarray(arrays[name])
+            if a.dtype == object:
+                raise TypeError(f"{name} is not a numeric array")
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_EPOCH)
+            info.external_attr = 0o644 << 16
+            with zf.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, a if a.flags.c_contiguous else a.copy(order="C"), allow_pickle=False)
+    return buf.getvalue()
+
+
+def write_bytes(path, data: bytes, *, fsync: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically: a temporary file beside it (``.NAME.tmpPID``), then
+    a rename, so ``path`` is either absent or whole; ``fsync`` flushes it to the disk first."""
+    path = os.fspath(path)
+    tmp = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def write_npz(path, arrays: dict, *, fsync: bool = False) -> str:
+    """Write ``arrays`` as :func:`npz_bytes` to ``path`` with :func:`write_bytes`. Returns the
+    file's SHA-256 (hex)."""
+    try:
+        data = npz_bytes(arrays)
+    except TypeError as e:
+        raise TypeError(f"{os.fspath(path)}: {e}") from None
+    write_bytes(path, data, fsync=fsync)
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path, block: int = 1 << 20) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _class(path, spec):
@@ -110,10 +175,16 @@ def _decode(path, node, data):
 
 
 def load_tree(path, kind: str, extra: str | None = None):
-    """Read an archive written by :func:`save_tree` (``kind`` must match): its main tree, or the
-    extra called ``extra`` (None where the archive has none of that name)."""
+    """Read an archive written by :func:`save_tree` (``kind`` must match), from a path or a file
+    object: its main tree, or the extra called ``extra`` (None where the archive has none of that
+    name)."""
+    if hasattr(path, "read"):  # a file object (the bytes of an archive)
+        path.seek(0)
+        source, path = path, "<archive bytes>"
+    else:
+        source = os.fspath(path)
     try:
-        data = np.load(os.fspath(path), allow_pickle=False)
+        data = np.load(source, allow_pickle=False)
     except FileNotFoundError:
         raise ArchiveError(path, "no such file") from None
     except (OSError, ValueError) as e:
