@@ -24,7 +24,7 @@ from .kinematics import fk_transforms
 from .motion import Motion, sample
 
 __all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "body_capsules", "threat_position",
-           "aimed_threat", "DIRECTIONS", "TARGETS",
+           "aimed_threat", "aim", "DIRECTIONS", "TARGETS",
            "REGIONS", "GRAVITY_MPS2"]
 
 GRAVITY_MPS2 = 9.81
@@ -293,9 +293,8 @@ def aimed_threat(character, motion: Motion, direction="front", target="chest", s
     height in metres) over the character's pelvis, arriving ``flight_s`` after it appears at
     ``speed_mps`` (``thrown``: on a ballistic arc through the same two points). ``halted`` aims at
     a character that stops travelling when the threat appears (as :func:`anticipax.respond`
-    has it); otherwise at one that goes on with the clip. Concrete numbers only (numpy)."""
-    from .motion import halt
-
+    has it); otherwise at one that goes on with the clip. Concrete numbers, validated here;
+    :func:`aim` is the same threat from traced numbers."""
     if isinstance(direction, str):
         if direction not in DIRECTIONS:
             raise ValueError(f"threat direction must be one of {', '.join(DIRECTIONS)} or an azimuth in degrees; "
@@ -314,19 +313,36 @@ def aimed_threat(character, motion: Motion, direction="front", target="chest", s
                         ("target height", height, lambda x: x >= 0), ("appear time", appear_time_s, lambda x: True)):
         if not (np.isfinite(float(v)) and ok(float(v))):
             raise ValueError(f"threat {name} out of range: {v!r}")
-    if halted:
-        from .rules import RuleParams
+    from .rules import RuleParams
 
-        motion = halt(motion, appear_time_s, float(RuleParams().plant_lookahead_s))
-    q, p = fk_transforms(character, sample(motion, appear_time_s))
+    over = float(RuleParams().plant_lookahead_s) if halted else None
+    return aim(character, motion, az, float(elevation_deg), height, float(speed_mps), float(flight_s),
+               float(appear_time_s), bool(thrown), float(radius_m), float(mass_kg), halt_over_s=over)
+
+
+def aim(character, motion: Motion, azimuth_deg, elevation_deg, height_m, speed_mps, flight_s, appear_time_s, thrown,
+        radius_m, mass_kg, halt_over_s=None) -> Threat:
+    """The threat of :func:`aimed_threat` from numbers, in JAX (traced, vmappable: the dataset
+    sampler draws threats with it inside the generation program). It comes from ``azimuth_deg`` and
+    ``elevation_deg`` in the body frame when it appears, aimed at height ``height_m`` over where the
+    pelvis will be ``flight_s`` after ``appear_time_s``, at ``speed_mps``; ``thrown`` (bool or 0/1):
+    on a ballistic arc through the same two points. With ``halt_over_s`` the character stops
+    travelling when the threat appears, over that many seconds (:func:`anticipax.halt`)."""
+    from .motion import halt
+
+    dtype = jnp.result_type(motion.rotations)
+    f = lambda x: jnp.asarray(x, dtype)
+    t_a, flight, speed = f(appear_time_s), f(flight_s), f(speed_mps)
+    if halt_over_s is not None:
+        motion = halt(motion, t_a, halt_over_s)
+    q, p = fk_transforms(character, sample(motion, t_a))
     _, axes = body_frame(character, q, p)
-    axes = np.asarray(axes, np.float64)
-    a, e = np.deg2rad(az), np.deg2rad(float(elevation_deg))
-    src = np.cos(e) * np.cos(a) * axes[0] + np.sin(e) * axes[1] + np.cos(e) * np.sin(a) * axes[2]
-    pelvis = np.asarray(fk_transforms(character, sample(motion, appear_time_s + flight_s))[1][character.rig.pelvis])
-    aim = np.array([pelvis[0], height, pelvis[2]])
-    start = aim + src * speed_mps * flight_s
-    v = -src * speed_mps
-    if thrown:
-        v = (aim - start) / flight_s - 0.5 * np.array([0.0, -GRAVITY_MPS2, 0.0]) * flight_s
-    return Threat(start, v, radius_m, mass_kg, appear_time_s, bool(thrown))
+    a, e = jnp.deg2rad(f(azimuth_deg)), jnp.deg2rad(f(elevation_deg))
+    src = jnp.cos(e) * jnp.cos(a) * axes[0] + jnp.sin(e) * axes[1] + jnp.cos(e) * jnp.sin(a) * axes[2]
+    pelvis = fk_transforms(character, sample(motion, t_a + flight))[1][character.rig.pelvis]
+    target = jnp.stack([pelvis[0], f(height_m), pelvis[2]])
+    start = target + src * speed * flight
+    g = jnp.asarray([0.0, -GRAVITY_MPS2, 0.0], dtype)
+    thrown = f(thrown)
+    v = jnp.where(thrown > 0, (target - start) / flight - 0.5 * g * flight, -src * speed)
+    return Threat(start, v, f(radius_m), f(mass_kg), t_a, thrown)
