@@ -13,8 +13,8 @@ import pytest
 
 import anticipax as ax
 from anticipax.motion import sample
-from anticipax.rules import RuleParams, anticipate
-from test_rules import _sweep_results, make_sweep
+from anticipax.rules import RuleParams
+from test_rules import _sweep_results
 
 B = importlib.import_module("anticipax.balance")  # the module (``anticipax.balance`` is the function)
 
@@ -150,15 +150,14 @@ def test_desired_com_braces_toward_the_threat(balanced):
     np.testing.assert_allclose(np.asarray(bal.desired_com_sustained), want, atol=1e-12)
 
 
-def test_gradient_matches_finite_differences(default_character):
+def test_gradient_matches_finite_differences():
     """d(balanced pelvis position, knee rotation) / d(brace shift, a rule's chest turn, a planted
     foot's x) by reverse mode (what tuning uses) against central differences, float64, solved to
     1e-11 m. (The brace shift reaches the solve through the desired COM, the chest turn through
     the rule pose, the foot through the support.) Forward mode shares the implicit JVP rule."""
     solver = "gauss-newton"
-    character, motion = default_character
-    threat = jax.tree_util.tree_map(lambda x: x[3], make_sweep(character, motion, 8, seed=2))
-    a = jax.jit(lambda th: anticipate(character, motion, th))(threat)
+    character, motion, _, ant = _sweep_results("humanoid3d")  # the rules' sweep, already computed
+    a = jax.tree_util.tree_map(lambda x: x[3], ant)
     support = B.plant_feet(character, motion, a.sustained_time_s)
     knee, chest = character.rig.shins[0], character.rig.spine[-1]
     from anticipax import quaternion as quat
