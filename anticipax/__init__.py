@@ -9,6 +9,7 @@ from .balance import (BalanceResult, BalancedAnticipation, Support, balance, bal
 from .body import Body
 from .character import Character, JointLimits, make_character
 from .data import default_clips, load_default
+from .dataset import Dataset, generate, load_dataset, read_generate_config
 from .io import (BVHError, DeepMimicError, load_bvh, load_deepmimic_character, load_deepmimic_motion,
                  load_humanoid_urdf, save_bvh)
 from .kinematics import (SupportPolygon, com, com_ground, end_site_positions, fk, fk_transforms,
@@ -19,7 +20,8 @@ from .respond import Response, load_response, respond, response_window_s
 from .timeline import Timeline
 from .rig import Rig, RigError, detect_rig
 from .rules import Anticipation, RuleParams, anticipate, anticipation_poses
-from .threat import Threat, ThreatFeatures, aimed_threat, threat_features
+from .sampler import Sampler
+from .threat import Threat, ThreatFeatures, aim, aimed_threat, threat_features
 from . import ik
 from .skeleton import Skeleton, make_skeleton
 
@@ -33,5 +35,5 @@ __all__ = [
     "segment_coms", "signed_distance_to_support", "support_polygon", "Anticipation", "RuleParams", "Threat",
     "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik", "BalanceResult",
     "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com", "plant_feet",
-    "aimed_threat", "cycle", "halt", "Metrics", "Response", "load_response", "respond", "response_window_s", "Timeline",
+    "aimed_threat", "aim", "cycle", "Dataset", "generate", "load_dataset", "read_generate_config", "Sampler", "halt", "Metrics", "Response", "load_response", "respond", "response_window_s", "Timeline",
 ]

@@ -1,4 +1,4 @@
-"""Command line: ``anticipax demo``, ``respond``, ``view``, ``plot`` and ``info``.
+"""Command line: ``anticipax demo``, ``respond``, ``generate``, ``view``, ``plot`` and ``info``.
 
 Every failure a user can cause (unreadable file, bad option) prints one line to stderr and exits
 with status 2; nothing prints a traceback unless ``ANTICIPAX_DEBUG=1``.
@@ -295,10 +295,13 @@ def cmd_plot(args) -> int:
         from anticipax.metrics import summary
         from anticipax.respond import load_response
 
-        docs = []
-        for p in viz.response_files([target]):
-            r = load_response(p)
-            docs.append(dict(summary(r.metrics), hit=bool(r.timeline.active)))
+        if os.path.exists(os.path.join(target, "dataset.json")):  # a dataset: its manifest has the metrics
+            from anticipax.dataset import load_dataset
+
+            docs = [dict(row["metrics"], hit=row["timeline"]["active"]) for row in load_dataset(target).rows]
+        else:
+            docs = [dict(summary(r.metrics), hit=bool(r.timeline.active))
+                    for r in map(load_response, viz.response_files([target]))]
         out = args.out or target
         os.makedirs(out, exist_ok=True)
         print(f"wrote {viz.metrics_plot(docs, os.path.join(out, 'metrics.png'), title=f'{target}: {len(docs)} responses')}")
@@ -343,6 +346,25 @@ def cmd_respond(args) -> int:
     return 0
 
 
+def cmd_generate(args) -> int:
+    from anticipax.dataset import generate, read_generate_config
+
+    cfg = read_generate_config(args.config)
+    n = args.n if args.n is not None else cfg.n
+    if n is None:
+        raise ValueError(f"{args.config}: no n: give --n or n = ... in the file")
+    if n < 1:
+        raise ValueError(f"--n must be at least 1 (got {n})")
+    character, motion = cfg.load_clip()
+    report = generate(character, motion, cfg.sampler, n, args.out, shard_size=cfg.shard_size,
+                      chunk_size=args.chunk_size or cfg.chunk_size, lanes=cfg.lanes, startle=cfg.startle,
+                      window_s=cfg.window_s, shards=args.shards, backend=args.backend, ray_address=args.ray_address,
+                      repair=args.repair, progress=not args.quiet, fsync=args.fsync)
+    if args.quiet:
+        print(report.summary())
+    return 0
+
+
 def cmd_info(args) -> int:
     character, motion = _load(args.motion, "walk", args.rig, args.mass)
     print(_summary(character, motion))
@@ -376,6 +398,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-startle", action="store_true", help="leave out the startle pose")
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
     r.set_defaults(func=cmd_respond)
+    g = sub.add_parser("generate", help="a dataset of responses to sampled threats (sharded, resumable)")
+    g.add_argument("--config", required=True, help="TOML or JSON file: seed, [threat], [params], [clip], n, shard_size, "
+                                                   "lanes, chunk_size, startle (see the README)")
+    g.add_argument("--n", type=int, help="number of responses (default: n in the file)")
+    g.add_argument("--out", required=True, help="dataset folder (created; an unfinished one is resumed)")
+    g.add_argument("--shards", help="i:j: only shards i to j-1 (split a run over a scheduler's array job)")
+    g.add_argument("--backend", choices=("local", "ray"), default="local", help="local devices (default) or Ray tasks")
+    g.add_argument("--ray-address", help="a Ray cluster to join (default: start a local one)")
+    g.add_argument("--chunk-size", type=int, help="responses computed between transfers to the host")
+    g.add_argument("--repair", action="store_true", help="set corrupt shards aside as *.corrupt and redo them")
+    g.add_argument("--fsync", action="store_true", help="flush every file to the disk before it is renamed")
+    g.add_argument("--quiet", action="store_true", help="no progress bar; print the summary only")
+    g.set_defaults(func=cmd_generate)
     v = sub.add_parser("view", help="show responses in the browser (or write one standalone HTML page)")
     v.add_argument("responses", nargs="+", help="response archives (.npz), or folders of them to page through")
     v.add_argument("--html", help="write a standalone page here instead of opening a browser")
@@ -385,8 +420,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--limit", type=int, default=48, help="at most this many responses in one page (default 48)")
     v.add_argument("--title", help="page title")
     v.set_defaults(func=cmd_view)
-    pl = sub.add_parser("plot", help="PNG pictures of a response, or metric distributions of a folder of them")
-    pl.add_argument("responses", help="a response archive (.npz), or a folder of them")
+    pl = sub.add_parser("plot", help="PNG pictures of a response, or metric distributions of a folder of them "
+                                      "or of a dataset")
+    pl.add_argument("responses", help="a response archive (.npz), a folder of them, or a dataset folder")
     pl.add_argument("--out", help="output folder (default: beside the archive, or the folder itself)")
     pl.set_defaults(func=cmd_plot)
     i = sub.add_parser("info", help="summarise a BVH file: rig roles, masses, COM and balance")
@@ -402,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     _enable_compilation_cache()
     try:
         return args.func(args)
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, ImportError) as e:
         if os.environ.get("ANTICIPAX_DEBUG") == "1":
             raise
         msg = str(e) if not isinstance(e, KeyError) else str(e.args[0])

@@ -133,6 +133,19 @@ class Sampler:
         """The rule parameters with every range at its top: the longest response window."""
         return dataclasses.replace(RuleParams(), **{n: hi for n, _, hi in self.params})
 
+    def window_s(self) -> float:
+        """The response window these threats need, in seconds: a threat arrives at most
+        ``flight_s[1]`` after it appears (contact comes before that, where the body meets it), so
+        the response is over ``hold_s + return_s`` later; 0.1 s more for a path that grazes the
+        body after its aim point. At most the longest any threat needs
+        (:func:`~anticipax.respond.response_window_s`); a later contact would shorten the return
+        (``timeline.compressed``)."""
+        from .respond import response_window_s
+
+        p = self.longest_params()
+        need = self.flight_s[1] + 0.1 + float(p.hold_s) + float(p.return_s)
+        return round(min(float(response_window_s(p)), need), 6)
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass

@@ -6,7 +6,12 @@ import pathlib
 import subprocess
 import sys
 
-import jax
+# two host devices, so the dataset tests can compare one device with two (XLA reads this once, at
+# the first use of a device; it leaves the cache keys and everything run on the default device alone)
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

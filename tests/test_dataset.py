@@ -1,0 +1,374 @@
+"""Datasets: the sampler's draws, the configuration's errors, and generation: contents checked
+against independent computations, the same bytes with 1 or 2 devices, other chunk sizes, a split
+into shard ranges, a SIGKILLed and resumed run, and a Ray cluster; corrupt and foreign files;
+memory that does not grow with n.
+
+One dataset of 10 responses (float64, 4 lanes, shards of 8) is generated in this process and is
+the reference for the others. The subprocess runs share one persistent compilation cache, so
+only the first of them compiles."""
+
+import filecmp
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.stats
+
+import anticipax as ax
+from anticipax.dataset import DatasetError, generate, load_dataset, read_generate_config
+from anticipax.io.config import ConfigError
+from anticipax.motion import sample
+from anticipax.sampler import Sampler, draw
+from anticipax.threat import body_frame, threat_features, threat_position
+
+N, SHARD, LANES = 10, 8, 4
+DATASET_FILES = ("dataset.json", "context.npz", "manifest.jsonl", "shard-00000.npz", "shard-00000.sha256",
+                 "shard-00001.npz", "shard-00001.sha256")
+CONFIG = f"""
+seed = 7
+n = {N}
+shard_size = {SHARD}
+lanes = {LANES}
+chunk_size = 4
+[clip]
+name = "walk"
+duration_s = 3.0
+[threat]
+azimuth_deg = [-180, 180]
+elevation_deg = [-10, 40]
+height = [0.4, 0.95]
+radius_m = [0.05, 0.25]
+mass_kg = [0.1, 2.0]
+speed_mps = [4, 15]
+flight_s = [0.35, 0.7]
+appear_s = [0.3, 0.5]
+thrown = 0.3
+[params]
+lean_gain = [0.5, 1.2]
+hold_s = 0.2
+"""
+
+
+@pytest.fixture(scope="module")
+def cli_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("jax-cache")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def persistent_cache(cli_cache):
+    """This module's programs go to a persistent cache that its subprocesses and Ray workers
+    read: each of the two devices' programs compiles once."""
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    cc.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", str(cli_cache))
+    yield cli_cache
+    jax.config.update("jax_compilation_cache_dir", None)
+    cc.reset_cache()
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory):
+    path = tmp_path_factory.mktemp("config") / "gen.toml"
+    path.write_text(CONFIG)
+    return read_generate_config(path)
+
+
+@pytest.fixture(scope="module")
+def scene(config):
+    return config.load_clip()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, config, scene):
+    """The reference dataset: one device, chunks of one call."""
+    out = tmp_path_factory.mktemp("reference") / "data"
+    character, clip = scene
+    report = generate(character, clip, config.sampler, N, out, shard_size=SHARD, lanes=LANES, chunk_size=4,
+                      devices=jax.devices()[:1], progress=False)
+    assert report.complete and report.written == [0, 1]
+    return out
+
+
+def same_files(a, b, names=DATASET_FILES):
+    diff = [n for n in names if not filecmp.cmp(os.path.join(a, n), os.path.join(b, n), shallow=False)]
+    assert not diff, f"{diff} differ between {a} and {b}"
+
+
+# ---------------------------------------------------------------------------------------------
+# the sampler and the configuration
+# ---------------------------------------------------------------------------------------------
+
+def test_draws_follow_the_sampler(scene):
+    """2000 draws: every value in its range and uniform over it (Kolmogorov-Smirnov, p > 1e-3;
+    elevation uniform in its sine: over the sphere's area), the thrown share within 4 sigma, and
+    each sample the same whatever batch it is drawn in. Each threat passes through its aim point
+    (the halted clip's pelvis, ``flight_s`` after it appears, at the drawn height) and a straight
+    one comes from the drawn direction in the body frame: both against numpy on the clip's FK."""
+    character, clip = scene
+    s = Sampler(seed=11, elevation_deg=(-30.0, 60.0), height_m=(0.5, 1.6), thrown=0.3,
+                params=(("brace_shift_m", 0.0, 0.06),))
+    f = jax.jit(jax.vmap(lambda i: draw(s, character, clip, i)))
+    threat, params, d = f(jnp.arange(2000))
+    unit = lambda x, lo, hi: (np.asarray(x) - lo) / (hi - lo)
+    for name, u in (("azimuth", unit(d.azimuth_deg, -180, 180)), ("height", unit(d.height_m, 0.5, 1.6)),
+                    ("radius", unit(threat.radius_m, 0.03, 0.3)), ("speed", unit(d.speed_mps, 3.0, 20.0)),
+                    ("brace", unit(params.brace_shift_m, 0.0, 0.06)),
+                    ("elevation", unit(np.sin(np.deg2rad(d.elevation_deg)), np.sin(np.deg2rad(-30)), np.sin(np.deg2rad(60))))):
+        assert np.all((u >= 0) & (u <= 1)), name
+        assert scipy.stats.kstest(u, "uniform").pvalue > 1e-3, name
+    share = np.mean(np.asarray(d.thrown))
+    assert abs(share - 0.3) < 4 * np.sqrt(0.3 * 0.7 / 2000)
+    np.testing.assert_array_equal(np.asarray(threat.gravity), np.asarray(d.thrown).astype(float))
+    # the same sample in another batch (another program shape): the same threat
+    later = f(jnp.arange(1990, 2010))[0]
+    np.testing.assert_allclose(np.asarray(later.position_m[:10]), np.asarray(threat.position_m[1990:]), rtol=0, atol=1e-12)
+    # geometry against numpy, on 12 samples
+    lookahead = float(ax.RuleParams().plant_lookahead_s)
+    for i in range(12):
+        t_a, flight = float(threat.appear_time_s[i]), float(d.flight_s[i])
+        halted = ax.halt(clip, t_a, lookahead)
+        pelvis = np.asarray(ax.fk(character, sample(halted, t_a + flight)))[character.rig.pelvis]
+        aim_point = np.array([pelvis[0], float(d.height_m[i]), pelvis[2]])
+        np.testing.assert_allclose(np.asarray(threat_position(jax.tree_util.tree_map(lambda x: x[i], threat), t_a + flight)),
+                                   aim_point, atol=1e-9)
+        if not bool(d.thrown[i]):
+            q, p = ax.fk_transforms(character, sample(halted, t_a))
+            axes = np.asarray(body_frame(character, q, p)[1])
+            come = -np.asarray(threat.velocity_mps[i]) / np.linalg.norm(np.asarray(threat.velocity_mps[i]))
+            fwd, up, right = axes @ come
+            assert np.isclose(np.rad2deg(np.arctan2(right, fwd)), float(d.azimuth_deg[i]), atol=1e-7)
+            assert np.isclose(np.rad2deg(np.arcsin(up)), float(d.elevation_deg[i]), atol=1e-7)
+            assert np.isclose(np.linalg.norm(np.asarray(threat.velocity_mps[i])), float(d.speed_mps[i]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("edit, message", [
+    ("speed_mps = [4, 15]", "[threat] speed_mps: expected a number or a range [lo, hi] of numbers > 0; got [-4, 15]",),
+    ("radius_m = [0.05, 0.25]", "[threat] radius_m: expected a range [lo, hi] with lo <= hi (this one is empty); got [0.3, 0.1]"),
+    ("thrown = 0.3", "[threat]: unknown key 'throwm'"),
+    ("[params]", ": unknown key 'parameters'"),
+    ("lean_gain = [0.5, 1.2]", "[params]: unknown key 'lean_gian'"),
+    ("seed = 7", "unknown key 'sede'"),
+    ("height = [0.4, 0.95]", "give height (fraction of stature) or height_m (metres), not both"),
+    ("lanes = 4", "shard_size: expected a multiple of lanes (3); got 8"),
+    ("mass_kg = [0.1, 2.0]", "not valid TOML"),
+    ("n = 10", "n: expected an integer >= 1; got 0"),
+])
+def test_bad_configs_name_the_key(tmp_path, edit, message):
+    replacement = {
+        "speed_mps = [4, 15]": "speed_mps = [-4, 15]", "radius_m = [0.05, 0.25]": "radius_m = [0.3, 0.1]",
+        "thrown = 0.3": "throwm = 0.3", "[params]": "[parameters]", "lean_gain = [0.5, 1.2]": "lean_gian = [0.5, 1.2]",
+        "seed = 7": "sede = 7", "height = [0.4, 0.95]": "height = [0.4, 0.95]\nheight_m = [0.5, 1.5]",
+        "lanes = 4": "lanes = 3", "mass_kg = [0.1, 2.0]": "mass_kg = [0.1, 2.0", "n = 10": "n = 0",
+    }[edit]
+    path = tmp_path / "gen.toml"
+    path.write_text(CONFIG.replace(edit, replacement, 1))
+    with pytest.raises(ConfigError) as e:
+        read_generate_config(path)
+    text = str(e.value)
+    assert text.startswith(str(path)) and message in text, text
+
+
+def test_json_config_and_cli_error(tmp_path, cli):
+    doc = {"seed": 1, "n": 4, "threat": {"speed_mps": [3, 5], "direction": "sphere"}}
+    (tmp_path / "gen.json").write_text(json.dumps(doc))
+    cfg = read_generate_config(tmp_path / "gen.json")
+    assert cfg.sampler.elevation_deg == (-90.0, 90.0) and cfg.sampler.speed_mps == (3.0, 5.0) and cfg.n == 4
+    doc["threat"]["mass_kg"] = "heavy"
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    rc, out, err = cli("generate", "--config", tmp_path / "bad.json", "--out", tmp_path / "data")
+    assert rc == 2 and "bad.json [threat] mass_kg: expected a number or a range" in err and "Traceback" not in err
+    assert not (tmp_path / "data").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# generation
+# ---------------------------------------------------------------------------------------------
+
+def test_dataset_contents(reference, scene, config, cli, tmp_path):
+    """The shards against independent computations: the threats are the sampler's (drawn again in
+    another program), the threat features those of :func:`threat_features` on the halted clip,
+    each frame's COM is the FK COM of the stored pose, the minimum margin is the stored margins'
+    over planted frames, and the rebuilt whole motion is the clip outside the window. Filters
+    select the right samples."""
+    character, clip = scene
+    ds = load_dataset(reference, verify=True)
+    assert len(ds) == N and ds.header["num_shards"] == 2 and ds.header["lanes"] == LANES
+    assert ds.header["dtype"] == "float64" and ds.header["sampler"]["params"] == {"hold_s": [0.2, 0.2], "lean_gain": [0.5, 1.2]}
+    np.testing.assert_array_equal(ds.indices, np.arange(N))
+    threat, params, drawn = jax.jit(jax.vmap(lambda i: draw(config.sampler, character, clip, i)))(jnp.arange(N))
+    np.testing.assert_allclose(ds.arrays("threat/position_m"), np.asarray(threat.position_m), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ds.columns["params/lean_gain"], np.asarray(params.lean_gain), rtol=0, atol=1e-15)
+    assert np.all(ds.arrays("params/hold_s") == 0.2)
+    clip64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64) if isinstance(x, (np.ndarray, jax.Array)) and np.issubdtype(x.dtype, np.floating) else x, clip)
+    feats = jax.jit(lambda th, p: threat_features(character, ax.halt(clip64, th.appear_time_s, p.plant_lookahead_s), th, p))
+    for i in (0, 5, 9):
+        f = feats(jax.tree_util.tree_map(lambda x: x[i], threat), jax.tree_util.tree_map(lambda x: x[i], params))
+        s = ds.sample(i)
+        for name in ("azimuth_rad", "elevation_rad", "time_to_contact_s", "closest_distance_m"):
+            np.testing.assert_allclose(s[f"features/{name}"], np.asarray(getattr(f, name)), rtol=0, atol=1e-9)
+        assert bool(s["features/will_hit"]) == bool(f.will_hit) and int(s["features/region"]) == int(f.region)
+        if bool(s["timeline/active"]):
+            np.testing.assert_allclose(s["timeline/contact_s"], np.asarray(f.contact_time_s), atol=1e-9)
+        motion = ds.motion(i)
+        a, W = int(s["window_start"]), s["rotations"].shape[0]
+        np.testing.assert_array_equal(motion.rotations[:a], np.asarray(clip64.rotations)[:a])
+        np.testing.assert_array_equal(motion.root_positions[a + W:], np.asarray(clip64.root_positions)[a + W:] + s["root_shift_m"])
+        com = np.asarray(ax.com(character, ax.Pose(s["root_positions"], s["rotations"], None)))
+        np.testing.assert_allclose(com, s["com_m"], atol=1e-9)
+        planted = s["planted"]
+        if planted.any():
+            np.testing.assert_allclose(float(s["metrics/min_margin_m"]), s["margin_m"][planted].min(), atol=1e-12)
+    # the manifest's columns and the filters
+    hit = ds.columns["timeline/active"]
+    assert ds.columns["metrics/min_margin_m"].shape == (N,)
+    sel = load_dataset(reference, where={"timeline/active": True})
+    np.testing.assert_array_equal(sel.indices, np.flatnonzero(hit))
+    fast = load_dataset(reference, where={"drawn/speed_mps": (10.0, None)})
+    np.testing.assert_array_equal(fast.indices, np.flatnonzero(ds.columns["drawn/speed_mps"] >= 10.0))
+    both = load_dataset(reference, where=lambda c: c["drawn/thrown"] & c["timeline/active"])
+    np.testing.assert_array_equal(both.indices, np.flatnonzero(ds.columns["drawn/thrown"] & hit))
+    np.testing.assert_array_equal(fast.arrays("rotations"), ds.arrays("rotations")[fast.indices])
+    with pytest.raises(KeyError, match="no column 'metrics/nope'"):
+        load_dataset(reference, where={"metrics/nope": 1})
+    rc, out, err = cli("plot", reference, "--out", tmp_path)  # the metrics' distributions, from the manifest
+    assert rc == 0 and (tmp_path / "metrics.png").stat().st_size > 10_000, err
+    with np.load(reference / "shard-00001.npz", allow_pickle=False) as z:  # numpy alone reads a shard
+        assert z["index"].tolist() == [8, 9] and z["rotations"].shape == (2, W, character.num_joints, 4)
+
+
+def test_same_bytes_with_two_devices_other_chunks_and_split_runs(reference, scene, config, tmp_path):
+    """Two host devices with chunks of two calls, one device with chunks of two calls, and a run
+    split into shard ranges (the second range first): every file identical to the reference."""
+    character, clip = scene
+    assert len(jax.devices()) == 2
+    two = tmp_path / "two"
+    generate(character, clip, config.sampler, N, two, shard_size=SHARD, lanes=LANES, chunk_size=8, progress=False)
+    same_files(reference, two)
+    chunks = tmp_path / "chunks"
+    generate(character, clip, config.sampler, N, chunks, shard_size=SHARD, lanes=LANES, chunk_size=8,
+             devices=jax.devices()[:1], progress=False)
+    same_files(reference, chunks)
+    split = tmp_path / "split"
+    first = generate(character, clip, config.sampler, N, split, shard_size=SHARD, lanes=LANES, chunk_size=4,
+                     devices=jax.devices()[:1], shards="1:2", progress=False)
+    assert first.written == [1] and not first.complete and not (split / "manifest.jsonl").exists()
+    with pytest.raises(DatasetError, match="not finished"):
+        load_dataset(split)
+    second = generate(character, clip, config.sampler, N, split, shard_size=SHARD, lanes=LANES, chunk_size=4,
+                      devices=jax.devices()[:1], shards="0:1", progress=False)
+    assert second.written == [0] and second.complete
+    same_files(reference, split)
+
+
+def test_corrupt_foreign_and_mismatched_folders(reference, scene, config, tmp_path):
+    """A corrupt shard stops the run with its name and nothing is overwritten; repair sets it
+    aside and redoes it (the same bytes as before); a foreign file is reported and left alone; a
+    folder holding another dataset is refused, naming the setting that differs."""
+    character, clip = scene
+    data = tmp_path / "data"
+    shutil.copytree(reference, data)
+    run = lambda **kw: generate(character, clip, config.sampler, N, data, shard_size=SHARD, lanes=LANES, chunk_size=4,
+                                devices=jax.devices()[:1], progress=False, **kw)
+    blob = bytearray((data / "shard-00001.npz").read_bytes())
+    blob[-200] ^= 0xFF
+    (data / "shard-00001.npz").write_bytes(bytes(blob))
+    (data / "notes.txt").write_text("mine")
+    with pytest.raises(DatasetError, match=r"corrupt shards \(checksum mismatch\): shard-00001.npz; nothing was overwritten"):
+        run()
+    assert (data / "shard-00001.npz").read_bytes() == bytes(blob)
+    report = run(repair=True)
+    assert report.written == [1] and report.kept == [0]
+    assert any("notes.txt is not part of this dataset" in n for n in report.notes)
+    assert any("set aside as shard-00001.npz.corrupt" in n for n in report.notes)
+    assert (data / "notes.txt").read_text() == "mine" and (data / "shard-00001.npz.corrupt").exists()
+    same_files(reference, data)
+    again = run()  # everything finished: checked and kept, nothing computed
+    assert again.written == [] and again.kept == [0, 1] and again.complete
+    with pytest.raises(DatasetError, match=r"holds a different dataset \(dataset.json differs at 'sampler.seed': 7 there, 8 here\)"):
+        generate(character, clip, Sampler.from_dict({**config.sampler.to_dict(), "seed": 8}), N, data,
+                 shard_size=SHARD, lanes=LANES, progress=False)
+    with pytest.raises(ValueError, match=r"chunk_size must be a positive multiple of lanes \(4\); got 6"):
+        generate(character, clip, config.sampler, N, tmp_path / "x", shard_size=SHARD, lanes=LANES, chunk_size=6)
+    with pytest.raises(ValueError, match=r"shards 1:5 is outside the dataset's 2 shards"):
+        generate(character, clip, config.sampler, N, tmp_path / "y", shard_size=SHARD, lanes=LANES, shards="1:5")
+
+
+def _cli(*args, cwd, cache):
+    env = dict(os.environ, ANTICIPAX_CACHE=str(cache), JAX_ENABLE_X64="1")
+    return subprocess.Popen([sys.executable, "-m", "anticipax.cli", "generate", *map(str, args)], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait(proc):
+    """Wait for ``proc``; its output and peak RSS (bytes, from wait4)."""
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    out, err = proc.stdout.read(), proc.stderr.read()
+    return out, err, usage.ru_maxrss * 1024
+
+
+def test_killed_run_resumes_to_the_same_bytes(reference, config, cli_cache, tmp_path):
+    """``anticipax generate`` killed with SIGKILL once its first shard is written (leaving a
+    stray temporary file behind, as a kill while writing would), then run again with the same
+    command: the finished shard is checked and kept, the rest is done, and the dataset is
+    byte-identical to the reference made in this process."""
+    data = tmp_path / "data"
+    proc = _cli("--config", config.path, "--out", data, "--quiet", cwd=tmp_path, cache=cli_cache)
+    deadline = time.time() + 300
+    while not (data / "shard-00000.sha256").exists():
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.time() < deadline, "the first shard never appeared"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    _wait(proc)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (data / "manifest.jsonl").exists()
+    (data / ".shard-00001.npz.tmp12345").write_bytes(b"half a shard")
+    proc = _cli("--config", config.path, "--out", data, "--quiet", cwd=tmp_path, cache=cli_cache)
+    out, err, _ = _wait(proc)
+    assert proc.returncode == 0, err
+    assert "complete" in out and "removed 1 temporary files" in out
+    assert "0 kept" not in out  # whether the kill came before or after shard 1, shard 0 was kept
+    same_files(reference, data)
+    assert sorted(os.listdir(data)) == sorted(DATASET_FILES)
+
+
+def test_peak_memory_does_not_grow_with_n(config, cli_cache, tmp_path):
+    """Peak RSS of ``anticipax generate`` for n = 4 chunks is within 20 % of n = 1 chunk (the
+    same program, from the persistent cache the test above filled)."""
+    procs = [_cli("--config", config.path, "--n", n, "--out", tmp_path / f"n{n}", "--quiet", cwd=tmp_path,
+                  cache=cli_cache) for n in (4, 16)]  # side by side: each has its own peak
+    peaks = []
+    for proc in procs:
+        _, err, peak = _wait(proc)
+        assert proc.returncode == 0, err
+        peaks.append(peak)
+    assert peaks[1] <= 1.2 * peaks[0], f"peak RSS {peaks[0] / 2**20:.0f} MiB for n=4, {peaks[1] / 2**20:.0f} MiB for n=16"
+
+
+def test_ray_cluster_gives_the_same_dataset(reference, scene, config, cli_cache, tmp_path):
+    """A local Ray cluster of 2 CPUs started here, one task per shard, the driver writing: the
+    same bytes as the local backend."""
+    ray = pytest.importorskip("ray")
+    character, clip = scene
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(cli_cache))  # what the workers use
+        data = tmp_path / "data"
+        report = generate(character, clip, config.sampler, N, data, shard_size=SHARD, lanes=LANES, chunk_size=4,
+                          backend="ray", progress=False)
+        assert sorted(report.written) == [0, 1] and report.complete
+        same_files(reference, data)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", None)
+        ray.shutdown()
