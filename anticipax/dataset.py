@@ -63,7 +63,9 @@ FORMAT = "anticipax-dataset/1"
 DEFAULT_LANES = 64
 HEADER, CONTEXT, MANIFEST = "dataset.json", "context.npz", "manifest.jsonl"
 _SHARD = re.compile(r"^shard-(\d{5,})\.(npz|sha256)$")
-_TMP = re.compile(r"^\.(?:shard-\d{5,}\.npz|shard-\d{5,}\.sha256|dataset\.json|context\.npz|manifest\.jsonl)\.tmp\d+$")
+_TMP = re.compile(r"^\.(shard-(\d{5,})\.(?:npz|sha256)|dataset\.json|context\.npz|manifest\.jsonl)\.tmp[0-9a-f-]+$")
+#: A temporary file this old belongs to a run that stopped (a live write takes milliseconds).
+_STALE_S = 600.0
 _FEATURES = ("will_hit", "region", "azimuth_rad", "elevation_rad", "time_to_contact_s", "closest_distance_m")
 
 
@@ -354,7 +356,7 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     compile_s = time.perf_counter() - t0  # tracing counts as compiling
     arrays = {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in sorted(out_info.items())}
     header = _header(plan, sampler, startle, window_s, W, str(np.dtype(dtype)), context_sha, character, clip, arrays)
-    notes, finished = _prepare(out_dir, header, context, plan, repair)
+    notes, finished = _prepare(out_dir, header, context, plan, repair, todo_range)
     kept = [k for k in todo_range if k in finished]
     todo = [k for k in todo_range if k not in kept]
     if kept and progress:
@@ -469,9 +471,12 @@ def _finished(out_dir, k, verify=True) -> bool:
     return True
 
 
-def _prepare(out_dir, header, context, plan, repair) -> list:
+def _prepare(out_dir, header, context, plan, repair, todo_range) -> tuple[list, set]:
     """Check the folder against this run: the same dataset (or none yet), corrupt shards stopped
-    (or set aside with ``repair``), leftovers of a stopped run removed, foreign files reported."""
+    (or set aside with ``repair``), leftovers of a stopped run removed, foreign files reported.
+    Returns the notes and the shards found finished. Temporary files of this run's shards are a
+    stopped run's; others may be a concurrent run's (``--shards`` jobs share a folder) and are
+    removed only when stale."""
     notes = []
     hpath = os.path.join(out_dir, HEADER)
     if os.path.exists(hpath):
@@ -498,13 +503,16 @@ def _prepare(out_dir, header, context, plan, repair) -> list:
         if os.path.exists(cpath):
             notes.append(f"{CONTEXT} did not match its checksum in {HEADER}: rewritten")
         write_bytes(cpath, context)
-    corrupt, foreign, leftovers, finished = [], [], [], set()
+    corrupt, foreign, leftovers, live, finished = [], [], [], [], set()
     for name in sorted(os.listdir(out_dir)):
         m = _SHARD.match(name)
         if name in (HEADER, CONTEXT, MANIFEST):
             continue
-        if _TMP.match(name):
-            leftovers.append(name)
+        t = _TMP.match(name)
+        if t:
+            mine = t.group(2) is not None and int(t.group(2)) in todo_range
+            age = time.time() - os.path.getmtime(os.path.join(out_dir, name))
+            (leftovers if mine or age > _STALE_S else live).append(name)
             continue
         if not m or int(m.group(1)) >= plan.num_shards:
             foreign.append(name)
@@ -517,9 +525,14 @@ def _prepare(out_dir, header, context, plan, repair) -> list:
             except DatasetError:
                 corrupt.append(k)
     for name in leftovers:  # a stopped run's temporary files: never a finished file
-        os.remove(os.path.join(out_dir, name))
+        try:
+            os.remove(os.path.join(out_dir, name))
+        except FileNotFoundError:
+            pass
     if leftovers:
         notes.append(f"removed {len(leftovers)} temporary files of a stopped run")
+    if live:
+        notes.append(f"left {len(live)} recent temporary files alone (another run may be writing them): {live[0]} ...")
     for name in foreign:
         notes.append(f"{name} is not part of this dataset: left alone")
     if corrupt and not repair:

@@ -4,13 +4,12 @@ into shard ranges, a SIGKILLed and resumed run, and a Ray cluster; corrupt and f
 memory that does not grow with n.
 
 One dataset of 10 responses (float64, 4 lanes, shards of 8) is generated in this process and is
-the reference for the others. The subprocess runs share one persistent compilation cache, so
-only the first of them compiles."""
+the reference for the others. The module's programs go to a persistent compilation cache, which
+its subprocesses and Ray workers read, so they compile nothing."""
 
 import filecmp
 import json
 import os
-import pathlib
 import shutil
 import signal
 import subprocess
@@ -283,6 +282,7 @@ def test_corrupt_foreign_and_mismatched_folders(reference, scene, config, tmp_pa
     blob[-200] ^= 0xFF
     (data / "shard-00001.npz").write_bytes(bytes(blob))
     (data / "notes.txt").write_text("mine")
+    (data / ".manifest.jsonl.tmp77-0a1b").write_text("another run, writing")  # recent: left alone
     with pytest.raises(DatasetError, match=r"corrupt shards \(checksum mismatch\): shard-00001.npz; nothing was overwritten"):
         run()
     assert (data / "shard-00001.npz").read_bytes() == bytes(blob)
@@ -290,7 +290,9 @@ def test_corrupt_foreign_and_mismatched_folders(reference, scene, config, tmp_pa
     assert report.written == [1] and report.kept == [0]
     assert any("notes.txt is not part of this dataset" in n for n in report.notes)
     assert any("set aside as shard-00001.npz.corrupt" in n for n in report.notes)
+    assert any("left 1 recent temporary files alone" in n for n in report.notes)
     assert (data / "notes.txt").read_text() == "mine" and (data / "shard-00001.npz.corrupt").exists()
+    assert (data / ".manifest.jsonl.tmp77-0a1b").exists()
     same_files(reference, data)
     again = run()  # everything finished: checked and kept, nothing computed
     assert again.written == [] and again.kept == [0, 1] and again.complete
@@ -317,43 +319,42 @@ def _wait(proc):
     return out, err, usage.ru_maxrss * 1024
 
 
-def test_killed_run_resumes_to_the_same_bytes(reference, config, cli_cache, tmp_path):
-    """``anticipax generate`` killed with SIGKILL once its first shard is written (leaving a
-    stray temporary file behind, as a kill while writing would), then run again with the same
-    command: the finished shard is checked and kept, the rest is done, and the dataset is
-    byte-identical to the reference made in this process."""
+def test_killed_run_resumes_to_the_same_bytes_in_bounded_memory(scene, config, cli_cache, tmp_path):
+    """``anticipax generate`` of 40 samples in 10 shards, killed with SIGKILL once its first shard
+    is written (a stray temporary file planted as a kill while writing leaves one), then run again
+    with the same command: the finished shard is checked and kept, the rest is done, and the
+    dataset is byte-identical to the same one made in this process. The resumed run computes 9
+    chunks; its peak RSS (wait4) is within 20 % of a run of one chunk (n = 4)."""
+    character, clip = scene
+    gen = tmp_path / "gen.toml"
+    gen.write_text(CONFIG.replace(f"n = {N}", "n = 40").replace(f"shard_size = {SHARD}", "shard_size = 4"))
+    expected = tmp_path / "expected"
+    generate(character, clip, config.sampler, 40, expected, shard_size=4, lanes=LANES, chunk_size=4,
+             devices=jax.devices()[:1], progress=False)
+    files = sorted(os.listdir(expected))
     data = tmp_path / "data"
-    proc = _cli("--config", config.path, "--out", data, "--quiet", cwd=tmp_path, cache=cli_cache)
+    one_chunk = _cli("--config", gen, "--n", 4, "--out", tmp_path / "n4", "--quiet", cwd=tmp_path, cache=cli_cache)
+    proc = _cli("--config", gen, "--out", data, "--quiet", cwd=tmp_path, cache=cli_cache)
     deadline = time.time() + 300
     while not (data / "shard-00000.sha256").exists():
         assert proc.poll() is None, proc.stderr.read()
         assert time.time() < deadline, "the first shard never appeared"
-        time.sleep(0.05)
+        time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     _wait(proc)
     assert proc.returncode == -signal.SIGKILL
-    assert not (data / "manifest.jsonl").exists()
-    (data / ".shard-00001.npz.tmp12345").write_bytes(b"half a shard")
-    proc = _cli("--config", config.path, "--out", data, "--quiet", cwd=tmp_path, cache=cli_cache)
-    out, err, _ = _wait(proc)
+    assert not (data / "manifest.jsonl").exists(), "the run finished before it was killed"
+    (data / ".shard-00009.npz.tmp12345").write_bytes(b"half a shard")
+    proc = _cli("--config", gen, "--out", data, "--quiet", cwd=tmp_path, cache=cli_cache)
+    out, err, peak = _wait(proc)
     assert proc.returncode == 0, err
-    assert "complete" in out and "removed 1 temporary files" in out
-    assert "0 kept" not in out  # whether the kill came before or after shard 1, shard 0 was kept
-    same_files(reference, data)
-    assert sorted(os.listdir(data)) == sorted(DATASET_FILES)
-
-
-def test_peak_memory_does_not_grow_with_n(config, cli_cache, tmp_path):
-    """Peak RSS of ``anticipax generate`` for n = 4 chunks is within 20 % of n = 1 chunk (the
-    same program, from the persistent cache the test above filled)."""
-    procs = [_cli("--config", config.path, "--n", n, "--out", tmp_path / f"n{n}", "--quiet", cwd=tmp_path,
-                  cache=cli_cache) for n in (4, 16)]  # side by side: each has its own peak
-    peaks = []
-    for proc in procs:
-        _, err, peak = _wait(proc)
-        assert proc.returncode == 0, err
-        peaks.append(peak)
-    assert peaks[1] <= 1.2 * peaks[0], f"peak RSS {peaks[0] / 2**20:.0f} MiB for n=4, {peaks[1] / 2**20:.0f} MiB for n=16"
+    assert "complete" in out and "temporary files of a stopped run" in out
+    assert "0 kept" not in out  # shard 0 (at least) was checked and kept
+    same_files(expected, data, files)
+    assert sorted(os.listdir(data)) == files
+    _, err, peak_one = _wait(one_chunk)
+    assert one_chunk.returncode == 0, err
+    assert peak <= 1.2 * peak_one, f"peak RSS {peak_one / 2**20:.0f} MiB for one chunk, {peak / 2**20:.0f} MiB for nine"
 
 
 def test_ray_cluster_gives_the_same_dataset(reference, scene, config, cli_cache, tmp_path):

@@ -23,6 +23,7 @@ import importlib
 import io
 import json
 import os
+import secrets
 import zipfile
 
 import numpy as np
@@ -98,10 +99,11 @@ def npz_bytes(arrays: dict) -> bytes:
 
 
 def write_bytes(path, data: bytes, *, fsync: bool = False) -> None:
-    """Write ``data`` to ``path`` atomically: a temporary file beside it (``.NAME.tmpPID``), then
-    a rename, so ``path`` is either absent or whole; ``fsync`` flushes it to the disk first."""
+    """Write ``data`` to ``path`` atomically: a temporary file beside it (``.NAME.tmpPID-RANDOM``),
+    then a rename, so ``path`` is either absent or whole; ``fsync`` flushes it to the disk first."""
     path = os.fspath(path)
-    tmp = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)}.tmp{os.getpid()}")
+    unique = f"{os.getpid()}-{secrets.token_hex(4)}"  # no two writers share one, on one machine or many
+    tmp = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)}.tmp{unique}")
     try:
         with open(tmp, "wb") as f:
             f.write(data)
