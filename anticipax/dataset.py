@@ -369,7 +369,7 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     try:
         if todo and backend == "ray":
             bar = _progress_bar(total, progress)
-            c_s, write_s = _run_ray(out_dir, todo, plan, character, clip, sampler, startle, window_s, chunk_size,
+            c_s, write_s = _run_ray(out_dir, todo, plan, context, sampler, startle, window_s, chunk_size,
                                     ray_address, bool(jax.config.jax_enable_x64), bar, fsync, written)
             compile_s, writing_s = compile_s + c_s, write_s
         elif todo:
@@ -624,7 +624,7 @@ def _ray_task(context: bytes, spec, k, x64, cache_dir):
     return k, blob, hashlib.sha256(blob).hexdigest(), compile_s
 
 
-def _run_ray(out_dir, todo, plan, character, clip, sampler, startle, window_s, chunk_size, address, x64, bar, fsync,
+def _run_ray(out_dir, todo, plan, context, sampler, startle, window_s, chunk_size, address, x64, bar, fsync,
              written):
     try:
         import ray
@@ -634,7 +634,7 @@ def _run_ray(out_dir, todo, plan, character, clip, sampler, startle, window_s, c
 
     if not ray.is_initialized():
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    context = ray.put(_context_bytes(character, clip))
+    context = ray.put(context)  # the archive's bytes, encoded once by generate
     spec = (sampler, startle, window_s, plan, chunk_size)
     # the workers compile with the driver's XLA flags (they are part of the program's identity
     # and of the compilation cache's keys)
@@ -692,8 +692,8 @@ class Dataset:
 
     def _load_context(self):
         if self._context is None:
-            path = os.path.join(self.path, CONTEXT)
-            self._context = (load_tree(path, "dataset-context"), load_tree(path, "dataset-context", "clip"))
+            with open(os.path.join(self.path, CONTEXT), "rb") as f:
+                self._context = _decode_context(f.read())
         return self._context
 
     def arrays(self, name: str) -> np.ndarray:

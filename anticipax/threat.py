@@ -21,7 +21,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import quaternion as quat
 from .ik import safe_normalize
 from .kinematics import fk_transforms
-from .motion import Motion, sample
+from .motion import Motion, halt, sample
 
 __all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "body_capsules", "threat_position",
            "aimed_threat", "aim", "DIRECTIONS", "TARGETS",
@@ -328,8 +328,6 @@ def aim(character, motion: Motion, azimuth_deg, elevation_deg, height_m, speed_m
     pelvis will be ``flight_s`` after ``appear_time_s``, at ``speed_mps``; ``thrown`` (bool or 0/1):
     on a ballistic arc through the same two points. With ``halt_over_s`` the character stops
     travelling when the threat appears, over that many seconds (:func:`anticipax.halt`)."""
-    from .motion import halt
-
     dtype = jnp.result_type(motion.rotations)
     f = lambda x: jnp.asarray(x, dtype)
     t_a, flight, speed = f(appear_time_s), f(flight_s), f(speed_mps)
