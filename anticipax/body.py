@@ -15,7 +15,61 @@ from jaxtyping import Array, Float
 
 from .quaternion import quat_to_matrix_np
 
-__all__ = ["Body", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "shape_inertia", "rest_frame"]
+__all__ = ["Body", "Shapes", "make_shapes", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "shape_inertia", "rest_frame"]
+
+
+SHAPE_KINDS = ("sphere", "capsule", "box")
+
+
+class Shapes(eqx.Module):
+    """Collision shapes, each fixed in the frame of the joint that carries it (``S`` entries).
+
+    Static: ``joint (S,)`` the carrying joint, ``kind (S,)`` ``"sphere"``, ``"capsule"`` or
+    ``"box"``; ``source``. Arrays: ``center_local_m (S, 3)``; ``axis_local (S, 3)`` a capsule's
+    unit axis (zero for others); ``size_m (S, 3)``: a sphere's ``(radius, 0, 0)``, a capsule's
+    ``(radius, half length of its cylinder, 0)``, a box's half extents along the joint frame's axes.
+    """
+
+    center_local_m: Float[Array, "S 3"]
+    axis_local: Float[Array, "S 3"]
+    size_m: Float[Array, "S 3"]
+    joint: tuple[int, ...] = eqx.field(static=True)
+    kind: tuple[str, ...] = eqx.field(static=True)
+    source: str = eqx.field(static=True, default="")
+
+    @property
+    def num_shapes(self) -> int:
+        return len(self.joint)
+
+
+def make_shapes(entries, source: str) -> Shapes:
+    """Shapes from ``(joint, kind, center (3,), size, axis (3,) or None)`` tuples, with sizes as
+    shape files give them: a sphere's ``(radius,)``, a capsule's ``(radius, cylinder length)``, a
+    box's full extents ``(x, y, z)``."""
+    joint, kind, center, axis, size = [], [], [], [], []
+    for j, k, c, sz, ax in entries:
+        sz = np.asarray(sz, float).ravel()
+        if k not in SHAPE_KINDS:
+            raise ValueError(f"{source}: unknown shape kind {k!r}; expected one of {SHAPE_KINDS}")
+        need = {"sphere": 1, "capsule": 2, "box": 3}[k]
+        if sz.size != need or not np.all(np.isfinite(sz)) or np.any(sz < 0) or sz[0] <= 0:
+            raise ValueError(f"{source}: a {k} on joint {j} needs {need} positive size numbers; got {sz.tolist()}")
+        a = np.zeros(3)
+        if k == "capsule":
+            a = np.asarray((0.0, 1.0, 0.0) if ax is None else ax, float)
+            a = a / np.linalg.norm(a)
+        joint.append(int(j))
+        kind.append(k)
+        center.append(np.asarray(c, float))
+        axis.append(a)
+        if k == "sphere":
+            size.append((sz[0], 0.0, 0.0))
+        elif k == "capsule":
+            size.append((sz[0], 0.5 * sz[1], 0.0))
+        else:
+            size.append(tuple(0.5 * sz))
+    return Shapes(np.asarray(center, float).reshape(-1, 3), np.asarray(axis, float).reshape(-1, 3),
+                  np.asarray(size, float).reshape(-1, 3), tuple(joint), tuple(kind), source)
 
 
 class Body(eqx.Module):
@@ -26,7 +80,9 @@ class Body(eqx.Module):
     ``foot_contacts_local_m (2, P, 3)`` sole points of the (left, right) foot in the foot joint's
     frame (heel outer/inner, toe outer/inner); ``head_top_local_m (3,)`` the vertex in the head
     joint's frame; ``hand_tips_local_m (2, 3)`` the finger tips in the hand joints' frames;
-    ``stature_m`` standing height; ``head_radius_m``; ``source`` where the numbers came from.
+    ``stature_m`` standing height; ``head_radius_m``; ``source`` where the numbers came from;
+    ``shapes`` the collision shapes of a character file that has them (else None: the dynamics
+    size them from the skeleton, :func:`anticipax.dynamics.collision_shapes`).
     """
 
     masses_kg: Float[Array, " J"]
@@ -38,6 +94,7 @@ class Body(eqx.Module):
     stature_m: float = eqx.field(static=True)
     head_radius_m: float = eqx.field(static=True)
     source: str = eqx.field(static=True)
+    shapes: Shapes | None = None
 
     @property
     def total_mass_kg(self) -> float:

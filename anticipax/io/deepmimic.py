@@ -20,7 +20,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from ..body import Body, shape_inertia
+from ..body import Body, make_shapes, shape_inertia
 from ..quaternion import slerp_np
 from ..character import Character, JointLimits, make_character
 from ..motion import Motion
@@ -111,8 +111,9 @@ def _body(names, masses, coms, shapes, source) -> tuple[Body, list, list]:
     head_r = float(neck_size[0]) if neck_shape == "sphere" else 0.1
     ep, eo = _end_sites(names, shapes)
     tip = {names[p]: np.asarray(o, float) for p, o in zip(ep, eo)}
+    table = make_shapes([(names.index(n), k, c, sz, None) for n, (k, sz, c) in shapes.items() if k is not None], source)
     body = Body(np.asarray(masses, float), np.asarray(coms, float), inertia, contacts, tip["neck"],
-                np.array([tip["left_wrist"], tip["right_wrist"]]), 0.0, head_r, source)
+                np.array([tip["left_wrist"], tip["right_wrist"]]), 0.0, head_r, source, table)
     return body, ep, eo
 
 
@@ -128,7 +129,8 @@ def _finish(names, parents, offsets, joint_types, hinge_axes, body, end_parents,
     sole = min(float(((pos[rig.feet[s]] + body.foot_contacts_local_m[s]) @ up).min()) for s in range(2))
     top = max(pos[e_p] @ up + np.asarray(e_o) @ up for e_p, e_o in zip(end_parents, end_offsets))
     body = Body(body.masses_kg, body.com_local_m, body.inertia_local, body.foot_contacts_local_m,
-                body.head_top_local_m, body.hand_tips_local_m, float(top - sole), body.head_radius_m, body.source)
+                body.head_top_local_m, body.hand_tips_local_m, float(top - sole), body.head_radius_m, body.source,
+                body.shapes)
     return make_character(skel, rig=rig, body=body, limits=limits, name=name)
 
 
