@@ -23,6 +23,8 @@ from .rules import Anticipation, RuleParams, anticipate, anticipation_poses
 from .sampler import Sampler
 from .threat import Threat, ThreatFeatures, aim, aimed_threat, threat_features
 from . import ik
+from . import dynamics
+from .dynamics import SimParams, SimulatedResponse, to_mjcf
 from .skeleton import Skeleton, make_skeleton
 
 __version__ = "0.1.0"
@@ -36,4 +38,5 @@ __all__ = [
     "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik", "BalanceResult",
     "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com", "plant_feet",
     "aimed_threat", "aim", "cycle", "Dataset", "generate", "load_dataset", "read_generate_config", "Sampler", "halt", "Metrics", "Response", "load_response", "respond", "response_window_s", "Timeline",
+    "dynamics", "SimParams", "SimulatedResponse", "to_mjcf",
 ]

@@ -206,18 +206,54 @@ def _table(rows) -> str:
     return "\n".join([line({c: c for c in cols}), line({c: "-" * width[c] for c in cols}), *map(line, rows)])
 
 
-def _run_responses(character, motion, threats, startle, out_dir, stems) -> list[dict]:
+def _run_responses(character, motion, threats, startle, out_dir, stems, simulate: bool = False) -> list[dict]:
     import jax
 
     fn = _responder(character, motion, startle)
+    sim = jax.jit(lambda r: _simulate(character, motion, r)) if simulate else None
     rows = []
     for (name, th), stem in zip(threats, stems):
         t0 = time.perf_counter()
         r = jax.block_until_ready(fn(th))
         dt = time.perf_counter() - t0
-        rows.append((_row(name, r, f"{dt * 1e3:.0f} ms" if rows else f"{dt:.1f} s (compile)"),
-                     _write(out_dir, stem, character, motion, r)))
+        files = _write(out_dir, stem, character, motion, r)
+        if sim is not None:
+            t1 = time.perf_counter()
+            s = jax.block_until_ready(sim(r))
+            print(f"simulated the impact of {name} in {time.perf_counter() - t1:.1f} s", flush=True)
+            files += _write_simulated(out_dir, stem, character, s)
+        rows.append((_row(name, r, f"{dt * 1e3:.0f} ms" if rows else f"{dt:.1f} s (compile)"), files))
     return rows
+
+
+def _simulate(character, motion, response):
+    from anticipax.dynamics import simulate
+
+    return simulate(character, motion, response)
+
+
+def _write_simulated(out_dir, stem, character, s) -> list[str]:
+    """``STEM_simulated.bvh`` (the whole motion with the impact simulated) and ``STEM_impact.json``."""
+    import json
+
+    import numpy as np
+
+    import anticipax as ax
+
+    bvh = os.path.join(out_dir, f"{stem}_simulated.bvh")
+    js = os.path.join(out_dir, f"{stem}_impact.json")
+    ax.save_bvh(bvh, character, s.motion)
+    hit = bool(np.isfinite(float(s.hit_time_s)))
+    ft = s.motion.frame_time_s
+    doc = {"hit": hit, "hit_time_s": float(s.hit_time_s) if hit else None,
+           "impulse_ns": [float(x) for x in s.impulse_ns], "ball_end_mps": [float(x) for x in s.ball_end_mps],
+           "start_s": int(s.start_frame) * ft, "reentry_s": int(s.reentry_frame) * ft,
+           "clip_frame": int(s.clip_frame), "match_error": float(s.match_error)}
+    tmp = js + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=2)
+    os.replace(tmp, js)
+    return [bvh, js]
 
 
 def cmd_demo(args) -> int:
@@ -340,7 +376,8 @@ def cmd_respond(args) -> int:
     if not 0.0 <= appear < clip.duration_s:
         raise ValueError(f"{where}: appear_time {appear} s is outside the clip (0 to {clip.duration_s:.2f} s)")
     threat = _threat_from_spec(spec, where, character, clip)
-    done = _run_responses(character, clip, [("threat", threat)], not args.no_startle, args.out, ["response"])
+    done = _run_responses(character, clip, [("threat", threat)], not args.no_startle, args.out, ["response"],
+                          simulate=args.simulate)
     print(_table([r for r, _ in done]))
     print("wrote " + ", ".join(done[0][1]))
     return 0
@@ -396,6 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--elevation", type=float, help="degrees above the horizontal it comes from (default 0)")
     r.add_argument("--thrown", action="store_true", help="a ballistic arc instead of a straight line")
     r.add_argument("--no-startle", action="store_true", help="leave out the startle pose")
+    r.add_argument("--simulate", action="store_true",
+                   help="also simulate the impact: response_simulated.bvh (the whole motion) and response_impact.json")
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
     r.set_defaults(func=cmd_respond)
     g = sub.add_parser("generate", help="a dataset of responses to sampled threats (sharded, resumable)")

@@ -176,14 +176,32 @@ def _predicted_shift(character, pose: Pose, support: Support, target_xz, fractio
 
 
 def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
-            window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
+            window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12,
+            simulate: bool = False, sim_params=None, sim_window_s: float = 0.6, blend_s: float = 0.4):
     """The response of ``character`` playing ``motion`` to ``threat`` (see the module docstring
     and :mod:`anticipax.timeline` for the phases).
 
     ``startle``: include the startle pose (if there is time). ``window_s``: the response window
     (static; see :func:`window_frames`), needed when ``params`` are traced. ``solver`` and
     ``max_steps`` go to the per-frame balance. One threat: batch with ``jax.vmap``.
+
+    ``simulate``: take the impact physically (:func:`anticipax.dynamics.simulate`, with
+    ``sim_params``, a :class:`~anticipax.dynamics.SimParams`): the result is then a
+    :class:`~anticipax.dynamics.SimulatedResponse` whose ``motion`` is the whole motion (clip,
+    anticipation, impact, recovery over ``sim_window_s`` after contact, a ``blend_s`` blend, clip)
+    and whose ``kinematic`` is the Response.
     """
+    response = _respond(character, motion, threat, params, startle=startle, window_s=window_s, solver=solver,
+                        max_steps=max_steps)
+    if not simulate:
+        return response
+    from .dynamics import simulate as _simulate
+
+    return _simulate(character, motion, response, sim_params, window_s=sim_window_s, blend_s=blend_s)
+
+
+def _respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
+             window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
     W = window_frames(motion, params, window_s)
     params = RuleParams() if params is None else params
     T = motion.num_frames

@@ -13,7 +13,9 @@ from conftest import run_cli as run, shared_path
 def test_demo_and_respond_end_to_end(demo_run):
     """``anticipax demo`` responds to three threats and writes BVH, archive, metrics and pictures
     for each; ``anticipax respond`` does one from a JSON file and one from the shorthand flags (the
-    compiled response comes from the demo's persistent cache)."""
+    compiled response comes from the demo's persistent cache), that one with ``--simulate``: its
+    simulated BVH is the kinematic response up to the simulation's start, and the ball is pushed
+    back."""
     tmp_path, r = demo_run
     assert r.returncode == 0, r.stderr
     assert "humanoid3d" in r.stdout and "ball at the head, front-left" in r.stdout and "min margin cm" in r.stdout
@@ -36,8 +38,16 @@ def test_demo_and_respond_end_to_end(demo_run):
     r = run("respond", "--threat", str(tmp_path / "threat.json"), "--out", str(tmp_path / "a"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     r = run("respond", "--direction", "front-left", "--target", "head", "--speed", "8", "--size", "0.11",
-            "--object-mass", "0.45", "--flight", "0.5", "--out", str(tmp_path / "b"), cwd=tmp_path)
+            "--object-mass", "0.45", "--flight", "0.5", "--simulate", "--out", str(tmp_path / "b"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    impact = json.loads((tmp_path / "b" / "response_impact.json").read_text())
+    assert impact["hit"] and impact["start_s"] < impact["hit_time_s"] < impact["reentry_s"]
+    c2, sim = ax.load_bvh(tmp_path / "b" / "response_simulated.bvh")
+    c3, kin = ax.load_bvh(tmp_path / "b" / "response.bvh")
+    assert sim.num_frames == kin.num_frames
+    start = int(round(impact["start_s"] / sim.frame_time_s))
+    np.testing.assert_allclose(np.asarray(ax.fk(c2, sim))[:start], np.asarray(ax.fk(c3, kin))[:start], atol=1e-5)
+    assert not np.allclose(np.asarray(ax.fk(c2, sim))[start + 5], np.asarray(ax.fk(c3, kin))[start + 5], atol=1e-3)
     a = ax.load_response(tmp_path / "a" / "response.npz")
     b = ax.load_response(tmp_path / "b" / "response.npz")
     d0 = ax.load_response(tmp_path / "demo" / "response_0.npz")

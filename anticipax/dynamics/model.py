@@ -119,6 +119,27 @@ class Tables:
         self.dof_kind = np.array([0 if (joint_types[j] == "free" and k - _first(dof_joint, j) < 3) else 1
                                   for k, j in enumerate(dj)], int)  # 0 translation, 1 rotation
         self.dof_local = np.array([k - _first(dof_joint, j) for k, j in enumerate(dj)], int)
+        # the DOF tree: each DOF's parent DOF (the previous DOF of its joint, else the last DOF of
+        # the nearest ancestor joint that has any; -1 at the root) and its chain of ancestors
+        last, lam = {}, []
+        for k, j in enumerate(dof_joint):
+            if k > 0 and dof_joint[k - 1] == j:
+                lam.append(k - 1)
+            else:
+                a = parents[j]
+                while a >= 0 and a not in last:
+                    a = parents[a]
+                lam.append(last[a] if a >= 0 else -1)
+            last[j] = k
+        self.dof_tree_parent = tuple(lam)
+        chains = []
+        for k in range(V):
+            chain, i = [], lam[k]
+            while i != -1:
+                chain.append(i)
+                i = lam[i]
+            chains.append(tuple(chain))
+        self.dof_ancestors = tuple(chains)
 
 
 def _first(dof_joint, j):

@@ -11,7 +11,8 @@ sequential walk down the tree (the only walk is the forward kinematics, level by
 - bias accelerations ``a_b = a_g + sum_k A[b, k] (v_par(k) x S_k qd_k)`` (the axis of a joint moves
   with the body it hangs from; ``a_g`` is gravity as an upward base acceleration);
 - ``C = S^T sum_b A[b] (I_b a_b + v_b x* I_b v_b)`` (recursive Newton-Euler at ``qdd = 0``);
-- ``M_kl = S_k^T Ic(deeper of k, l) S_l`` with composite inertias ``Ic`` (CRBA), solved by Cholesky.
+- ``M_kl = S_k^T Ic(deeper of k, l) S_l`` with composite inertias ``Ic`` (CRBA), solved by the
+  tree-sparse ``L^T L`` factorisation (:func:`tree_solve`).
 
 Joint damping is integrated implicitly (``(M + dt D) qdd = f``, as MuJoCo's Euler integrator does),
 and the step is semi-implicit Euler: velocities first, then positions with the new velocities,
@@ -19,6 +20,8 @@ quaternions through the exponential map in the child's frame (MuJoCo's ``mj_inte
 """
 
 from __future__ import annotations
+
+import functools
 
 import equinox as eqx
 import jax
@@ -32,7 +35,8 @@ from ..motion import Pose
 from .model import Model
 
 __all__ = ["SimParams", "SimState", "Ball", "Forces", "step", "rollout", "initial_state", "mass_matrix", "bias_forces",
-           "joint_frames", "local_pose", "spatial_inertias", "momentum", "energy", "integrate_positions", "no_ball",
+           "joint_frames", "tree_solve", "local_pose", "spatial_inertias", "momentum", "energy", "integrate_positions", "no_ball",
+           "local_rates",
            "DEFAULT_DT_S"]
 
 #: The integrator's default time step (s): 600 Hz, 20 steps per 30 Hz clip frame.
@@ -222,17 +226,21 @@ def _kinematics(model: Model, q, qd, welded_rotations=None) -> _Kin:
     return _Kin(qw, pw, S, I, c, V)
 
 
-def _mass_matrix(model: Model, k: _Kin):
+def _mass_matrix(model: Model, k: _Kin, extra=None):
+    """CRBA; ``extra (J, 6, 6)`` is added to the bodies' inertias (the implicit contact damping)."""
     tb = model.tables
     dj = np.asarray(model.dof_joint, int)
-    Icomp = jnp.einsum("ab,bij->aij", jnp.asarray(tb.descendant, k.I.dtype), k.I)
+    I = k.I if extra is None else k.I + extra
+    Icomp = jnp.einsum("ab,bij->aij", jnp.asarray(tb.descendant, k.I.dtype), I)
     Q = jnp.einsum("kij,kj->ki", Icomp[dj], k.S)
     R = Q @ k.S.T  # R[k, l] = S_l . Ic(joint k) S_k
     M = jnp.where(tb.dof_dof, R, 0.0) + jnp.where(tb.dof_dof.T & ~tb.same, R.T, 0.0)
     return M + jnp.diag(jnp.asarray(model.armature, M.dtype))
 
 
-def _bias(model: Model, k: _Kin, qd, gravity):
+def _bias(model: Model, k: _Kin, qd, gravity, f_ext=None):
+    """RNEA at ``qdd = 0``, less the generalized forces of the bodies' external spatial forces
+    ``f_ext (J, 6)`` (about the origin)."""
     tb = model.tables
     dtype = qd.dtype
     Sq = k.S * qd[:, None]
@@ -246,7 +254,68 @@ def _bias(model: Model, k: _Kin, qd, gravity):
     acc = A @ c + a_g[None]
     h = jnp.einsum("jab,jb->ja", k.I, k.V)
     F = jnp.einsum("jab,jb->ja", k.I, acc) + _cross_force(k.V, h)
+    if f_ext is not None:
+        F = F - f_ext
     return jnp.sum(A * (F @ k.S.T), axis=0)
+
+
+def tree_solve(model: Model, M, b):
+    """``M^{-1} b`` for a mass matrix with the sparsity of the model's tree (entry ``k, l`` nonzero
+    only where one DOF is above the other), by the sparse ``L^T L`` factorisation of Featherstone
+    (2008, sec. 6.5): ``sum over DOFs of depth^2`` operations instead of the dense ``n^3 / 3``,
+    unrolled over the static tree (on humanoid3d, 1.5 us per system at batch 1024 against 6.6 us
+    for ``cho_factor`` + ``cho_solve``, for about 4.6 s more compile time). Its derivative is
+    the solve's own (``db = M^{-1} dx``, ``dM = -db x^T``), not the unrolled steps'."""
+    return _tree_solve(model.tables.dof_ancestors, M, b)
+
+
+def _ltl_solve(anc, M, b):
+    n = len(anc)
+    H = {}
+    for k in range(n):
+        H[k, k] = M[k, k]
+        for i in anc[k]:
+            H[k, i] = M[k, i]
+    for k in reversed(range(n)):
+        H[k, k] = jnp.sqrt(H[k, k])
+        for i in anc[k]:
+            H[k, i] = H[k, i] / H[k, k]
+        for i in anc[k]:
+            for j in (i,) + anc[i]:
+                H[i, j] = H[i, j] - H[k, i] * H[k, j]
+    x = [b[k] for k in range(n)]
+    for k in reversed(range(n)):  # L^T y = b
+        x[k] = x[k] / H[k, k]
+        for i in anc[k]:
+            x[i] = x[i] - H[k, i] * x[k]
+    for k in range(n):  # L x = y
+        for i in anc[k]:
+            x[k] = x[k] - H[k, i] * x[i]
+        x[k] = x[k] / H[k, k]
+    return jnp.stack(x)
+
+
+def _tree_solve(anc, M, b):
+    return _tree_solve_vjp(anc, M, b)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _tree_solve_vjp(anc, M, b):
+    return _ltl_solve(anc, M, b)
+
+
+def _tree_solve_fwd(anc, M, b):
+    x = _ltl_solve(anc, M, b)
+    return x, (M, x)
+
+
+def _tree_solve_bwd(anc, res, x_bar):
+    M, x = res
+    b_bar = _ltl_solve(anc, M, x_bar)  # M is symmetric
+    return -jnp.outer(b_bar, x), b_bar
+
+
+_tree_solve_vjp.defvjp(_tree_solve_fwd, _tree_solve_bwd)
 
 
 def mass_matrix(model: Model, q):
@@ -292,22 +361,23 @@ def integrate_positions(model: Model, q, qd, dt):
 
 # --- contact -------------------------------------------------------------------------------------
 
+def local_rates(q0, q1, dt):
+    """Angular velocities in the child's frame ``(..., 3)`` that turn local rotations ``q0`` into
+    ``q1`` in ``dt`` seconds."""
+    return quat.to_rotvec(quat.multiply(quat.conjugate(q0), q1)) / dt
+
+
 def _point_velocity(V, x):
     """Velocity of world points ``x`` on bodies of spatial velocity ``V`` (about the origin)."""
     return V[..., 3:] + jnp.cross(V[..., :3], x)
 
 
-def _safe_norm(x):
-    sq = jnp.sum(x * x, -1)
-    ok = sq > 1e-24
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
-def _generalized(model: Model, k: _Kin, joints, x, f):
-    """Generalized forces ``(nv,)`` of world forces ``f (N, 3)`` at points ``x (N, 3)`` on ``joints``."""
-    F = jnp.concatenate([jnp.cross(x, f), f], -1)
-    A = jnp.asarray(model.tables.body_dof, f.dtype)[np.asarray(joints, int)]
-    return jnp.sum(A * (F @ k.S.T), axis=0)
+def _on_bodies(model: Model, joints, x, f, dtype):
+    """Spatial forces ``(J, 6)`` about the origin on the bodies of world forces ``f (N, 3)`` at
+    points ``x (N, 3)`` carried by ``joints (N,)`` (a constant 0/1 matrix sums them by body)."""
+    onehot = np.zeros((model.num_joints, len(joints)))
+    onehot[np.asarray(joints, int), np.arange(len(joints))] = 1.0
+    return jnp.asarray(onehot, dtype) @ jnp.concatenate([jnp.cross(x, f), f], -1)
 
 
 def _ground(model: Model, p: SimParams, k: _Kin, anchor):
@@ -328,7 +398,7 @@ def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     touching = depth > 0
     flat = jnp.array([[1.0, 0.0, 1.0]], dtype)
     trial = -(p.ground_stiffness_npm * (x - anchor) + p.friction_damping_nspm * v) * flat
-    mag = _safe_norm(trial)
+    mag = quat._safe_norm(trial)
     cap = p.friction * fn
     slipping = mag > cap
     scale = jnp.where(slipping, cap / jnp.where(mag > 0, mag, 1.0), 1.0)
@@ -338,12 +408,16 @@ def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     new_anchor = jnp.where(touching[:, None], jnp.where(slipping[:, None], x + ft / p.ground_stiffness_npm, anchor), x)
     new_anchor = new_anchor * flat
     force = ft + fn[:, None] * jnp.array([[0.0, 1.0, 0.0]], dtype)
-    # vertical velocity rows: v_y = J_y qd, J_y[p, k] = A[b(p), k] (S_lin + S_ang x x_p)_y
-    A = jnp.asarray(model.tables.body_dof, dtype)[pj]
-    S_ang, S_lin = k.S[:, :3], k.S[:, 3:]
-    Jy = A * (S_lin[None, :, 1] + S_ang[None, :, 2] * x[:, None, 0] - S_ang[None, :, 0] * x[:, None, 2])
+    # the normal damping, implicit: a point's vertical velocity is v_y = (A[b] S) . w with the
+    # spatial vector w = [x cross e_y; e_y], so dt sum_p c J_y^T J_y is the CRBA of the extra body
+    # "inertias" dt sum_{p on b} c w w^T
+    e_y = jnp.broadcast_to(jnp.array([[0.0, 1.0, 0.0]], dtype), x.shape)
+    w = jnp.concatenate([jnp.cross(x, e_y), e_y], -1)
     c = jnp.where(active, p.ground_damping_nspm, 0.0)
-    return force, x, fn, new_anchor, Jy, c
+    onehot = np.zeros((model.num_joints, len(pj)))
+    onehot[pj, np.arange(len(pj))] = 1.0
+    W = (jnp.asarray(onehot, dtype) @ (c[:, None] * (w[:, :, None] * w[:, None, :]).reshape(-1, 36))).reshape(-1, 6, 6)
+    return force, x, fn, new_anchor, p.dt_s * W
 
 
 def _closest_on_shapes(model: Model, k: _Kin, b):
@@ -374,7 +448,7 @@ def _ball_contact(model: Model, p: SimParams, k: _Kin, ball: Ball, bpos, bvel):
     dtype = bpos.dtype
     cp, rs = _closest_on_shapes(model, k, bpos)
     d_vec = bpos[None] - cp
-    d = _safe_norm(d_vec)
+    d = quat._safe_norm(d_vec)
     n = d_vec / jnp.maximum(d, 1e-9)[:, None]
     depth = ball.radius_m + rs - d
     x = cp + n * rs[:, None]
@@ -387,7 +461,7 @@ def _ball_contact(model: Model, p: SimParams, k: _Kin, ball: Ball, bpos, bvel):
     touching = depth > 0
     fn = jnp.where(touching, jnp.maximum(p.ball_stiffness_npm * depth - c * vn, 0.0), 0.0)
     vt = v_rel - vn[:, None] * n
-    vt_n = _safe_norm(vt)
+    vt_n = quat._safe_norm(vt)
     # Coulomb friction, capped so it cannot reverse the sliding in one step (a stiff viscous limit)
     ft_mag = jnp.minimum(p.ball_friction * fn, 0.5 * ball.mass_kg / p.dt_s * vt_n)
     ft = -ft_mag[:, None] * vt / jnp.maximum(vt_n, 1e-9)[:, None]
@@ -491,27 +565,24 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
     params, ball = _cast(params, dtype), _cast(ball, dtype)
     q, qd = state.q, state.qd
     k = _kinematics(model, q, qd, target_q)
-    M = _mass_matrix(model, k)
-    C = _bias(model, k, qd, params.gravity_mps2)
     scale = _gain_scale(params, state.t_s, state.hit_time_s)
     tau_pd, tau_lim, implicit = _pd(model, params, q, qd, target_q, target_w, scale)
     damping = jnp.asarray(model.damping, dtype)
-    f = tau_pd + tau_lim - C - damping * qd
     bvel = state.ball_vel_mps
     if contact:
-        g_force, g_x, g_n, anchor, Jy, c_imp = _ground(model, params, k, state.anchor_m)
-        f = f + _generalized(model, k, model.point_joint, g_x, g_force)
-        implicit_matrix = dt * (Jy * c_imp[:, None]).T @ Jy
+        g_force, g_x, g_n, anchor, W = _ground(model, params, k, state.anchor_m)
         f_ball, b_x, f_bg, hit = _ball_contact(model, params, k, ball, state.ball_pos_m, bvel)
-        f = f - _generalized(model, k, model.shapes.joint, b_x, f_ball)
+        f_ext = (_on_bodies(model, model.point_joint, g_x, g_force, dtype)
+                 - _on_bodies(model, model.shapes.joint, b_x, f_ball, dtype))
         on_ball = jnp.sum(f_ball, 0)
     else:
-        anchor, g_n = state.anchor_m, jnp.zeros(len(model.point_joint), dtype)
+        anchor, g_n, f_ext, W = state.anchor_m, jnp.zeros(len(model.point_joint), dtype), None, None
         on_ball, f_bg, hit = jnp.zeros(3, dtype), jnp.zeros(3, dtype), jnp.asarray(False)
-        implicit_matrix = 0.0
-    Md = M + jnp.diag(dt * damping + implicit) + implicit_matrix
-    chol = jax.scipy.linalg.cho_factor(Md, lower=True)
-    qdd = jax.scipy.linalg.cho_solve(chol, f)
+    M = _mass_matrix(model, k, W)
+    C = _bias(model, k, qd, params.gravity_mps2, f_ext)
+    f = tau_pd + tau_lim - C - damping * qd
+    Md = M + jnp.diag(dt * damping + implicit)
+    qdd = tree_solve(model, Md, f)
     qd_new = qd + dt * qdd
     q_new = integrate_positions(model, q, qd_new, dt)
     g_ball = jnp.array([0.0, -1.0, 0.0], dtype) * params.gravity_mps2 * ball.gravity
@@ -532,8 +603,7 @@ def rollout(model: Model, params: SimParams, state: SimState, target_q, target_w
     dtype = state.q.dtype
     target_q = jnp.asarray(target_q, dtype)
     if target_w is None:
-        nxt = jnp.concatenate([target_q[1:], target_q[-1:]], 0)
-        target_w = quat.to_rotvec(quat.multiply(quat.conjugate(target_q), nxt)) / params.dt_s
+        target_w = local_rates(target_q, jnp.concatenate([target_q[1:], target_q[-1:]], 0), params.dt_s)
     ball = no_ball(dtype) if ball is None else ball
 
     def body(s, xs):
