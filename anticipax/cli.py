@@ -227,9 +227,10 @@ def _run_responses(character, motion, threats, startle, out_dir, stems, simulate
 
 
 def _simulate(character, motion, response):
-    from anticipax.dynamics import simulate
+    from anticipax.dynamics import SimParams, simulate
 
-    return simulate(character, motion, response)
+    # one response at a time: the dense solve compiles faster and runs faster unbatched
+    return simulate(character, motion, response, SimParams(solver="cholesky"))
 
 
 def _write_simulated(out_dir, stem, character, s) -> list[str]:

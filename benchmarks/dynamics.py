@@ -60,7 +60,7 @@ def main() -> None:
     ball = dyn.Ball(jnp.asarray(0.1, dtype), jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype))
     base = dyn.initial_state(model, jnp.asarray(q0, dtype))
 
-    def run(heights):
+    def run(heights, params=params):
         def one(h):
             st = eqx.tree_at(lambda s: (s.ball_pos_m, s.ball_vel_mps), base,
                              (jnp.stack([jnp.asarray(0.6, dtype), h, jnp.asarray(0.0, dtype)]), jnp.asarray([-8.0, 0.0, 0.0], dtype)))
@@ -121,6 +121,12 @@ def main() -> None:
         row = {"engine": "anticipax", "batch": B, "compile s": f"{t_c:.1f}", "run ms": f"{t_r * 1e3:,.1f}",
                "steps/s": f"{ours:,.0f}", "vs MuJoCo": f"{ours / mj_rate:.2f}x"}
         rows.append(row)
+        if B == 1:  # one character: the dense solve (SimParams.solver)
+            dense = dyn.SimParams(solver="cholesky")
+            t_c1, t_r1 = time_compiled(jax.jit(lambda h: run(h, dense)), heights, repeats=3, min_time=0.5)
+            rows.append({"engine": "anticipax, solver=cholesky", "batch": B, "compile s": f"{t_c1:.1f}",
+                         "run ms": f"{t_r1 * 1e3:,.1f}", "steps/s": f"{B * n / t_r1:,.0f}",
+                         "vs MuJoCo": f"{B * n / t_r1 / mj_rate:.2f}x"})
         rows.append({"engine": "MuJoCo C (rollout, 2 threads)", "batch": B, "compile s": "-",
                      "run ms": f"{t_mj * 1e3:,.1f}", "steps/s": f"{mj_rate:,.0f}", "vs MuJoCo": "1.00x"})
         if mjx_ok and B in mjx_batches:

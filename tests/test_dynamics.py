@@ -107,14 +107,19 @@ def test_bad_arguments_are_named(humanoid):
         dyn.make_model(character, armature_kgm2=-1.0)
     with pytest.raises(ValueError, match="dt_s"):
         dyn.SimParams(dt_s=0.5)
+    with pytest.raises(ValueError, match="solver must be one of"):
+        dyn.SimParams(solver="lu")
 
 
 def test_mass_matrix_and_bias_forces_match_mujoco(humanoid, rng):
+    """M and C equal MuJoCo's (mj_fullM, qfrc_bias) to 1e-10 of their size in random states, and
+    the tree-sparse solve of M x = C equals LAPACK's to 1e-9."""
     character, _, model = humanoid
     mm, md = _mj(dyn.to_mjcf(character, limits=False, ground=False))
     qi, vi = dyn.mujoco_indices(model, mm)
     M_fn = jax.jit(lambda q: dyn.mass_matrix(model, q))
     C_fn = jax.jit(lambda q, qd: dyn.bias_forces(model, q, qd))
+    solve = jax.jit(lambda M, b: physics.tree_solve(model, M, b))
     for _ in range(4):
         q, qd = _random_q(model, rng, spread=0.6), rng.normal(size=model.nv)
         dyn.to_mujoco_state(model, mm, md, q, qd)
@@ -125,6 +130,9 @@ def test_mass_matrix_and_bias_forces_match_mujoco(humanoid, rng):
         np.testing.assert_allclose(M, M_mj[np.ix_(vi, vi)], atol=1e-10 * np.abs(M).max())
         C = np.asarray(C_fn(jnp.asarray(q), jnp.asarray(qd)))
         np.testing.assert_allclose(C, md.qfrc_bias[vi], atol=1e-10 * np.abs(C).max())
+        # the tree-sparse solve against LAPACK on the same matrix
+        x = np.asarray(solve(jnp.asarray(M), jnp.asarray(C)))
+        np.testing.assert_allclose(x, np.linalg.solve(M, C), rtol=1e-9, atol=1e-9 * np.abs(x).max())
 
 
 def _mj_rollout(model, mm, md, n):
@@ -136,7 +144,7 @@ def _mj_rollout(model, mm, md, n):
 
 
 def test_free_flight_matches_mujoco_and_conserves_momentum(humanoid, rng):
-    """1 s of tumbling without gravity or contact: joint trajectories agree with MuJoCo to 1e-7,
+    """1 s of tumbling without gravity or contact (the dense solver): joint trajectories agree with MuJoCo to 1e-7,
     and linear and angular momentum stay within 0.5 % of their size in both (semi-implicit Euler
     in joint coordinates conserves them only to O(dt): 0.2 % here)."""
     character, _, model = humanoid
@@ -145,7 +153,7 @@ def test_free_flight_matches_mujoco_and_conserves_momentum(humanoid, rng):
     dyn.to_mujoco_state(model, mm, md, q0, qd0)
     n = int(round(1.0 / DT))
     q_mj, qd_mj = _mj_rollout(model, mm, md, n)
-    params = dyn.SimParams(stiffness_per_s2=0.0, limit_stiffness=0.0, gravity_mps2=0.0)
+    params = dyn.SimParams(stiffness_per_s2=0.0, limit_stiffness=0.0, gravity_mps2=0.0, solver="cholesky")
     tq, tw = _hold(model, q0, n)
     _, traj = jax.jit(lambda s: dyn.rollout(model, params, s, tq, tw, contact=False))(
         dyn.initial_state(model, jnp.asarray(q0), jnp.asarray(qd0)))

@@ -35,12 +35,19 @@ from ..motion import Pose
 from .model import Model
 
 __all__ = ["SimParams", "SimState", "Ball", "Forces", "step", "rollout", "initial_state", "mass_matrix", "bias_forces",
-           "joint_frames", "tree_solve", "local_pose", "spatial_inertias", "momentum", "energy", "integrate_positions", "no_ball",
+           "joint_frames", "tree_solve", "SOLVERS", "local_pose", "spatial_inertias", "momentum", "energy", "integrate_positions", "no_ball",
            "local_rates",
            "DEFAULT_DT_S"]
 
 #: The integrator's default time step (s): 600 Hz, 20 steps per 30 Hz clip frame.
 DEFAULT_DT_S = 1.0 / 600.0
+
+
+#: The linear solves of a step: ``"tree"``, the tree-sparse factorisation (:func:`tree_solve`; the
+#: fastest in batches: 1.1-1.5 us per system at batch 1024, against 6.6 for Cholesky, but a long
+#: chain of tiny operations for one system, 200 us, and about 5 s more compile time), or
+#: ``"cholesky"`` (dense; for one character at a time).
+SOLVERS = ("tree", "cholesky")
 
 
 class SimParams(eqx.Module):
@@ -76,10 +83,13 @@ class SimParams(eqx.Module):
     ball_friction: Float[Array, ""] = eqx.field(default=0.3, converter=jnp.asarray)
     gravity_mps2: Float[Array, ""] = eqx.field(default=9.81, converter=jnp.asarray)
     dt_s: float = eqx.field(static=True, default=DEFAULT_DT_S)
+    solver: str = eqx.field(static=True, default="tree")
 
     def __check_init__(self):
         if not (isinstance(self.dt_s, float) and 0 < self.dt_s <= 0.02):
             raise ValueError(f"SimParams.dt_s must be a time step in seconds in (0, 0.02]; got {self.dt_s!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"SimParams.solver must be one of {SOLVERS}; got {self.solver!r}")
 
 
 class Ball(eqx.Module):
@@ -582,7 +592,10 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
     C = _bias(model, k, qd, params.gravity_mps2, f_ext)
     f = tau_pd + tau_lim - C - damping * qd
     Md = M + jnp.diag(dt * damping + implicit)
-    qdd = tree_solve(model, Md, f)
+    if params.solver == "tree":
+        qdd = tree_solve(model, Md, f)
+    else:
+        qdd = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(Md, lower=True), f)
     qd_new = qd + dt * qdd
     q_new = integrate_positions(model, q, qd_new, dt)
     g_ball = jnp.array([0.0, -1.0, 0.0], dtype) * params.gravity_mps2 * ball.gravity
