@@ -374,3 +374,43 @@ def test_gradients_through_240_steps_match_finite_differences(humanoid):
         e[i] = 1e-4 * scale[i] * 100
         fd[i] = (float(f(theta + e)) - float(f(theta - e))) / (2 * e[i])
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(g).max())
+
+
+def test_an_archive_from_before_shapes_loads_and_still_simulates(humanoid, tmp_path):
+    """A character archived before ``Body.shapes`` existed loads with ``shapes=None``; its model
+    then takes capsules sized from the skeleton and boxes under the soles (same mass)."""
+    import json
+
+    from anticipax.io.archive import encode_tree, load_tree, write_npz
+
+    character, _, _ = humanoid
+    arrays = encode_tree(character, "character")
+    meta = json.loads(str(arrays["__tree__"]))
+    del meta["tree"]["fields"]["body"]["fields"]["shapes"]
+    arrays = {k: v for k, v in arrays.items() if not k.startswith("body/shapes")}
+    arrays["__tree__"] = np.asarray(json.dumps(meta))
+    write_npz(tmp_path / "old.npz", arrays)
+    old = load_tree(tmp_path / "old.npz", "character")
+    assert old.body.shapes is None
+    model = dyn.make_model(old)
+    assert model.shapes.source == dyn.model.SHAPE_SOURCE_SKELETON
+    assert set(model.shapes.kind) == {"capsule", "box"} and model.total_mass_kg == pytest.approx(45.0)
+
+
+def test_a_cmu_character_models_and_exports(cmu_walk):
+    """The 101-joint CMU/iClone rig: its fingers, toes and helper bones are welded (72 degrees of
+    freedom), it gets skeleton-sized shapes, and its mass matrix at a pose of the clip equals
+    MuJoCo's on the export to 1e-9 relative (its massless moving bodies carry a nanogram there)."""
+    character, motion = cmu_walk
+    model = dyn.make_model(character)
+    assert model.nv == 72 and model.total_mass_kg == pytest.approx(70.0)
+    assert model.shapes.source == dyn.model.SHAPE_SOURCE_SKELETON
+    mm, md = _mj(dyn.to_mjcf(character, limits=False, ground=False))
+    q = np.asarray(dyn.pose_to_q(model, ax.motion.sample(motion, 0.5)))
+    dyn.to_mujoco_state(model, mm, md, q, np.zeros(model.nv))
+    mujoco.mj_forward(mm, md)
+    M_mj = np.zeros((mm.nv, mm.nv))
+    mujoco.mj_fullM(mm, md, M_mj)
+    _, vi = dyn.mujoco_indices(model, mm)
+    M = np.asarray(dyn.mass_matrix(model, jnp.asarray(q)))
+    np.testing.assert_allclose(M, M_mj[np.ix_(vi, vi)], atol=1e-9 * np.abs(M).max())

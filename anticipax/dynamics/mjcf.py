@@ -5,7 +5,8 @@ The exported model is the integrator's model: the same joints (welded ones have 
 COMs, full inertias, armature, damping, collision shapes and time step, with Y up (gravity along
 -Y, the ground plane's normal +Y), MuJoCo's Euler integrator (semi-implicit, damping implicit, as
 :func:`anticipax.dynamics.step`). Body shapes collide with the ground and the ball, not with each
-other. Joint limits are written when ``limits`` is set (a ball joint's as a cone of its largest
+other; a massless moving body gets a nanogram (:data:`TINY_MASS_KG`), which MuJoCo requires. Joint
+limits are written when ``limits`` is set (a ball joint's as a cone of its largest
 rotation-vector limit). There are no actuators: drive it with ``qfrc_applied``.
 """
 
@@ -18,6 +19,10 @@ from .model import Model, make_model
 from .physics import DEFAULT_DT_S
 
 __all__ = ["to_mjcf", "mujoco_indices", "to_mujoco_state", "from_mujoco_state"]
+
+
+#: The mass written for a massless moving body (MuJoCo requires one); kg.
+TINY_MASS_KG = 1e-9
 
 
 def _f(x) -> str:
@@ -80,6 +85,10 @@ def to_mjcf(character, *, dt_s: float = DEFAULT_DT_S, gravity_mps2: float = 9.81
             I = inertia[j]
             full = (I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2])
             out.append(f'{pad}  <inertial pos="{_f(com[j])}" mass="{mass[j]:.10g}" fullinertia="{_f(full)}"/>')
+        elif t != "fixed":
+            # MuJoCo refuses a massless body that moves (a rig's helper root, a massless clavicle):
+            # a nanogram, with negligible inertia, stands in for nothing
+            out.append(f'{pad}  <inertial pos="0 0 0" mass="{TINY_MASS_KG:g}" diaginertia="1e-12 1e-12 1e-12"/>')
         for s, (sj, kind) in enumerate(zip(sh.joint, sh.kind)):
             if sj != j:
                 continue

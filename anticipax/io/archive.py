@@ -165,10 +165,15 @@ def _decode(path, node, data):
         return data[key]
     cls = _class(path, node["class"])
     obj = object.__new__(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    names = set(fields)
     given = set(node["fields"]) | set(node["static"])
-    if names != given:
+    # an archive from before a field with a default existed (Body.shapes) takes the default
+    missing = {k for k in names - given if fields[k].default is not dataclasses.MISSING}
+    if names - missing != given:
         raise ArchiveError(path, f"{node['class']} has fields {sorted(names)}, the archive {sorted(given)}")
+    for k in missing:
+        object.__setattr__(obj, k, fields[k].default)
     for k, v in node["static"].items():
         object.__setattr__(obj, k, _tuples(v))
     for k, v in node["fields"].items():
