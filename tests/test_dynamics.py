@@ -58,10 +58,7 @@ def _random_q(model, rng, height=1.0, spread=0.4):
 
 def _lowest_jax(model, q):
     """Height of the lowest point of the collision shapes' contact spheres."""
-    k = physics._kinematics(model, q, jnp.zeros(model.nv, q.dtype))
-    pj = np.asarray(model.point_joint)
-    x = k.pw[pj] + ax.quaternion.rotate(k.qw[pj], jnp.asarray(model.point_local_m, q.dtype))
-    return jnp.min(x[:, 1] - jnp.asarray(model.point_radius_m, q.dtype))
+    return jnp.min(physics.lowest_points(model, q))
 
 
 def _lowest(model, q):

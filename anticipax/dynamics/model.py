@@ -162,6 +162,7 @@ def collision_shapes(character) -> Shapes:
     skel, body = character.skeleton, character.body
     offsets = np.asarray(skel.offsets_m, float)
     ends, radii, _ = body_capsules(character)
+    _, rest, _ = skel.world_np()
     entries = []
     for ((ja, oa), (jb, ob)), r in zip(ends, radii):
         pa = np.zeros(3) if oa is None else np.asarray(oa, float)
@@ -169,9 +170,8 @@ def collision_shapes(character) -> Shapes:
             pb = np.asarray(ob, float) if ob is not None else np.zeros(3)
         elif skel.parents[jb] == ja and ob is None:
             pb = offsets[jb]
-        else:  # a chain through helper joints at rest: the far joint's position in ja's frame
-            _, p, _ = skel.world_np()
-            pb = p[jb] - p[ja]
+        else:  # a chain through helper joints: at rest (every rotation the identity) the far
+            pb = rest[jb] - rest[ja]  # joint's offset in the world is its offset in ja's frame
         axis = pb - pa
         L = float(np.linalg.norm(axis))
         if L < 1e-6:

@@ -32,10 +32,11 @@ from jaxtyping import Array, Float
 from .. import quaternion as quat
 from ..kinematics import fk_transforms
 from ..motion import Pose
+from ..threat import _point_segment
 from .model import Model
 
 __all__ = ["SimParams", "SimState", "Ball", "Forces", "step", "rollout", "initial_state", "mass_matrix", "bias_forces",
-           "joint_frames", "tree_solve", "SOLVERS", "local_pose", "spatial_inertias", "momentum", "energy", "integrate_positions", "no_ball",
+           "joint_frames", "tree_solve", "hinge_angles", "lowest_points", "SOLVERS", "local_pose", "spatial_inertias", "momentum", "energy", "integrate_positions", "no_ball",
            "local_rates",
            "DEFAULT_DT_S"]
 
@@ -142,6 +143,15 @@ def _index(model: Model):
 def _unit_axes(model: Model, dtype):
     ax = jnp.asarray(model.hinge_axes, dtype)
     return ax / jnp.maximum(jnp.linalg.norm(ax, axis=-1, keepdims=True), 1e-12)
+
+
+def hinge_angles(model: Model, rotations):
+    """The angles (rad) about their axes of the hinge joints' local rotations ``rotations (J, 4)``
+    (the rotation's part about the axis), in the order of the model's hinges."""
+    _, hinge, _, _, _ = _index(model)
+    r = rotations[hinge]
+    ax = _unit_axes(model, rotations.dtype)[hinge]
+    return 2.0 * jnp.arctan2(jnp.sum(r[:, 1:] * ax, -1), r[:, 0])
 
 
 def local_pose(model: Model, q, welded_rotations=None) -> Pose:
@@ -305,12 +315,8 @@ def _ltl_solve(anc, M, b):
     return jnp.stack(x)
 
 
-def _tree_solve(anc, M, b):
-    return _tree_solve_vjp(anc, M, b)
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _tree_solve_vjp(anc, M, b):
+def _tree_solve(anc, M, b):
     return _ltl_solve(anc, M, b)
 
 
@@ -325,7 +331,7 @@ def _tree_solve_bwd(anc, res, x_bar):
     return -jnp.outer(b_bar, x), b_bar
 
 
-_tree_solve_vjp.defvjp(_tree_solve_fwd, _tree_solve_bwd)
+_tree_solve.defvjp(_tree_solve_fwd, _tree_solve_bwd)
 
 
 def mass_matrix(model: Model, q):
@@ -382,23 +388,39 @@ def _point_velocity(V, x):
     return V[..., 3:] + jnp.cross(V[..., :3], x)
 
 
-def _on_bodies(model: Model, joints, x, f, dtype):
-    """Spatial forces ``(J, 6)`` about the origin on the bodies of world forces ``f (N, 3)`` at
-    points ``x (N, 3)`` carried by ``joints (N,)`` (a constant 0/1 matrix sums them by body)."""
+def _by_body(model: Model, joints, dtype):
+    """The constant 0/1 matrix ``(J, N)`` that sums ``N`` entries carried by ``joints`` by body."""
     onehot = np.zeros((model.num_joints, len(joints)))
     onehot[np.asarray(joints, int), np.arange(len(joints))] = 1.0
-    return jnp.asarray(onehot, dtype) @ jnp.concatenate([jnp.cross(x, f), f], -1)
+    return jnp.asarray(onehot, dtype)
+
+
+def _on_bodies(model: Model, joints, x, f, dtype):
+    """Spatial forces ``(J, 6)`` about the origin on the bodies of world forces ``f (N, 3)`` at
+    points ``x (N, 3)`` carried by ``joints (N,)``."""
+    return _by_body(model, joints, dtype) @ jnp.concatenate([jnp.cross(x, f), f], -1)
+
+
+def _contact_centres(model: Model, qw, pw):
+    """World centres ``(P, 3)`` of the ground-contact spheres at joint frames ``qw, pw``."""
+    pj = np.asarray(model.point_joint, int)
+    return pw[pj] + quat.rotate(qw[pj], jnp.asarray(model.point_local_m, pw.dtype))
+
+
+def lowest_points(model: Model, q):
+    """Heights ``(P,)`` of the contact spheres' lowest points at ``q`` (below 0: in the ground)."""
+    qw, pw = joint_frames(model, q)
+    return _contact_centres(model, qw, pw)[:, 1] - jnp.asarray(model.point_radius_m, q.dtype)
 
 
 def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     """Ground forces ``(P, 3)`` at the contact points ``x (P, 3)``, the normal forces, the new
-    friction anchors, and the rows ``(P, nv)`` and weights ``(P,)`` of the normal damping that the
-    step takes implicitly (``dt sum c J_y^T J_y`` joins the mass matrix)."""
+    friction anchors, and the extra body inertias ``(J, 6, 6)`` of the normal damping that the step
+    takes implicitly."""
     pj = np.asarray(model.point_joint, int)
     dtype = k.pw.dtype
     r = jnp.asarray(model.point_radius_m, dtype)
-    centre = k.pw[pj] + quat.rotate(k.qw[pj], jnp.asarray(model.point_local_m, dtype))
-    x = centre - r[:, None] * jnp.array([[0.0, 1.0, 0.0]], dtype)
+    x = _contact_centres(model, k.qw, k.pw) - r[:, None] * jnp.array([[0.0, 1.0, 0.0]], dtype)
     v = _point_velocity(k.V[pj], x)
     depth = -x[:, 1]
     spring = p.ground_stiffness_npm * depth
@@ -424,9 +446,7 @@ def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     e_y = jnp.broadcast_to(jnp.array([[0.0, 1.0, 0.0]], dtype), x.shape)
     w = jnp.concatenate([jnp.cross(x, e_y), e_y], -1)
     c = jnp.where(active, p.ground_damping_nspm, 0.0)
-    onehot = np.zeros((model.num_joints, len(pj)))
-    onehot[pj, np.arange(len(pj))] = 1.0
-    W = (jnp.asarray(onehot, dtype) @ (c[:, None] * (w[:, :, None] * w[:, None, :]).reshape(-1, 36))).reshape(-1, 6, 6)
+    W = (_by_body(model, pj, dtype) @ (c[:, None] * (w[:, :, None] * w[:, None, :]).reshape(-1, 36))).reshape(-1, 6, 6)
     return force, x, fn, new_anchor, p.dt_s * W
 
 
@@ -441,10 +461,7 @@ def _closest_on_shapes(model: Model, k: _Kin, b):
     size = jnp.asarray(sh.size_m, dtype)
     axis = jnp.einsum("sab,sb->sa", R, jnp.asarray(sh.axis_local, dtype))
     # capsule: the closest point of its segment
-    a0, a1 = centre - axis * size[:, 1:2], centre + axis * size[:, 1:2]
-    ab = a1 - a0
-    t = jnp.clip(jnp.sum((b - a0) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    on_seg = a0 + t[:, None] * ab
+    on_seg, _ = _point_segment(b, centre - axis * size[:, 1:2], centre + axis * size[:, 1:2])
     # box: the point clamped into it, in its (the joint's) frame
     local = jnp.einsum("sba,sb->sa", R, b - centre)
     on_box = centre + jnp.einsum("sab,sb->sa", R, jnp.clip(local, -size, size))
@@ -504,8 +521,7 @@ def _pd(model: Model, p: SimParams, q, qd, target_q, target_w, gain_scale):
         excess = excess.at[vi].set(jnp.maximum(rv - hi[ball], 0.0) + jnp.minimum(rv - lo[ball], 0.0))
     if len(hinge):
         ax = _unit_axes(model, dtype)[hinge]
-        tq = target_q[hinge]
-        theta_t = 2.0 * jnp.arctan2(jnp.sum(tq[:, 1:] * ax, -1), tq[:, 0])
+        theta_t = hinge_angles(model, target_q)
         theta = q[qs[hinge]]
         e = jnp.arctan2(jnp.sin(theta_t - theta), jnp.cos(theta_t - theta))
         err = err.at[vs[hinge]].set(e)
@@ -550,10 +566,8 @@ def initial_state(model: Model, q, qd=None, ball_pos=None, ball_vel=None, t_s=0.
     q = jnp.asarray(q)
     dtype = q.dtype
     qd = jnp.zeros(model.nv, dtype) if qd is None else jnp.asarray(qd, dtype)
-    k = _kinematics(model, q, qd)
-    pj = np.asarray(model.point_joint, int)
-    x = k.pw[pj] + quat.rotate(k.qw[pj], jnp.asarray(model.point_local_m, dtype))
-    anchor = x * jnp.array([[1.0, 0.0, 1.0]], dtype)
+    qw, pw = joint_frames(model, q)
+    anchor = _contact_centres(model, qw, pw) * jnp.array([[1.0, 0.0, 1.0]], dtype)
     bp = jnp.array([0.0, 1e3, 0.0], dtype) if ball_pos is None else jnp.asarray(ball_pos, dtype)
     bv = jnp.zeros(3, dtype) if ball_vel is None else jnp.asarray(ball_vel, dtype)
     t = jnp.asarray(t_s, dtype)

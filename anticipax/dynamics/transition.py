@@ -26,7 +26,7 @@ from ..motion import Motion, Pose, sample
 from ..threat import threat_position, threat_velocity
 from .model import Model, make_model
 from ..rules import _smoothstep
-from .physics import Ball, SimParams, _index, initial_state, local_pose, local_rates, step
+from .physics import Ball, SimParams, _index, hinge_angles, initial_state, local_pose, local_rates, rollout
 
 __all__ = ["SimulatedResponse", "simulate", "pose_to_q", "pose_velocity"]
 
@@ -66,10 +66,7 @@ def pose_to_q(model: Model, pose: Pose):
     if len(ball):
         q = q.at[qs[ball][:, None] + np.arange(4)].set(pose.rotations[ball])
     if len(hinge):
-        ax = jnp.asarray(model.hinge_axes, dtype)[hinge]
-        ax = ax / jnp.linalg.norm(ax, axis=-1, keepdims=True)
-        r = pose.rotations[hinge]
-        q = q.at[qs[hinge]].set(2.0 * jnp.arctan2(jnp.sum(r[:, 1:] * ax, -1), r[:, 0]))
+        q = q.at[qs[hinge]].set(hinge_angles(model, pose.rotations))
     return q
 
 
@@ -84,9 +81,7 @@ def pose_velocity(model: Model, pose0: Pose, pose1: Pose, dt):
     if len(ball):
         qd = qd.at[vs[ball][:, None] + np.arange(3)].set(local_rates(pose0.rotations[ball], pose1.rotations[ball], dt))
     if len(hinge):
-        a0, a1 = pose_to_q(model, pose0), pose_to_q(model, pose1)
-        qs = np.asarray(model.q_start, int)[hinge]
-        d = a1[qs] - a0[qs]
+        d = hinge_angles(model, pose1.rotations) - hinge_angles(model, pose0.rotations)
         qd = qd.at[vs[hinge]].set(jnp.arctan2(jnp.sin(d), jnp.cos(d)) / dt)
     return qd
 
@@ -98,8 +93,8 @@ def _heading(q):
 
 
 def _yaw(angle):
-    z = jnp.zeros_like(angle)
-    return jnp.stack([jnp.cos(0.5 * angle), z, jnp.sin(0.5 * angle), z], -1)
+    up = jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], angle.dtype), angle.shape + (3,))
+    return quat.from_axis_angle(up, angle)
 
 
 def simulate(character, clip: Motion, response, sim_params: SimParams | None = None, *, model: Model | None = None,
@@ -135,12 +130,8 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
     state = initial_state(model, q0, qd0, threat_position(threat, t0), threat_velocity(threat, t0), t0)
     ball = Ball(jnp.asarray(threat.radius_m, dtype), jnp.asarray(threat.mass_kg, dtype), jnp.asarray(threat.gravity, dtype))
 
-    def body(s, xs):
-        tq, tw = xs
-        s2, _ = step(model, sim_params, s, tq, tw, ball)
-        return s2, (s2.q, s2.ball_pos_m)
-
-    final, (qs, balls) = jax.lax.scan(body, state, (targets.rotations, target_w))
+    final, traj = rollout(model, sim_params, state, targets.rotations, target_w, ball)
+    qs, balls = traj.q, traj.ball_pos_m
     # the simulated frames: the step nearest each frame time
     frames = start + jnp.arange(n_frames, dtype=jnp.int32)
     k = jnp.clip(jnp.round((frames.astype(dtype) * ft - t0) / dt).astype(jnp.int32) - 1, 0, n_steps - 1)
