@@ -408,10 +408,15 @@ def _gauss_newton_solve_jvp(primals, tangents, *, character, tol, max_steps, sec
     else:  # symbolic zeros (None) become zeros, flattened along the primal's structure
         t_prob = jax.tree_util.tree_map(lambda p, t: jnp.zeros_like(p) if t is None else t, prob, t_prob)
     x = jax.lax.stop_gradient(x)
-    J = jax.jacfwd(lambda xx: _residuals(character, prob, xx)[0])(x)
-    _, dr = jax.jvp(lambda pp: _residuals(character, pp, x)[0], (prob,), (t_prob,))
-    dx = -jnp.linalg.solve(J, dr)
-    _, d_aux = jax.jvp(lambda pp, xx: _build(character, pp, xx), (prob, x), (t_prob, dx))
+    # one linearisation of the residuals and the pose at the solution serves the Jacobian in x,
+    # the residuals' change with the problem, and the pose's change with both
+    _, lin = jax.linearize(lambda pp, xx: _residuals(character, pp, xx), prob, x)
+    zero_prob = jax.tree_util.tree_map(jnp.zeros_like, prob)
+    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+    dr_x, daux_x = jax.vmap(lambda e: lin(zero_prob, e))(eye)  # (n, m), (n, ...)
+    dr_p, daux_p = lin(t_prob, jnp.zeros_like(x))
+    dx = -jnp.linalg.solve(dr_x.T, dr_p)
+    d_aux = jax.tree_util.tree_map(lambda a, b: a + jnp.tensordot(dx, b, axes=1), daux_p, daux_x)
     return (x, k, aux), (dx, jnp.zeros_like(k), d_aux)
 
 
