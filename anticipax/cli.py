@@ -1,4 +1,4 @@
-"""Command line: ``anticipax demo``, ``respond``, ``generate``, ``view``, ``plot`` and ``info``.
+"""Command line: ``anticipax demo``, ``respond``, ``generate``, ``tune``, ``view``, ``plot`` and ``info``.
 
 Every failure a user can cause (unreadable file, bad option) prints one line to stderr and exits
 with status 2; nothing prints a traceback unless ``ANTICIPAX_DEBUG=1``.
@@ -64,11 +64,6 @@ def _summary(character, motion) -> str:
     return "\n".join(lines)
 
 
-#: Threat spec keys (JSON): either a full physical description or the shorthand of
-#: :func:`anticipax.aimed_threat`.
-_PHYSICAL = ("position", "velocity", "radius", "mass", "appear_time", "gravity")
-_SHORTHAND = ("direction", "target", "speed", "size", "mass", "appear_time", "flight", "elevation", "thrown")
-
 #: The demo's threats: a ball at the head from the front-left, a large slow object at the chest, a
 #: small fast one from the side.
 DEMO_THREATS = (
@@ -79,48 +74,6 @@ DEMO_THREATS = (
     ("fast one from the right", dict(direction="right", target="chest", speed=20.0, size=0.04, mass=0.15,
                                      flight=0.4)),
 )
-
-
-def _threat_from_spec(spec: dict, where: str, character, motion):
-    import anticipax as ax
-
-    if not isinstance(spec, dict):
-        raise ValueError(f"{where}: a threat must be a JSON object; got {type(spec).__name__}")
-    keys = set(spec)
-    if keys & {"position", "velocity"}:
-        unknown = keys - set(_PHYSICAL)
-        if unknown:
-            raise ValueError(f"{where}: unknown key {sorted(unknown)[0]!r} (a physical threat has "
-                             f"{', '.join(_PHYSICAL)})")
-        missing = [k for k in ("position", "velocity", "radius", "mass", "appear_time") if k not in spec]
-        if missing:
-            raise ValueError(f"{where}: missing key {missing[0]!r}")
-        try:
-            return ax.Threat(spec["position"], spec["velocity"], spec["radius"], spec["mass"], spec["appear_time"],
-                             spec.get("gravity", False))
-        except ValueError as e:
-            raise ValueError(f"{where}: {e}") from None
-    unknown = keys - set(_SHORTHAND)
-    if unknown:
-        raise ValueError(f"{where}: unknown key {sorted(unknown)[0]!r} (expected {', '.join(_PHYSICAL)}, "
-                         f"or the shorthand {', '.join(_SHORTHAND)})")
-    kw = {}
-    for key, arg, conv in (("direction", "direction", None), ("target", "target", None), ("speed", "speed_mps", float),
-                           ("size", "radius_m", float), ("mass", "mass_kg", float),
-                           ("appear_time", "appear_time_s", float), ("flight", "flight_s", float),
-                           ("elevation", "elevation_deg", float), ("thrown", "thrown", bool)):
-        if key in spec:
-            v = spec[key]
-            if key in ("direction", "target") and not isinstance(v, str):
-                conv = float
-            try:
-                kw[arg] = conv(v) if conv else v
-            except (TypeError, ValueError):
-                raise ValueError(f"{where}: {key} must be a number; got {v!r}") from None
-    try:
-        return ax.aimed_threat(character, motion, **kw)
-    except ValueError as e:
-        raise ValueError(f"{where}: {e}") from None
 
 
 def _shorthand_from_args(args) -> dict:
@@ -140,22 +93,22 @@ def _shorthand_from_args(args) -> dict:
     return spec
 
 
-def _clip_for(args, character, motion, appear_s):
+def _clip_for(args, character, motion, appear_s, params=None):
     """The embedded walk is one 1.3 s cycle: repeat it to cover the response."""
     import anticipax as ax
 
     if args.motion is not None:
         return motion
-    need = appear_s + ax.response_window_s() + 0.5
+    need = appear_s + ax.response_window_s(params) + 0.5
     return ax.cycle(motion, need) if motion.duration_s < need else motion
 
 
-def _responder(character, motion, startle: bool):
+def _responder(character, motion, startle: bool, params=None):
     import jax
 
     import anticipax as ax
 
-    return jax.jit(lambda th: ax.respond(character, motion, th, startle=startle))
+    return jax.jit(lambda th: ax.respond(character, motion, th, params, startle=startle))
 
 
 def _write(out_dir, stem, character, clip, response) -> list[str]:
@@ -206,10 +159,11 @@ def _table(rows) -> str:
     return "\n".join([line({c: c for c in cols}), line({c: "-" * width[c] for c in cols}), *map(line, rows)])
 
 
-def _run_responses(character, motion, threats, startle, out_dir, stems, simulate: bool = False) -> list[dict]:
+def _run_responses(character, motion, threats, startle, out_dir, stems, simulate: bool = False,
+                   params=None) -> list[dict]:
     import jax
 
-    fn = _responder(character, motion, startle)
+    fn = _responder(character, motion, startle, params)
     sim = jax.jit(lambda r: _simulate(character, motion, r)) if simulate else None
     rows = []
     for (name, th), stem in zip(threats, stems):
@@ -258,11 +212,13 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
 
 
 def cmd_demo(args) -> int:
+    from anticipax.threat import threat_from_spec
+
     t0 = time.perf_counter()
     character, motion = _load(args.motion, args.clip, None, 70.0)
     print(_summary(character, motion))
     clip = _clip_for(args, character, motion, 0.3)
-    threats = [(name, _threat_from_spec(spec, f"demo threat {name!r}", character, clip))
+    threats = [(name, threat_from_spec(spec, f"demo threat {name!r}", character, clip))
                for name, spec in DEMO_THREATS]
     print(f"responding to {len(threats)} threats on {clip.num_frames} frames ({clip.duration_s:.2f} s) ...", flush=True)
     stems = [f"response_{k}" for k in range(len(threats))]
@@ -353,7 +309,14 @@ def cmd_plot(args) -> int:
 def cmd_respond(args) -> int:
     import json
 
+    from anticipax.threat import threat_from_spec
+
     character, motion = _load(args.motion, args.clip, args.rig, args.body_mass)
+    params = None
+    if args.params:
+        import anticipax as ax
+
+        params = ax.load_params(args.params)
     shorthand = _shorthand_from_args(args)
     if args.threat:
         if shorthand:
@@ -373,12 +336,12 @@ def cmd_respond(args) -> int:
         appear = float(appear)
     except (TypeError, ValueError):
         raise ValueError(f"{where}: appear_time must be a number; got {appear!r}") from None
-    clip = _clip_for(args, character, motion, appear)
+    clip = _clip_for(args, character, motion, appear, params)
     if not 0.0 <= appear < clip.duration_s:
         raise ValueError(f"{where}: appear_time {appear} s is outside the clip (0 to {clip.duration_s:.2f} s)")
-    threat = _threat_from_spec(spec, where, character, clip)
+    threat = threat_from_spec(spec, where, character, clip)
     done = _run_responses(character, clip, [("threat", threat)], not args.no_startle, args.out, ["response"],
-                          simulate=args.simulate)
+                          simulate=args.simulate, params=params)
     print(_table([r for r, _ in done]))
     print("wrote " + ", ".join(done[0][1]))
     return 0
@@ -400,6 +363,33 @@ def cmd_generate(args) -> int:
                       repair=args.repair, progress=not args.quiet, fsync=args.fsync)
     if args.quiet:
         print(report.summary())
+    return 0
+
+
+def cmd_tune(args) -> int:
+    import anticipax as ax
+    from anticipax import viz
+    from anticipax.tune import read_tune_config
+
+    cfg = read_tune_config(args.config)
+    character, clip, threats, examples, holdout, holdout_examples = cfg.load()
+    options = dict(cfg.options)
+    if args.steps is not None:
+        if args.steps < 1:
+            raise ValueError(f"--steps must be at least 1 (got {args.steps})")
+        options["steps"] = args.steps
+    n_h = 0 if holdout is None else int(holdout.radius_m.shape[0])
+    print(f"tuning {len(cfg.free)} fields ({cfg.kind}) on {int(threats.radius_m.shape[0])} threats"
+          f"{f', judged on {n_h} held out' if n_h else ''}; the first step compiles (minutes) ...", flush=True)
+    os.makedirs(args.out, exist_ok=True)
+    result = ax.tune(character, clip, threats, cfg.objective, cfg.params0, examples=examples, holdout=holdout,
+                     holdout_examples=holdout_examples, free=cfg.free, progress=not args.quiet, **options)
+    files = [os.path.join(args.out, "params.json"), os.path.join(args.out, "tune_log.csv")]
+    result.save(files[0])
+    result.save_log(files[1])
+    files.append(viz.tuning_plot(result, os.path.join(args.out, "tune.png")))
+    print(result.summary())
+    print("wrote " + ", ".join(files))
     return 0
 
 
@@ -434,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--elevation", type=float, help="degrees above the horizontal it comes from (default 0)")
     r.add_argument("--thrown", action="store_true", help="a ballistic arc instead of a straight line")
     r.add_argument("--no-startle", action="store_true", help="leave out the startle pose")
+    r.add_argument("--params", help="JSON file of rule parameters (as anticipax tune writes them)")
     r.add_argument("--simulate", action="store_true",
                    help="also simulate the impact: response_simulated.bvh (the whole motion) and response_impact.json")
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
@@ -465,6 +456,14 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("responses", help="a response archive (.npz), a folder of them, or a dataset folder")
     pl.add_argument("--out", help="output folder (default: beside the archive, or the folder itself)")
     pl.set_defaults(func=cmd_plot)
+    t = sub.add_parser("tune", help="tune the rule parameters by gradient: an objective over threats (TOML or JSON)")
+    t.add_argument("--config", required=True, help="TOML or JSON file: kind (protect or match), [objective], "
+                   "[threat], n_train, n_holdout, free, steps ... (see anticipax.tune.read_tune_config)")
+    t.add_argument("--out", default="anticipax-tune", help="output folder (default: anticipax-tune)")
+    t.add_argument("--steps", type=int, help="at most this many steps (default: steps in the file)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_tune)
+
     i = sub.add_parser("info", help="summarise a BVH file: rig roles, masses, COM and balance")
     i.add_argument("motion", help="a BVH file")
     i.add_argument("--rig", help="JSON file mapping roles to joint names, for rigs not recognised")

@@ -845,32 +845,55 @@ class GenerateConfig:
     def load_clip(self):
         """``(character, clip)``: the embedded clip repeated to cover the latest appearance and
         the window (or to ``duration_s``), or the BVH file."""
-        from .data import load_default
-        from .io import load_bvh
-        from .motion import cycle
+        return load_clip(self.clip, self.path, self.sampler.appear_s[1] + (self.window_s or self.sampler.window_s()) + 0.5)
 
-        c = self.clip
-        if c.get("bvh"):
-            rig = None
-            if c.get("rig"):
-                try:
-                    with open(c["rig"]) as f:
-                        rig = json.load(f)
-                except (OSError, json.JSONDecodeError) as e:
-                    raise ConfigError(f"{self.path} [clip] rig: cannot read {c['rig']}: {e}") from None
-            character, motion = load_bvh(c["bvh"], rig=rig, body_mass_kg=c["body_mass_kg"])
-        else:
+
+def read_clip_table(top: Table, path: str) -> dict:
+    """A configuration's ``[clip]`` table (``name`` of an embedded clip or ``bvh``, with ``rig``,
+    ``body_mass_kg``, ``duration_s``; paths relative to the file), checked; see :func:`load_clip`."""
+    c = top.table("clip")
+    name, bvh = c.string("name"), c.string("bvh")
+    if name and bvh:
+        raise ConfigError(f"{c.where}: give name (an embedded clip) or bvh (a file), not both")
+    base = os.path.dirname(os.path.abspath(path))
+    rel = lambda p: p if p is None or os.path.isabs(p) else os.path.join(base, p)
+    clip = {"name": name or "walk", "bvh": rel(bvh), "rig": rel(c.string("rig")),
+            "body_mass_kg": c.number("body_mass_kg", 70.0, above=0.0),
+            "duration_s": c.number("duration_s", None, above=0.0) if c.has("duration_s") else None}
+    if clip["bvh"] and not os.path.exists(clip["bvh"]):
+        raise ConfigError(f"{c.where} bvh: no such file {clip['bvh']}")
+    c.finish()
+    return clip
+
+
+def load_clip(clip: dict, path: str, need_s: float):
+    """``(character, motion)`` of a ``[clip]`` table (:func:`read_clip_table`): the BVH file, or the
+    embedded clip repeated to ``need_s`` seconds (or to ``duration_s``)."""
+    from .data import load_default
+    from .io import load_bvh
+    from .motion import cycle
+
+    c = clip
+    if c.get("bvh"):
+        rig = None
+        if c.get("rig"):
             try:
-                character, motion = load_default(c["name"])
-            except ValueError as e:
-                raise ConfigError(f"{self.path} [clip] name: {e}") from None
-            need = self.sampler.appear_s[1] + (self.window_s or self.sampler.window_s()) + 0.5
-            c_need = c.get("duration_s") or need
-            if motion.duration_s < c_need:
-                motion = cycle(motion, c_need)
-        if c.get("duration_s") and c.get("bvh"):
-            motion = cycle(motion, c["duration_s"])
-        return character, motion
+                with open(c["rig"]) as f:
+                    rig = json.load(f)
+            except (OSError, json.JSONDecodeError) as e:
+                raise ConfigError(f"{path} [clip] rig: cannot read {c['rig']}: {e}") from None
+        character, motion = load_bvh(c["bvh"], rig=rig, body_mass_kg=c["body_mass_kg"])
+    else:
+        try:
+            character, motion = load_default(c["name"])
+        except ValueError as e:
+            raise ConfigError(f"{path} [clip] name: {e}") from None
+        c_need = c.get("duration_s") or need_s
+        if motion.duration_s < c_need:
+            motion = cycle(motion, c_need)
+    if c.get("duration_s") and c.get("bvh"):
+        motion = cycle(motion, c["duration_s"])
+    return character, motion
 
 
 def read_generate_config(path) -> GenerateConfig:
@@ -886,18 +909,7 @@ def read_generate_config(path) -> GenerateConfig:
     chunk = top.number("chunk_size", None, minimum=1, integer=True) if top.has("chunk_size") else None
     startle = top.boolean("startle", True)
     window_s = top.number("window_s", None, above=0.0) if top.has("window_s") else None
-    c = top.table("clip")
-    name, bvh = c.string("name"), c.string("bvh")
-    if name and bvh:
-        raise ConfigError(f"{c.where}: give name (an embedded clip) or bvh (a file), not both")
-    base = os.path.dirname(os.path.abspath(path))
-    rel = lambda p: p if p is None or os.path.isabs(p) else os.path.join(base, p)
-    clip = {"name": name or "walk", "bvh": rel(bvh), "rig": rel(c.string("rig")),
-            "body_mass_kg": c.number("body_mass_kg", 70.0, above=0.0),
-            "duration_s": c.number("duration_s", None, above=0.0) if c.has("duration_s") else None}
-    if clip["bvh"] and not os.path.exists(clip["bvh"]):
-        raise ConfigError(f"{c.where} bvh: no such file {clip['bvh']}")
-    c.finish()
+    clip = read_clip_table(top, path)
     top.finish()
     if shard_size % lanes:
         raise ConfigError(f"{path} shard_size: expected a multiple of lanes ({lanes}); got {shard_size}")

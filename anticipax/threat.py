@@ -25,7 +25,7 @@ from .motion import Motion, halt, sample
 
 __all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "body_capsules", "threat_position",
            "aimed_threat", "aim", "DIRECTIONS", "TARGETS",
-           "REGIONS", "GRAVITY_MPS2"]
+           "REGIONS", "GRAVITY_MPS2", "threat_from_spec"]
 
 GRAVITY_MPS2 = 9.81
 #: Targeted body regions, by index.
@@ -344,3 +344,53 @@ def aim(character, motion: Motion, azimuth_deg, elevation_deg, height_m, speed_m
     thrown = f(thrown)
     v = jnp.where(thrown > 0, (target - start) / flight - 0.5 * g * flight, -src * speed)
     return Threat(start, v, f(radius_m), f(mass_kg), t_a, thrown)
+
+
+#: Threat spec keys (JSON, TOML): either a full physical description or the shorthand of
+#: :func:`anticipax.aimed_threat`.
+_PHYSICAL = ("position", "velocity", "radius", "mass", "appear_time", "gravity")
+_SHORTHAND = ("direction", "target", "speed", "size", "mass", "appear_time", "flight", "elevation", "thrown")
+
+
+def threat_from_spec(spec: dict, where: str, character, motion) -> Threat:
+    """A threat from a JSON or TOML object: the physical description (``position``, ``velocity``,
+    ``radius``, ``mass``, ``appear_time``, ``gravity``) or the shorthand of :func:`aimed_threat`
+    (``direction``, ``target``, ``speed``, ``size``, ``mass``, ``appear_time``, ``flight``,
+    ``elevation``, ``thrown``). Errors name ``where`` and the key."""
+    if not isinstance(spec, dict):
+        raise ValueError(f"{where}: a threat must be a JSON object; got {type(spec).__name__}")
+    keys = set(spec)
+    if keys & {"position", "velocity"}:
+        unknown = keys - set(_PHYSICAL)
+        if unknown:
+            raise ValueError(f"{where}: unknown key {sorted(unknown)[0]!r} (a physical threat has "
+                             f"{', '.join(_PHYSICAL)})")
+        missing = [k for k in ("position", "velocity", "radius", "mass", "appear_time") if k not in spec]
+        if missing:
+            raise ValueError(f"{where}: missing key {missing[0]!r}")
+        try:
+            return Threat(spec["position"], spec["velocity"], spec["radius"], spec["mass"], spec["appear_time"],
+                             spec.get("gravity", False))
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+    unknown = keys - set(_SHORTHAND)
+    if unknown:
+        raise ValueError(f"{where}: unknown key {sorted(unknown)[0]!r} (expected {', '.join(_PHYSICAL)}, "
+                         f"or the shorthand {', '.join(_SHORTHAND)})")
+    kw = {}
+    for key, arg, conv in (("direction", "direction", None), ("target", "target", None), ("speed", "speed_mps", float),
+                           ("size", "radius_m", float), ("mass", "mass_kg", float),
+                           ("appear_time", "appear_time_s", float), ("flight", "flight_s", float),
+                           ("elevation", "elevation_deg", float), ("thrown", "thrown", bool)):
+        if key in spec:
+            v = spec[key]
+            if key in ("direction", "target") and not isinstance(v, str):
+                conv = float
+            try:
+                kw[arg] = conv(v) if conv else v
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: {key} must be a number; got {v!r}") from None
+    try:
+        return aimed_threat(character, motion, **kw)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None

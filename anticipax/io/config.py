@@ -93,6 +93,24 @@ class Table:
             raise self.error(key, "a string", v)
         return v
 
+    def strings(self, key, default=None):
+        """A list of strings (a single string is a list of one)."""
+        v = self._get(key, default)
+        if v is None:
+            return None
+        items = [v] if isinstance(v, str) else v
+        if not (isinstance(items, list) and all(isinstance(x, str) for x in items)):
+            raise self.error(key, "a string or a list of strings", v)
+        return list(items)
+
+    def tables(self, key) -> list["Table"]:
+        """An array of tables (``[[key]]``), each as a Table (``where`` numbers them from 1)."""
+        self.used.add(key)
+        v = self.doc.get(key, [])
+        if not (isinstance(v, list) and all(isinstance(x, dict) for x in v)):
+            raise self.error(key, f"an array of tables ([[{key}]])", v)
+        return [Table(x, f"{self.file} [[{key}]] {i + 1}", file=self.file) for i, x in enumerate(v)]
+
     def range(self, key, default, *, minimum=None, maximum=None, above=None) -> tuple[float, float]:
         """``[lo, hi]`` with ``lo <= hi`` (a single number is ``[x, x]``), each within bounds."""
         v = self._get(key, default)
