@@ -26,6 +26,10 @@ from . import ik
 from . import dynamics
 from .dynamics import SimParams, SimulatedResponse, to_mjcf
 from .skeleton import Skeleton, make_skeleton
+from . import objectives
+from .objectives import Objective
+from .tune import TuneResult, tune
+from .io.params import load_params, save_params
 
 __version__ = "0.1.0"
 
@@ -38,5 +42,6 @@ __all__ = [
     "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik", "BalanceResult",
     "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com", "plant_feet",
     "aimed_threat", "aim", "cycle", "Dataset", "generate", "load_dataset", "read_generate_config", "Sampler", "halt", "Metrics", "Response", "load_response", "respond", "response_window_s", "Timeline",
-    "dynamics", "SimParams", "SimulatedResponse", "to_mjcf",
+    "dynamics", "SimParams", "SimulatedResponse", "to_mjcf", "objectives", "Objective", "TuneResult", "tune",
+    "load_params", "save_params",
 ]

@@ -7,11 +7,11 @@ import os
 from pathlib import Path
 
 from .html import scene_json, viewer_html, write_viewer
-from .plots import balance_plot, filmstrip, metrics_plot, offsets_plot, plot_response
+from .plots import balance_plot, filmstrip, metrics_plot, offsets_plot, plot_response, tuning_plot
 from .scene import Phase, Scene, convex_hull, make_scene, phases
 
 __all__ = ["Phase", "Scene", "make_scene", "phases", "convex_hull", "scene_json", "viewer_html", "write_viewer",
-           "filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "response_files",
+           "filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "tuning_plot", "response_files",
            "scenes_from_files"]
 
 

@@ -6,6 +6,7 @@
   margin over time with the phases.
 - :func:`offsets_plot`: each joint's rotation away from the clip over time.
 - :func:`metrics_plot`: distributions of the metrics over many responses.
+- :func:`tuning_plot`: the loss and the objective's terms over a tuning run.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import numpy as np
 
 from .scene import Scene
 
-__all__ = ["filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "PHASE_COLOURS"]
+__all__ = ["filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "tuning_plot",
+           "PHASE_COLOURS"]
 
 #: the seed's Figure 1: motion capture frames, interpolated frames, the pose at impact
 KEY_COLOURS = ("#2f6fd0", "#8a8f98", "#f07f19")
@@ -222,4 +224,34 @@ def metrics_plot(summaries: list[dict], path, title: str = "") -> str:
         ax.tick_params(labelsize=7)
         ax.ticklabel_format(axis="x", useOffset=False)
     fig.suptitle(title or f"{len(hits)} of {len(summaries)} responses hit", fontsize=10)
+    return _save(fig, path)
+
+
+def tuning_plot(result, path, title: str | None = None) -> str:
+    """The course of a tuning run (:class:`~anticipax.TuneResult`): the loss on the training and
+    held-out threats over the steps, the best step marked, and each objective term (training, mean
+    over threats). Returns the path written."""
+    from ..objectives import TERMS
+
+    h = result.history
+    steps = np.arange(len(h["loss"]))
+    fig = _figure(9.0, 3.4)
+    ax1, ax2 = fig.subplots(1, 2)
+    ax1.plot(steps, h["loss"], color=KEY_COLOURS[0], lw=1.5, label="training")
+    if np.isfinite(h["holdout_loss"]).any():
+        ax1.plot(steps, h["holdout_loss"], color=KEY_COLOURS[2], lw=1.5, label="held out")
+    ax1.axvline(result.best_step, color="#6c757d", lw=1, ls="--", label=f"best (step {result.best_step})")
+    ax1.set_xlabel("step")
+    ax1.set_ylabel("loss")
+    ax1.set_title(title or f"tuning {len(result.free)} fields: stopped ({result.stopped})", fontsize=9)
+    ax1.legend(fontsize=8)
+    weights = np.asarray(result.objective.weights)
+    for k, name in enumerate(TERMS):
+        if weights[k] != 0:
+            ax2.plot(steps, h["terms"][:, k], lw=1.2, label=f"{name} (weight {weights[k]:g})")
+    ax2.set_xlabel("step")
+    ax2.set_ylabel("term, mean over the training threats")
+    ax2.legend(fontsize=8)
+    for a in (ax1, ax2):
+        a.grid(alpha=0.3)
     return _save(fig, path)
