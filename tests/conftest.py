@@ -1,10 +1,13 @@
 """Test configuration: float64 everywhere, strict dtype and rank promotion (as optimistix does),
 and the real data in ../shared/data (skipped, with the reason, in a clone that lacks it)."""
 
+import atexit
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
+import tempfile
 
 # two host devices, so the dataset tests can compare one device with two (XLA reads this once, at
 # the first use of a device; it leaves the cache keys and everything run on the default device alone)
@@ -13,6 +16,15 @@ if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
 
 import jax  # noqa: E402
 
+# a persistent compilation cache for the session, shared with the processes it starts (the
+# notebooks' kernels read it from the environment): a program compiled by one test is not compiled
+# again by a notebook that runs it with the same shapes; removed at exit
+_CACHE = tempfile.mkdtemp(prefix="anticipax-test-jax-cache-")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
