@@ -21,7 +21,7 @@ import anticipax as ax
 from anticipax import objectives
 from anticipax.io.config import ConfigError
 from anticipax.objectives import TERMS, Objective
-from anticipax.tune import PARAM_NAMES, as_program_input, batch_loss, default_bounds, read_tune_config
+from anticipax.tune import PARAM_NAMES, _tiled, as_program_input, batch_loss, default_bounds, read_tune_config
 
 N = 4  # threats per batch: training, held-out and the examples alike
 TUNE_TOML = """
@@ -63,11 +63,6 @@ def setup(tmp_path_factory):
 
 def _one(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
-
-
-def _tiled(motion, n):
-    return ax.Motion(jnp.broadcast_to(motion.root_positions, (n, *motion.root_positions.shape)),
-                     jnp.broadcast_to(motion.rotations, (n, *motion.rotations.shape)), motion.frame_time_s)
 
 
 def _program(s, theta, objective, threats=None, examples=None):
