@@ -7,6 +7,8 @@ import platform
 import statistics
 import time
 
+import anticipax  # noqa: F401  (first: its XLA settings apply only before JAX starts its backend)
+
 
 def header(title: str) -> str:
     import jax
@@ -18,7 +20,7 @@ def header(title: str) -> str:
         f"# {title}",
         f"device: {dev.platform} ({dev.device_kind}), {len(jax.devices())} device(s); host {cpu}, {os.cpu_count()} cores",
         f"versions: python {platform.python_version()}, jax {jax.__version__}, numpy {np.__version__}",
-        f"float: {'float64' if jax.config.jax_enable_x64 else 'float32'}",
+        f"float: {'float64' if jax.config.jax_enable_x64 else 'float32'}; XLA_FLAGS: {os.environ.get('XLA_FLAGS', '')!r}",
     ]
     return "\n".join(lines)
 
