@@ -3,7 +3,11 @@
 Conventions: Y up, metres, seconds, radians; quaternions wxyz. See DESIGN in the README.
 """
 
-from . import quaternion
+from ._xla import apply_defaults as _apply_xla_defaults
+
+_apply_xla_defaults()
+
+from . import quaternion  # noqa: E402
 from .balance import (BalanceResult, BalancedAnticipation, Support, balance, balance_anticipation, balanced_poses,
                       desired_com, plant_feet)
 from .body import Body

@@ -32,14 +32,17 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
-from .ik import aim_rotation, apply_offsets, safe_normalize, two_bone_ik
+from .character import compiled
+from .ik import aim_rotation, apply_offsets, put_rows, safe_normalize, take_rows, two_bone_ik
 from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points, support_from_soles
 from .motion import Motion, Pose, sample
-from .rules import Anticipation, RuleParams, _hinge_bend_axis, _set, _upper_mask, anticipate, limit_excess
+from .rules import (Anticipation, RuleParams, _arm_chains, _hinge_bend_axes, _leg_chains, _set, _set_many, _upper_mask,
+                    anticipate, limit_excess)
 from .threat import Threat, ThreatFeatures
 
 __all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "BalanceResult",
@@ -87,6 +90,7 @@ def _sole_heights(character, q, p):
     return jnp.min(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
 
 
+@compiled
 def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None) -> Support:
     """Plant both feet for a response at clip time ``t_s``.
 
@@ -286,30 +290,27 @@ def _build(character, prob: _Problem, xz):
     root = prob.pose.root_position + (x - prob.p0[rig.pelvis])  # the root carries the pelvis
     q1, p1 = fk_transforms(character, Pose(root, rot1, prob.pose.translations))
     offsets = quat.identity((character.num_joints,), q0.dtype)
-    new_shin = []
-    for s in range(2):
-        th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
-        hinge = _hinge_bend_axis(character, q1, sh)
-        pole = quat.rotate(head.delta_root, prob.knee_poles[s])
-        leg = two_bone_ik(p1[th], p1[sh], p1[ft], prob.feet_pos[s], pole, hinge)
-        offsets = _set(offsets, character, q1, sh, leg.delta_mid)
-        offsets = _set(offsets, character, q1, th, leg.delta_root)
-        parent = character.skeleton.parents[ft]  # the shin or a joint below it
-        new_shin.append(quat.multiply(leg.delta_root, quat.multiply(leg.delta_mid, q1[parent])))
+    th, sh, ft = (tuple(c[k] for c in _leg_chains(rig)) for k in range(3))
+    poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_poles)
+    leg = jax.vmap(two_bone_ik)(take_rows(p1, th), take_rows(p1, sh), take_rows(p1, ft), prob.feet_pos, poles,
+                                _hinge_bend_axes(character, q1, sh))
+    offsets = _set_many(offsets, character, q1, sh, leg.delta_mid)
+    offsets = _set_many(offsets, character, q1, th, leg.delta_root)
+    parent = tuple(character.skeleton.parents[f] for f in ft)  # the shins or joints below them
+    new_shin = quat.multiply(leg.delta_root, quat.multiply(leg.delta_mid, take_rows(q1, parent)))
     if prob.arms:  # each hand toward its world target by the smallest change of the arm
-        for s in range(2):
-            ua, fa, hd = rig.upper_arms[s], rig.forearms[s], rig.hands[s]
-            target = p1[hd] + prob.hand_weights[s] * (prob.hand_targets[s] - p1[hd])
-            # the elbow's own direction, and down a little: a straight arm still has a bend plane
-            down = jnp.asarray([0.0, -0.05 * character.body.stature_m, 0.0], q1.dtype)
-            pole = _perp(p1[fa], p1[ua], p1[hd]) + down
-            arm = two_bone_ik(p1[ua], p1[fa], p1[hd], target, pole, _hinge_bend_axis(character, q1, fa), swivel=False)
-            offsets = _set(offsets, character, q1, fa, arm.delta_mid)
-            offsets = _set(offsets, character, q1, ua, arm.delta_root)
+        ua, fa, hd = (tuple(c[k] for c in _arm_chains(rig)) for k in range(3))
+        targets = take_rows(p1, hd) + prob.hand_weights[:, None] * (prob.hand_targets - take_rows(p1, hd))
+        # the elbow's own direction, and down a little: a straight arm still has a bend plane
+        down = jnp.zeros(3, q1.dtype).at[1].set(-0.05 * jnp.asarray(character.body.stature_m, q1.dtype))
+        poles = _perp(take_rows(p1, fa), take_rows(p1, ua), take_rows(p1, hd)) + down[None]
+        arm = jax.vmap(lambda *a: two_bone_ik(*a, swivel=False))(take_rows(p1, ua), take_rows(p1, fa), take_rows(p1, hd), targets, poles,
+                                                                 _hinge_bend_axes(character, q1, fa))
+        offsets = _set_many(offsets, character, q1, fa, arm.delta_mid)
+        offsets = _set_many(offsets, character, q1, ua, arm.delta_root)
     rot2 = apply_offsets(rot1, offsets)
-    for s in range(2):
-        # the foot's local rotation that gives it its planted world rotation
-        rot2 = rot2.at[rig.feet[s]].set(quat.normalize(quat.multiply(quat.conjugate(new_shin[s]), prob.feet_rot[s])))
+    # the feet's local rotations that give them their planted world rotations
+    rot2 = put_rows(rot2, ft, quat.normalize(quat.multiply(quat.conjugate(new_shin), prob.feet_rot)))
     pose = Pose(root, rot2, prob.pose.translations)
     return pose, head_target
 
@@ -538,6 +539,7 @@ class BalancedAnticipation(eqx.Module):
     desired_com_sustained: Float[Array, "2"]
 
 
+@compiled
 def balance_anticipation(character, motion: Motion, anticipation: Anticipation, params: RuleParams | None = None,
                          **options) -> BalancedAnticipation:
     """Balance the startle and sustained poses: each stands on the feet planted at its own time
@@ -557,6 +559,7 @@ def balance_anticipation(character, motion: Motion, anticipation: Anticipation, 
     return BalancedAnticipation(first(0), first(1), sup(0), sup(1), targets[0], targets[1])
 
 
+@compiled
 def balanced_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None,
                    **options) -> tuple[Pose, Pose]:
     """``(startle, sustained)`` poses, balanced: :func:`~anticipax.rules.anticipate` then

@@ -80,7 +80,7 @@ class Body(eqx.Module):
     ``foot_contacts_local_m (2, P, 3)`` sole points of the (left, right) foot in the foot joint's
     frame (heel outer/inner, toe outer/inner); ``head_top_local_m (3,)`` the vertex in the head
     joint's frame; ``hand_tips_local_m (2, 3)`` the finger tips in the hand joints' frames;
-    ``stature_m`` standing height; ``head_radius_m``; ``source`` where the numbers came from;
+    ``stature_m ()`` standing height; ``head_radius_m ()``; ``source`` where the numbers came from;
     ``shapes`` the collision shapes of a character file that has them (else None: the dynamics
     size them from the skeleton, :func:`anticipax.dynamics.collision_shapes`).
     """
@@ -91,8 +91,8 @@ class Body(eqx.Module):
     foot_contacts_local_m: Float[Array, "2 P 3"]
     head_top_local_m: Float[Array, " 3"]
     hand_tips_local_m: Float[Array, "2 3"]
-    stature_m: float = eqx.field(static=True)
-    head_radius_m: float = eqx.field(static=True)
+    stature_m: Float[Array, ""]
+    head_radius_m: Float[Array, ""]
     source: str = eqx.field(static=True)
     shapes: Shapes | None = None
 
@@ -337,8 +337,8 @@ def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Refe
         foot_contacts_local_m=contacts,
         head_top_local_m=ref.to_local(rig.head, vertex - pos[rig.head]),
         hand_tips_local_m=np.array(tips),
-        stature_m=stature,
-        head_radius_m=float(0.5 * 0.75 * np.linalg.norm(vertex - c7)),
+        stature_m=np.asarray(stature, np.float64),
+        head_radius_m=np.asarray(0.5 * 0.75 * np.linalg.norm(vertex - c7), np.float64),
         source=f"de Leva (1996) Table 4 (male), scaled to {body_mass_kg:g} kg",
     )
 

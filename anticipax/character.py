@@ -10,7 +10,7 @@ from .body import Body, body_from_de_leva
 from .rig import Rig, detect_rig
 from .skeleton import Skeleton
 
-__all__ = ["Character", "JointLimits", "make_character", "ANATOMICAL_LIMITS_DEG"]
+__all__ = ["Character", "JointLimits", "make_character", "strip_metadata", "compiled", "ANATOMICAL_LIMITS_DEG"]
 
 
 class JointLimits(eqx.Module):
@@ -64,11 +64,46 @@ class Character(eqx.Module):
         roles = self.rig.as_dict(s.names)
         lines = [
             f"character {self.name!r}: {s.num_joints} joints, rig family {self.rig.family}",
-            f"  mass {self.body.total_mass_kg:.1f} kg ({self.body.source}), stature {self.body.stature_m:.2f} m",
+            f"  mass {self.body.total_mass_kg:.1f} kg ({self.body.source}), stature {float(self.body.stature_m):.2f} m",
             f"  limits: {self.limits.source}",
             "  roles: " + ", ".join(f"{k}={v}" for k, v in roles.items() if v),
         ]
         return "\n".join(lines)
+
+
+def compiled(fn):
+    """``fn(character, ...)`` compiled on its own (``eqx.filter_jit``: arrays are arguments,
+    everything else static), with the character's metadata stripped (:func:`strip_metadata`), so
+    one program serves every character of a topology and every call after the first costs a
+    dispatch. Nested in another program it is traced inline once per signature."""
+    import functools
+
+    jitted = eqx.filter_jit(fn)
+
+    @functools.wraps(fn)
+    def call(character, *args, **kwargs):
+        return jitted(strip_metadata(character) if isinstance(character, Character) else character, *args, **kwargs)
+
+    call.jitted = jitted
+    return call
+
+
+def strip_metadata(character: Character) -> Character:
+    """The character as compiled programs see it: names, sources and file facts replaced by fixed
+    values, so every character of the same topology (joint parents, types, channels, roles) shares
+    one compiled program; its numbers (offsets, masses, limits) are arguments, not constants."""
+    import dataclasses
+
+    skel = character.skeleton
+    body = character.body
+    shapes = None if body.shapes is None else dataclasses.replace(body.shapes, source="")
+    return Character(
+        skeleton=dataclasses.replace(skel, names=tuple(f"j{j}" for j in range(skel.num_joints)),
+                                     channels=tuple(() for _ in skel.channels)),
+        rig=dataclasses.replace(character.rig, family=""),
+        body=dataclasses.replace(body, source="", shapes=shapes),
+        limits=dataclasses.replace(character.limits, source=""),
+    )
 
 
 def anatomical_limits(skeleton: Skeleton, rig: Rig) -> JointLimits:

@@ -104,11 +104,45 @@ def _clip_for(args, character, motion, appear_s, params=None):
 
 
 def _responder(character, motion, startle: bool, params=None):
-    import jax
-
     import anticipax as ax
 
-    return jax.jit(lambda th: ax.respond(character, motion, th, params, startle=startle))
+    return lambda th: ax.respond(character, motion, th, params, startle=startle)
+
+
+class _CacheWatch:
+    """Counts the persistent compilation cache's hits and misses (``jax.monitoring`` events), so
+    the command line can say whether a first call compiled or read its program from the cache."""
+
+    def __init__(self):
+        import jax
+
+        self.hits = self.misses = 0
+        jax.monitoring.register_event_listener(self._event)
+
+    def _event(self, event, **kw):
+        if event == "/jax/compilation_cache/cache_hits":
+            self.hits += 1
+        elif event == "/jax/compilation_cache/cache_misses":
+            self.misses += 1
+
+    def since(self, mark) -> str:
+        hits, misses = self.hits - mark[0], self.misses - mark[1]
+        if hits and not misses:
+            return "from the compilation cache"
+        return "compile" if misses or not hits else "compile, partly cached"
+
+    def mark(self):
+        return (self.hits, self.misses)
+
+
+_WATCH = None
+
+
+def _cache_watch() -> _CacheWatch:
+    global _WATCH
+    if _WATCH is None:
+        _WATCH = _CacheWatch()
+    return _WATCH
 
 
 def _write(out_dir, stem, character, clip, response) -> list[str]:
@@ -164,19 +198,22 @@ def _run_responses(character, motion, threats, startle, out_dir, stems, simulate
     import jax
 
     fn = _responder(character, motion, startle, params)
-    sim = jax.jit(lambda r: _simulate(character, motion, r)) if simulate else None
+    sim = (lambda r: _simulate(character, motion, r)) if simulate else None
+    watch = _cache_watch()
     rows = []
     for (name, th), stem in zip(threats, stems):
+        mark = watch.mark()
         t0 = time.perf_counter()
         r = jax.block_until_ready(fn(th))
         dt = time.perf_counter() - t0
+        how = watch.since(mark)
         files = _write(out_dir, stem, character, motion, r)
         if sim is not None:
             t1 = time.perf_counter()
             s = jax.block_until_ready(sim(r))
             print(f"simulated the impact of {name} in {time.perf_counter() - t1:.1f} s", flush=True)
             files += _write_simulated(out_dir, stem, character, s)
-        rows.append((_row(name, r, f"{dt * 1e3:.0f} ms" if rows else f"{dt:.1f} s (compile)"), files))
+        rows.append((_row(name, r, f"{dt * 1e3:.0f} ms" if rows else f"{dt:.1f} s ({how})"), files))
     return rows
 
 

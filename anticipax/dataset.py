@@ -86,20 +86,19 @@ def _fields(prefix, obj, names=None) -> dict:
     return {f"{prefix}/{n}": getattr(obj, n) for n in names}
 
 
-def _record(character, clip, sampler: Sampler, startle: bool, window_s: float, index) -> dict:
-    """Everything a shard keeps of sample ``index`` (traced)."""
-    import jax
+def _record(character, clip, n_frames, sampler: Sampler, startle: bool, W: int, index) -> dict:
+    """Everything a shard keeps of sample ``index`` (traced); ``clip`` padded past its
+    ``n_frames`` frames (:func:`~anticipax.respond.pad_clip`), ``W`` the response window's frames."""
     import jax.numpy as jnp
 
-    from .respond import respond
+    from .respond import RESPONSE_SOLVER, _respond_core
     from .sampler import draw
 
     threat, params, drawn = draw(sampler, character, clip, index)
-    r = respond(character, clip, threat, params, startle=startle, window_s=window_s)
-    W = r.frame_times_s.shape[0]
-    window = lambda x: jax.lax.dynamic_slice_in_dim(x, r.window_start, W, axis=0)
+    r = _respond_core(character, clip, n_frames, threat, params, startle=startle, W=W, solver=RESPONSE_SOLVER,
+                      max_steps=12)
     out = {"index": jnp.asarray(index, jnp.int32), "window_start": r.window_start,
-           "root_positions": window(r.motion.root_positions), "rotations": window(r.motion.rotations),
+           "root_positions": r.motion.root_positions, "rotations": r.motion.rotations,
            "root_shift_m": r.root_shift_m, "com_m": r.com_m, "margin_m": r.margin_m, "planted": r.planted}
     for prefix, obj, names in (("threat", threat, None), ("drawn", drawn, None), ("params", params, None),
                                ("timeline", r.timeline, None), ("metrics", r.metrics, None),
@@ -109,17 +108,41 @@ def _record(character, clip, sampler: Sampler, startle: bool, window_s: float, i
     return out
 
 
+def _program_data(character, clip):
+    """The generation program's arguments: the character (metadata stripped) and the clip padded
+    to its length bucket, with its real length, in the default float type."""
+    import jax.numpy as jnp
+
+    from .character import strip_metadata
+    from .respond import pad_clip
+
+    dtype = jnp.result_type(float)
+    data = (strip_metadata(character), pad_clip(clip), np.asarray(clip.num_frames, np.int32))
+    cast = lambda x: np.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else np.asarray(x)
+    import jax
+
+    return jax.tree_util.tree_map(cast, data)
+
+
 class _Program:
     """The generation program for ``lanes`` sample indices, traced and compiled once per device
     (:meth:`lowered`, whose ``out_info`` gives the arrays' shapes; :meth:`compiled`, in parallel
-    for the devices not compiled yet). Every device runs the same single-device program on its own
-    calls: a program partitioned over several devices compiles to different last bits."""
+    for the devices not compiled yet). The character and the clip (padded to its length bucket)
+    are arguments (:meth:`bind`), so every clip of a rig and bucket runs the same program. Every
+    device runs the same single-device program on its own calls: a program partitioned over
+    several devices compiles to different last bits."""
 
-    def __init__(self, character, clip, sampler, startle, window_s, lanes):
+    def __init__(self, static, specs, sampler, startle, W, lanes):
+        import equinox as eqx
         import jax
 
-        self.lanes = lanes
-        self._fn = jax.jit(jax.vmap(lambda i: _record(character, clip, sampler, startle, window_s, i)))
+        self.lanes, self._specs = lanes, specs
+
+        def run(arrays, index):
+            ch, cl, n = eqx.combine(arrays, static)
+            return jax.vmap(lambda i: _record(ch, cl, n, sampler, startle, W, i))(index)
+
+        self._fn = jax.jit(run)
         self._lowered: dict = {}
         self._compiled: dict = {}
 
@@ -128,12 +151,15 @@ class _Program:
         import jax.numpy as jnp
 
         if device not in self._lowered:
-            spec = jax.ShapeDtypeStruct((self.lanes,), jnp.int32, sharding=jax.sharding.SingleDeviceSharding(device))
-            self._lowered[device] = self._fn.lower(spec)
+            sharding = jax.sharding.SingleDeviceSharding(device)
+            specs = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+                                           self._specs)
+            index = jax.ShapeDtypeStruct((self.lanes,), jnp.int32, sharding=sharding)
+            self._lowered[device] = self._fn.lower(specs, index)
         return self._lowered[device]
 
     def compiled(self, devices) -> list:
-        """One executable per device, in the order of ``devices``."""
+        """One executable per device, in the order of ``devices``: ``exe(arrays, index)``."""
         missing = [d for d in devices if d not in self._compiled]
         if missing:
             lowered = [self.lowered(d) for d in missing]
@@ -142,19 +168,38 @@ class _Program:
                     self._compiled[d] = exe
         return [self._compiled[d] for d in devices]
 
+    def bind(self, arrays, devices) -> list:
+        """Per device, a call ``index -> outputs`` of the compiled program on ``arrays`` (the
+        character and clip of :func:`_program_data`, put on each device once)."""
+        import jax
+
+        out = []
+        for d, exe in zip(devices, self.compiled(devices)):
+            placed = jax.device_put(arrays, d)
+            out.append((lambda e, a: (lambda index: e(a, index)))(exe, placed))
+        return out
+
 
 _PROGRAMS: dict = {}
 
 
-def _program(character, clip, sampler, startle, window_s, lanes, fingerprint) -> _Program:
-    """The program for this character and clip (by ``fingerprint``), sampler and settings, built
-    once per process."""
+def _program(character, clip, sampler, startle, window_s, lanes):
+    """``(program, arrays)``: the program for this rig (its topology, the clip's length bucket and
+    frame rate), sampler and settings, built once per process, and the arrays it runs on."""
+    import equinox as eqx
+    import jax
     import jax.numpy as jnp
 
-    key = (fingerprint, sampler, startle, window_s, lanes, str(jnp.result_type(float)))
+    from .respond import window_frames
+
+    data = _program_data(character, clip)
+    arrays, static = eqx.partition(data, eqx.is_array)
+    W = window_frames(clip, None, window_s)  # of the clip itself, not its padding
+    shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(arrays))
+    key = (jax.tree_util.tree_structure(data), shapes, sampler, startle, W, lanes, str(jnp.result_type(float)))
     if key not in _PROGRAMS:
-        _PROGRAMS[key] = _Program(character, clip, sampler, startle, window_s, lanes)
-    return _PROGRAMS[key]
+        _PROGRAMS[key] = _Program(static, arrays, sampler, startle, W, lanes)
+    return _PROGRAMS[key], arrays
 
 
 # ---------------------------------------------------------------------------------------------
@@ -351,7 +396,7 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     context = _context_bytes(character, clip)
     context_sha = hashlib.sha256(context).hexdigest()
     t0 = time.perf_counter()
-    program = _program(*_decode_context(context), sampler, startle, window_s, lanes, context_sha)
+    program, program_args = _program(*_decode_context(context), sampler, startle, window_s, lanes)
     out_info = program.lowered(devices[0]).out_info
     compile_s = time.perf_counter() - t0  # tracing counts as compiling
     arrays = {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in sorted(out_info.items())}
@@ -374,7 +419,7 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
             compile_s, writing_s = compile_s + c_s, write_s
         elif todo:
             t0 = time.perf_counter()
-            compiled = program.compiled(devices)
+            compiled = program.bind(program_args, devices)
             compile_s += time.perf_counter() - t0
             bar = _progress_bar(total, progress)
             with concurrent.futures.ThreadPoolExecutor(1) as pool:  # writes shard k while k + 1 is computed
@@ -617,8 +662,8 @@ def _ray_task(context: bytes, spec, k, x64, cache_dir):
     sampler, startle, window_s, plan, chunk_size = spec
     devices = jax.local_devices()
     t0 = time.perf_counter()
-    program = _program(character, clip, sampler, startle, window_s, plan.lanes, hashlib.sha256(context).hexdigest())
-    compiled = program.compiled(devices)
+    program, arrays = _program(character, clip, sampler, startle, window_s, plan.lanes)
+    compiled = program.bind(arrays, devices)
     compile_s = time.perf_counter() - t0
     blob = npz_bytes(_compute_shard(compiled, devices, plan, k, chunk_size, None))
     return k, blob, hashlib.sha256(blob).hexdigest(), compile_s

@@ -14,7 +14,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
 
-__all__ = ["world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "safe_normalize"]
+__all__ = ["take_rows", "put_rows", "world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "safe_normalize"]
 
 
 def safe_normalize(v, eps=1e-9):
@@ -22,6 +22,20 @@ def safe_normalize(v, eps=1e-9):
     sq = jnp.sum(v * v, axis=-1, keepdims=True)
     ok = sq > eps * eps
     return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def take_rows(x, index):
+    """``x[..., index, :]`` for a static tuple of row indices, as stacked slices (XLA fuses those;
+    a gather with a constant index array it does not, and on the CPU it is slow)."""
+    return jnp.stack([x[..., int(i), :] for i in index], axis=-2)
+
+
+def put_rows(x, index, values):
+    """``x`` with rows ``index`` (static, distinct) set to ``values (..., len(index), k)``, as
+    in-place updates of single rows."""
+    for k, i in enumerate(index):
+        x = x.at[..., int(i), :].set(values[..., k, :])
+    return x
 
 
 def world_to_offset(q_parent_world, delta_world):
@@ -69,7 +83,8 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
 
     ``root, mid, end, target (..., 3)`` positions; ``pole (..., 3)`` the direction the middle joint
     should point to (elbows out and down, knees forward); ``hinge_axis`` the middle joint's bend axis
-    in the world if it is a hinge (then the bend is about that axis only; positive angles bend).
+    in the world if it is a hinge (then the bend is about that axis only; positive angles bend; a
+    zero axis means a ball joint, so limbs of both kinds run through one batched call).
     Unreachable targets get the limb stretched toward them (``reachable`` False). The chain bends
     by the law of cosines, the root aims the end at the target, then swivels about the root-target
     axis to put the middle joint toward ``pole``. With ``swivel=False`` it does not swivel: the
@@ -95,17 +110,20 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     cos_int = (a * a + b * b - d * d) / jnp.maximum(2 * a * b, 1e-12)
     bend_des = jnp.pi - jnp.arccos(jnp.clip(cos_int, -edge, edge))
     n_plane = jnp.cross(u, f)
+    fallback = safe_normalize(jnp.cross(u, pole))
+    n_ball = jnp.where(jnp.sum(n_plane * n_plane, -1, keepdims=True) > 1e-10 * (a * b)[..., None] ** 2,
+                       safe_normalize(n_plane), fallback)
     if hinge_axis is None:
-        fallback = safe_normalize(jnp.cross(u, pole))
-        n = jnp.where(jnp.sum(n_plane * n_plane, -1, keepdims=True) > 1e-10 * (a * b)[..., None] ** 2,
-                      safe_normalize(n_plane), fallback)
-        phi = bend_des - bend_cur
+        n, phi = n_ball, bend_des - bend_cur
     else:
-        n = safe_normalize(hinge_axis)
+        # a zero axis marks a ball joint, so limbs of both kinds share one batched call
+        n_hinge = safe_normalize(hinge_axis)
+        is_hinge = jnp.sum(hinge_axis * hinge_axis, -1) > 0
         # with a hinge the bend is signed: positive rotation about the axis bends
-        s = jnp.sign(jnp.sum(n_plane * n, -1))
-        bend_cur_signed = jnp.where(s < 0, -bend_cur, bend_cur)
-        phi = bend_des - bend_cur_signed
+        s = jnp.sign(jnp.sum(n_plane * n_hinge, -1))
+        bend_signed = jnp.where(s < 0, -bend_cur, bend_cur)
+        n = jnp.where(is_hinge[..., None], n_hinge, n_ball)
+        phi = bend_des - jnp.where(is_hinge, bend_signed, bend_cur)
     delta_mid = quat.from_axis_angle(n, phi)
     end_bent = mid + quat.rotate(delta_mid, f)
     aim = aim_rotation(end_bent - root, to_t)

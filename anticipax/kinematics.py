@@ -1,25 +1,34 @@
 """Forward kinematics, centre of mass, foot contacts and the support polygon (pure JAX).
 
 Every function works on one pose or on any leading batch axes of a :class:`~anticipax.Pose` or
-:class:`~anticipax.Motion` (they broadcast; ``vmap`` also works). The tree is walked level by level
-(one batched quaternion product per depth), so compile time grows with the depth of the skeleton,
-not with its number of joints. World frame: Y up, metres, ground plane ``y = 0``.
+:class:`~anticipax.Motion` (they broadcast; ``vmap`` also works). The tree is walked level by
+level: written out for shallow trees, a ``fori_loop`` over the levels for deep ones, so any
+skeleton compiles in seconds. World frame: Y up,
+metres, ground plane ``y = 0``.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
+
+#: Trees at most this many levels deep have their forward kinematics written out level by level
+#: (the fastest, for every humanoid; its compile time grows faster than the depth); deeper ones
+#: loop over their levels.
+UNROLL_LEVELS = 16
 
 __all__ = [
     "fk",
     "fk_transforms",
     "end_site_positions",
     "segment_coms",
+    "segment_coms_at",
     "com",
+    "com_at",
     "com_ground",
     "foot_contact_points",
     "sole_points",
@@ -49,34 +58,61 @@ def _as_pose_arrays(poses):
 
 @eqx.filter_jit
 def fk_transforms(character, poses) -> tuple[Float[Array, "... J 4"], Float[Array, "... J 3"]]:
-    """World rotations (wxyz) and positions (m) of every joint: ``((..., J, 4), (..., J, 3))``."""
+    """World rotations (wxyz) and positions (m) of every joint: ``((..., J, 4), (..., J, 3))``.
+
+    Level by level: each step composes one level's joints, all at once, with their parents'
+    world transforms. A tree up to :data:`UNROLL_LEVELS` deep (every humanoid) is written out
+    level by level, which XLA fuses with what surrounds it; a deeper one is a ``fori_loop`` over
+    its levels, whose program is the same size for any depth."""
     skel = _skeleton(character)
     root, rot, trans = _as_pose_arrays(poses)
     dtype = jnp.result_type(rot, root)
+    J = skel.num_joints
+    if rot.shape[-2] != J:
+        raise ValueError(f"pose has {rot.shape[-2]} joints, the skeleton has {J}")
     batch = rot.shape[:-2]
-    if rot.shape[-2] != skel.num_joints:
-        raise ValueError(f"pose has {rot.shape[-2]} joints, the skeleton has {skel.num_joints}")
-    lv = skel.levels
-    q_loc = rot[..., lv.order, :]
-    # local translations in breadth-first order: the root's position, then the offsets (the root
-    # is joint 0 and alone on level 0, so no scatter is needed)
     if trans is None:
-        rest = jnp.broadcast_to(jnp.asarray(skel.offsets_m, dtype)[lv.order[1:]], (*batch, skel.num_joints - 1, 3))
+        t_loc = jnp.broadcast_to(jnp.asarray(skel.offsets_m, dtype), (*batch, J, 3))
     else:
-        rest = jnp.asarray(trans, dtype)[..., lv.order[1:], :]
-    t_loc = jnp.concatenate([root.astype(dtype)[..., None, :], rest], axis=-2)
-    qs = [q_loc[..., lv.starts[0] : lv.starts[1], :]]
-    ps = [t_loc[..., lv.starts[0] : lv.starts[1], :]]
-    for lvl in range(1, lv.num_levels):
-        s, e = lv.starts[lvl], lv.starts[lvl + 1]
-        slot = lv.parent_slot[lvl]
-        q_par = qs[-1][..., slot, :]
-        p_par = ps[-1][..., slot, :]
+        t_loc = jnp.asarray(trans, dtype)
+    t_loc = jnp.concatenate([root.astype(dtype)[..., None, :], t_loc[..., 1:, :]], axis=-2)
+    lv = skel.levels
+    if lv.num_levels <= UNROLL_LEVELS:
+        return _fk_unrolled(lv, rot.astype(dtype), t_loc)
+    return _fk_loop(lv, rot.astype(dtype), t_loc)
+
+
+def _fk_unrolled(lv, q_loc, t_loc):
+    """The level walk written out: breadth-first slices, each level's parents gathered from the
+    one above (fast; its program grows with the depth)."""
+    q_loc, t_loc = q_loc[..., lv.order, :], t_loc[..., lv.order, :]
+    qs, ps = [q_loc[..., :1, :]], [t_loc[..., :1, :]]
+    for k in range(lv.num_levels):
+        s, e = lv.starts[k + 1], lv.starts[k + 2]
+        slot = lv.parent_slot[k]
+        q_par, p_par = qs[-1][..., slot, :], ps[-1][..., slot, :]
         qs.append(quat.multiply(q_par, q_loc[..., s:e, :]))
         ps.append(p_par + quat.rotate(q_par, t_loc[..., s:e, :]))
-    q_world = jnp.concatenate(qs, axis=-2)[..., lv.inverse, :]
-    p_world = jnp.concatenate(ps, axis=-2)[..., lv.inverse, :]
-    return q_world, p_world
+    return jnp.concatenate(qs, axis=-2)[..., lv.inverse, :], jnp.concatenate(ps, axis=-2)[..., lv.inverse, :]
+
+
+def _fk_loop(lv, q_loc, t_loc):
+    """The level walk as a ``fori_loop``: the joint axis first and a spare row (identity, zero)
+    that padded level slots read and write, so a level's parents are gathered as whole rows."""
+    batch, dtype = q_loc.shape[:-2], q_loc.dtype
+    J = q_loc.shape[-2]
+    q = jnp.concatenate([jnp.moveaxis(q_loc, -2, 0), quat.identity((1, *batch), dtype)], axis=0)
+    t = jnp.concatenate([jnp.moveaxis(t_loc, -2, 0), jnp.zeros((1, *batch, 3), dtype)], axis=0)
+    joints, parents = jnp.asarray(lv.joints), jnp.asarray(lv.parents)
+
+    def level(k, qp):
+        qw, pw = qp
+        j, par = joints[k], parents[k]
+        q_par = qw[par]
+        return qw.at[j].set(quat.multiply(q_par, q[j])), pw.at[j].set(pw[par] + quat.rotate(q_par, t[j]))
+
+    q_w, p_w = jax.lax.fori_loop(0, lv.num_levels, level, (q, t))
+    return jnp.moveaxis(q_w[:J], 0, -2), jnp.moveaxis(p_w[:J], 0, -2)
 
 
 @eqx.filter_jit
@@ -98,14 +134,24 @@ def end_site_positions(character, poses) -> Float[Array, "... E 3"]:
 @eqx.filter_jit
 def segment_coms(character, poses) -> Float[Array, "... J 3"]:
     """World centre of mass of each joint's segment, ``(..., J, 3)``."""
-    q, p = fk_transforms(character, poses)
-    return p + quat.rotate(q, jnp.broadcast_to(jnp.asarray(character.body.com_local_m, q.dtype), p.shape))
+    return segment_coms_at(character, *fk_transforms(character, poses))
+
+
+def segment_coms_at(character, q_world, p_world) -> Float[Array, "... J 3"]:
+    """:func:`segment_coms` from world transforms already computed (no forward kinematics)."""
+    local = jnp.broadcast_to(jnp.asarray(character.body.com_local_m, q_world.dtype), p_world.shape)
+    return p_world + quat.rotate(q_world, local)
 
 
 @eqx.filter_jit
 def com(character, poses) -> Float[Array, "... 3"]:
     """Whole-body centre of mass, ``(..., 3)`` metres: the mass-weighted mean of segment COMs."""
-    c = segment_coms(character, poses)
+    return com_at(character, *fk_transforms(character, poses))
+
+
+def com_at(character, q_world, p_world) -> Float[Array, "... 3"]:
+    """:func:`com` from world transforms already computed (no forward kinematics)."""
+    c = segment_coms_at(character, q_world, p_world)
     m = jnp.asarray(character.body.masses_kg, c.dtype)
     return jnp.einsum("...jk,j->...k", c, m) / jnp.sum(m)
 

@@ -12,7 +12,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .ik import safe_normalize
-from .kinematics import fk_transforms, ground
+from .kinematics import ground
 from .motion import Pose
 from .threat import body_frame
 
@@ -78,10 +78,6 @@ class Metrics(eqx.Module):
     max_steps: Int[Array, ""]
 
 
-def _frame(pose: Pose, k) -> Pose:
-    return Pose(pose.root_position[k], pose.rotations[k], None if pose.translations is None else pose.translations[k])
-
-
 def touched_joints(character) -> np.ndarray:
     """Static mask of the joints the rules or the solves may change (root, pelvis, spine, neck,
     clavicles, arms, legs and feet)."""
@@ -116,10 +112,11 @@ def _face_away(character, q, p, q_ref, toward):
 
 
 def measure(character, clip, final, times, tl, anticipation, w, planted, margin, outcomes, soles,
-            clip_soles) -> Metrics:
+            clip_soles, final_world, clip_world) -> Metrics:
     """The :class:`Metrics` of a response window (see :func:`~anticipax.respond.respond`): ``clip``
     the poses underneath, ``final`` the response's, ``soles`` its sole points and ``clip_soles``
-    the travelling clip's (whose own foot skate is not counted)."""
+    the travelling clip's (whose own foot skate is not counted); ``final_world`` and
+    ``clip_world`` the two's world transforms ``(q (W, J, 4), p (W, J, 3))``."""
     rig = character.rig
     dt = times[1] - times[0]
     dtype = times.dtype
@@ -142,8 +139,8 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
     skate = 100.0 * jnp.max(jnp.where(pair, excess, 0.0))
     # at contact: block and face
     kc = jnp.argmin(jnp.abs(times - tl.contact_s))
-    q, p = fk_transforms(character, _frame(final, kc))
-    q_clip, p_clip = fk_transforms(character, _frame(clip, kc))
+    q, p = final_world[0][kc], final_world[1][kc]
+    q_clip, p_clip = clip_world[0][kc], clip_world[1][kc]
     path_dir = anticipation.features.path_dir_world  # the threat's direction at contact
     hands = p[jnp.asarray(rig.hands)]
     block = anticipation.block

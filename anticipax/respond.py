@@ -17,20 +17,22 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
-from .balance import BalanceResult, Support, balance, desired_com, ground_pose, moving_fraction, plant_feet
-from .ik import apply_offsets
-from .kinematics import (SupportPolygon, com, fk_transforms, foot_contact_points, ground, signed_distance_to_support,
-                         sole_points, support_from_soles)
+from .balance import BalanceResult, Support, balance, desired_com, moving_fraction, plant_feet
+from .ik import apply_offsets, take_rows
+from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
+                         support_from_soles)
 from .metrics import Metrics, measure
 from .motion import Motion, Pose, halt
 from .rules import Anticipation, RuleParams, _smoothstep, anticipate, enforce_limits, limit_excess
 from .threat import Threat
 from .timeline import Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, weights
 
-__all__ = ["Response", "respond", "load_response", "response_window_s", "window_frames", "RESPONSE_SOLVER"]
+__all__ = ["Response", "respond", "load_response", "response_window_s", "window_frames", "bucket_frames", "pad_clip",
+           "RESPONSE_SOLVER"]
 
 #: The per-frame balance search of a response (see :data:`anticipax.balance.SOLVERS`): every
 #: frame starts next to its solution, where secant steps converge as fast as Gauss-Newton's and
@@ -165,14 +167,70 @@ def _despike(character, rotations, threshold_rad=0.3):
     return rotations.at[:, joints].set(q)
 
 
-def _predicted_shift(character, pose: Pose, support: Support, target_xz, fraction):
-    """Where balance will move ``pose``: the drop that stands it on the support and the
-    horizontal shift that takes its COM to ``target_xz``."""
-    stood = ground_pose(character, pose, support)
-    c = ground(com(character, stood))
-    dxz = (target_xz - c) / fraction
-    dy = stood.root_position[1] - pose.root_position[1]
-    return jnp.stack([dxz[0], dy, dxz[1]])
+def _predicted_shift(character, q, p, support: Support, target_xz, fraction):
+    """Where balance will move a pose of world transforms ``q, p``: the drop that stands it on the
+    support (as :func:`~anticipax.balance.ground_pose` does) and the horizontal shift that takes
+    its COM to ``target_xz``."""
+    feet = character.rig.feet
+    have = jnp.min(sole_points(character, take_rows(q, feet), take_rows(p, feet))[..., 1])
+    want = jnp.min(support.contact_points(character)[..., 1])
+    dxz = (target_xz - ground(com_at(character, q, p))) / fraction
+    return jnp.stack([dxz[0], want - have, dxz[1]])
+
+
+def bucket_frames(num_frames: int) -> int:
+    """The padded length of a clip of ``num_frames`` frames: the smallest power of two of at least
+    256 that holds it. Programs are compiled per bucket, so clips of similar lengths share one (the
+    program only samples the clip, so padding costs nothing per response)."""
+    n = 256
+    while n < num_frames:
+        n *= 2
+    return n
+
+
+def pad_clip(motion: Motion) -> Motion:
+    """``motion`` padded to :func:`bucket_frames` frames by repeating its last frame (sampling
+    past its end already holds the last frame, so nothing downstream sees the padding), without
+    its Euler reference (the writer's business, not the program's)."""
+    T = motion.num_frames
+    n = bucket_frames(T) - T
+    arrays = (motion.root_positions, motion.rotations, motion.translations)
+    concrete = all(x is None or not isinstance(x, jax.core.Tracer) for x in arrays)
+    xp = np if concrete else jnp
+
+    def pad(x):
+        if x is None:
+            return None
+        x = xp.asarray(x)
+        return xp.concatenate([x, xp.repeat(x[-1:], n, axis=0)], axis=0) if n else x
+
+    return Motion(pad(motion.root_positions), pad(motion.rotations), motion.frame_time_s, pad(motion.translations))
+
+
+def _assemble(clip: Motion, response: Response) -> Response:
+    """The response whose ``motion`` is the whole clip: the clip before the response window, the
+    window (the program's output, in ``response.motion``), and the clip moved by the response's
+    ground shift after it (the return has ended inside the window, so that is exact)."""
+    win = response.motion
+    dtype = jnp.result_type(win.rotations)
+    T, W = clip.num_frames, win.num_frames
+    i0, shift = response.window_start, response.root_shift_m
+    arrays = (clip.root_positions, clip.rotations, win.root_positions, win.rotations, i0, shift)
+    if not any(isinstance(x, jax.core.Tracer) for x in arrays):
+        start = int(i0)
+        root = np.array(clip.root_positions, dtype)
+        rot = np.array(clip.rotations, dtype)
+        root[start + W:] += np.asarray(shift, dtype)
+        root[start:start + W], rot[start:start + W] = np.asarray(win.root_positions), np.asarray(win.rotations)
+        root, rot = jnp.asarray(root), jnp.asarray(rot)
+    else:
+        after = (jnp.arange(T, dtype=jnp.int32) >= i0 + W)[:, None]
+        root = jnp.asarray(clip.root_positions, dtype) + jnp.where(after, shift, 0.0)
+        zero = jnp.zeros((), jnp.int32)
+        root = jax.lax.dynamic_update_slice(root, win.root_positions, (i0, zero))
+        rot = jax.lax.dynamic_update_slice(jnp.asarray(clip.rotations, dtype), win.rotations, (i0, zero, zero))
+    motion = Motion(root, rot, clip.frame_time_s, clip.translations, clip.euler_reference_deg)
+    return eqx.tree_at(lambda r: r.motion, response, motion)
 
 
 def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
@@ -185,14 +243,25 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     (static; see :func:`window_frames`), needed when ``params`` are traced. ``solver`` and
     ``max_steps`` go to the per-frame balance. One threat: batch with ``jax.vmap``.
 
+    Compiled on its own: the character, the clip (padded to :func:`bucket_frames`), the threat and
+    the parameters are arguments, so another clip of the same rig, frame rate and length bucket, or
+    another threat, runs the same compiled program; a plain call costs milliseconds after the first.
+
     ``simulate``: take the impact physically (:func:`anticipax.dynamics.simulate`, with
     ``sim_params``, a :class:`~anticipax.dynamics.SimParams`): the result is then a
     :class:`~anticipax.dynamics.SimulatedResponse` whose ``motion`` is the whole motion (clip,
     anticipation, impact, recovery over ``sim_window_s`` after contact, a ``blend_s`` blend, clip)
     and whose ``kinematic`` is the Response.
     """
-    response = _respond(character, motion, threat, params, startle=startle, window_s=window_s, solver=solver,
-                        max_steps=max_steps)
+    from .character import strip_metadata
+
+    W = window_frames(motion, params, window_s)
+    if solver not in ("gauss-newton", "broyden", "bfgs"):
+        raise ValueError(f"respond: solver must be gauss-newton, broyden or bfgs; got {solver!r}")
+    params = RuleParams() if params is None else params
+    response = _respond_program(strip_metadata(character), pad_clip(motion), jnp.asarray(motion.num_frames, jnp.int32),
+                                threat, params, startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps))
+    response = _assemble(motion, response)
     if not simulate:
         return response
     from .dynamics import simulate as _simulate
@@ -202,9 +271,22 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
 
 def _respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
              window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
+    """:func:`respond` traced inline into the caller's program (the tuning program differentiates
+    it with the rest of its loss), without the padding."""
     W = window_frames(motion, params, window_s)
     params = RuleParams() if params is None else params
+    r = _respond_core(character, motion, jnp.asarray(motion.num_frames, jnp.int32), threat, params, startle=startle,
+                      W=W, solver=solver, max_steps=max_steps)
+    return _assemble(motion, r)
+
+
+def _respond_core(character, motion: Motion, n_frames, threat: Threat, params: RuleParams, *, startle: bool, W: int,
+                  solver: str, max_steps: int) -> Response:
+    """The response program: ``motion`` may be padded past its ``n_frames`` real frames (by
+    repeating the last one). The Response it returns holds the window's motion only (``W``
+    frames from ``window_start``); :func:`_assemble` makes it the whole clip's."""
     T = motion.num_frames
+
     rig = character.rig
     dtype = jnp.result_type(motion.rotations)
     dt = motion.frame_time_s
@@ -216,24 +298,25 @@ def _respond(character, motion: Motion, threat: Threat, params: RuleParams | Non
     feats = a.features
 
     # the window: W clip frames from the one at (or just before) the appearance
-    i0 = jnp.clip(jnp.floor(t_a / dt).astype(jnp.int32), 0, T - W)
+    i0 = jnp.clip(jnp.floor(t_a / dt).astype(jnp.int32), 0, jnp.maximum(jnp.minimum(n_frames, T) - W, 0))
     idx = i0 + jnp.arange(W, dtype=jnp.int32)
     times = idx.astype(dtype) * dt
     window = lambda m: Pose(jnp.asarray(m.root_positions)[idx], jnp.asarray(m.rotations)[idx],
                             None if m.translations is None else jnp.asarray(m.translations)[idx])
     clip_travel, clip_halted = window(motion), window(halted)
-    feet, hands = jnp.asarray(rig.feet), jnp.asarray(rig.hands)
     q_t, p_t = fk_transforms(character, clip_travel)
-    clip_soles = sole_points(character, q_t[:, feet], p_t[:, feet])
+    clip_soles = sole_points(character, take_rows(q_t, rig.feet), take_rows(p_t, rig.feet))
 
-    tl = make_timeline(t_a, feats.contact_time_s, feats.will_hit, params, startle, end_limit_s=times[-1])
+    last = jnp.minimum(i0 + W, n_frames) - 1  # the return ends inside the window and the clip
+    tl = make_timeline(t_a, feats.contact_time_s, feats.will_hit, params, startle,
+                       end_limit_s=last.astype(dtype) * dt)
     w = weights(tl, times)
     support = plant_feet(character, halted, t_a, params)
     # a travelling clip (a walk) resumes from where the character stands: the clip underneath goes
     # over the return from the halted clip to the clip moved by the ground-plane shift that puts
     # its feet at the end of the return over the planted ones (near zero for a clip in place)
     k_end = jnp.argmin(jnp.abs(times - tl.end_s))
-    end_feet = p_t[k_end, feet]
+    end_feet = take_rows(p_t[k_end], rig.feet)
     shift = jnp.mean(support.positions_m - end_feet, axis=0) * jnp.asarray([1.0, 0.0, 1.0], dtype)
     shift = jnp.where(tl.active, shift, 0.0)
     def resumed(r_halted, r_clip, u):
@@ -242,7 +325,8 @@ def _respond(character, motion: Motion, threat: Threat, params: RuleParams | Non
 
     clip = Pose(resumed(clip_halted.root_position, clip_travel.root_position, w.resume), clip_travel.rotations,
                 clip_travel.translations)
-    q_c, p_c = fk_transforms(character, clip)
+    # the same joint rotations, the root moved: the travelling clip's transforms, moved
+    q_c, p_c = q_t, p_t + (clip.root_position - clip_travel.root_position)[:, None, :]
 
     # joint rotations: the key poses' offsets on the clip, blended, limits enforced
     offsets = blend_offsets(w, _offsets(a.startle, a.clip_startle), _offsets(a.sustained, a.clip_sustained))
@@ -250,28 +334,33 @@ def _respond(character, motion: Motion, threat: Threat, params: RuleParams | Non
     pose0 = Pose(clip.root_position, rot0, clip.translations)
 
     # feet on their paths, the COM on its target
-    back_feet = p_t[:, feet] + jnp.broadcast_to(shift, (W, 2, 3))  # the clip moved by the shift
-    foot_rot, foot_pos = foot_paths(tl, times, support, q_c[:, feet], p_c[:, feet], params, back_feet)
+    back_feet = take_rows(p_t, rig.feet) + jnp.broadcast_to(shift, (W, 2, 3))  # the clip moved by the shift
+    foot_rot, foot_pos = foot_paths(tl, times, support, take_rows(q_c, rig.feet), take_rows(p_c, rig.feet), params,
+                                    back_feet)
     supports = Support(foot_pos, foot_rot, jnp.broadcast_to(support.placed, (W, 2)))
     centre = support.polygon(character).centre
     braced = desired_com(character, support, feats, params)
-    clip_com = ground(com(character, clip))
+    clip_com = ground(com_at(character, q_c, p_c))
     key_target = centre[None] + w.sustained[:, None] * (braced - centre)[None]
     targets = clip_com + w.balance[:, None] * (key_target - clip_com)
 
     # hands: straight lines between the key poses' hands (where balance will carry them)
     frac = moving_fraction(character).astype(dtype)  # turns a wanted COM shift into a pelvis shift
     w_s = weights(tl, tl.startle_s)
-    target_s = ground(com(character, a.clip_startle))
+    keys = jax.tree_util.tree_map(lambda *x: jnp.stack(x), a.startle, a.sustained, a.clip_startle)
+    q_k, p_k = fk_transforms(character, keys)  # the startle, the sustained pose, the clip at the startle
+    target_s = ground(com_at(character, q_k[2], p_k[2]))
     target_s = target_s + w_s.balance * (centre + w_s.sustained * (braced - centre) - target_s)
-    hands_s = fk_transforms(character, a.startle)[1][hands] + _predicted_shift(character, a.startle, support, target_s, frac)[None]
+    hands_s = take_rows(p_k[0], rig.hands) + _predicted_shift(character, q_k[0], p_k[0], support, target_s, frac)[None]
     # a blocking hand stays where the rules put it (on the threat's path, inside the arm's limits);
     # the other moves with the body
-    hands_p = a.hands_m + (1.0 - a.block.weights[:, None]) * _predicted_shift(character, a.sustained, support, braced, frac)[None]
-    hand_targets = hand_paths(w, p_c[:, hands], hands_s, hands_p)
+    hands_p = a.hands_m + (1.0 - a.block.weights[:, None]) * _predicted_shift(character, q_k[1], p_k[1], support,
+                                                                              braced, frac)[None]
+    hand_targets = hand_paths(w, take_rows(p_c, rig.hands), hands_s, hands_p)
 
     # every frame re-balanced, warm-started at its predicted pelvis shift
-    x_init = ground(fk_transforms(character, pose0)[1][:, rig.pelvis]) + (targets - ground(com(character, pose0))) / frac
+    q_0, p_0 = fk_transforms(character, pose0)
+    x_init = ground(p_0[:, rig.pelvis]) + (targets - ground(com_at(character, q_0, p_0))) / frac
     # a blocking hand follows its straight path as the sustained pose comes in (from the startle
     # through the hold), handing back to the joint-space blend over the return; an arm that does
     # not block keeps the blend (the rules' recoil and startle already place it)
@@ -287,22 +376,23 @@ def _respond(character, motion: Motion, threat: Threat, params: RuleParams | Non
     final = Pose(pick(out.pose.root_position, clip.root_position), pick(out.pose.rotations, clip.rotations),
                  clip.translations)
 
-    all_times = jnp.arange(T, dtype=dtype) * dt
-    shifted = resumed(jnp.asarray(halted.root_positions, dtype), jnp.asarray(motion.root_positions, dtype),
-                      weights(tl, all_times).resume)
-    full_root = jax.lax.dynamic_update_slice(shifted, final.root_position, (i0, jnp.zeros((), jnp.int32)))
-    full_rot = jax.lax.dynamic_update_slice(jnp.asarray(motion.rotations, dtype), final.rotations, (i0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)))
-    new_motion = Motion(full_root, full_rot, motion.frame_time_s, motion.translations, motion.euler_reference_deg)
+    # the window's motion; :func:`respond` puts it into the whole clip (:func:`_assemble`)
+    window_motion = Motion(final.root_position, final.rotations, motion.frame_time_s, clip.translations, None)
 
     # per-frame balance: both feet count while the response holds them, else a foot near the ground
-    c = com(character, final)
-    soles = foot_contact_points(character, final)  # (W, 2, P, 3)
+    q_f, p_f = fk_transforms(character, final)
+    c = com_at(character, q_f, p_f)
+    soles = sole_points(character, take_rows(q_f, rig.feet), take_rows(p_f, rig.feet))  # (W, 2, P, 3)
     low = jnp.min(soles[..., 1], axis=-1) <= params.free_foot_height_m
     planted = w.engaged & (times >= tl.settle_s) & (times <= tl.release_s)
     polygon = support_from_soles(soles, low | planted[:, None])
     margin = -signed_distance_to_support(ground(c), polygon)
     margin = jnp.where(jnp.isfinite(margin), margin, -1.0)  # no foot on the ground: 1 m outside
 
-    metrics = measure(character, clip, final, times, tl, a, w, planted, margin, out, soles, clip_soles)
-    return Response(new_motion, threat, params, tl, a, support, shift, i0, times, w, c, polygon, margin, planted,
+    metrics = measure(character, clip, final, times, tl, a, w, planted, margin, out, soles, clip_soles,
+                      (q_f, p_f), (q_c, p_c))
+    return Response(window_motion, threat, params, tl, a, support, shift, i0, times, w, c, polygon, margin, planted,
                     hand_targets, out, metrics)
+
+
+_respond_program = eqx.filter_jit(_respond_core)

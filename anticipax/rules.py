@@ -14,10 +14,12 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
-from .ik import apply_offsets, safe_normalize, two_bone_ik, world_to_offset
+from .character import compiled
+from .ik import apply_offsets, put_rows, safe_normalize, take_rows, two_bone_ik, world_to_offset
 from .kinematics import fk_transforms, foot_contact_points
 from .motion import Motion, Pose, sample
 from .threat import Threat, ThreatFeatures, body_frame, threat_features
@@ -114,8 +116,6 @@ def _head_top(character, q, p):
 
 def _upper_mask(character):
     """Static mask of the joints above the hips (everything but the legs)."""
-    import numpy as np
-
     m = np.ones(character.num_joints, bool)
     for t in character.rig.thighs:
         m[[t, *character.skeleton.descendants(t)]] = False
@@ -145,6 +145,20 @@ def _set(offsets, character, q_world, j, delta_world):
     return offsets.at[j].set(quat.multiply(o, offsets[j]))
 
 
+def _parents_world(character, q_world, joints):
+    """World rotations ``(n, 4)`` of the parents of ``joints`` (a static tuple; identity above the root)."""
+    parents = [character.skeleton.parents[j] for j in joints]
+    ident = quat.identity((), q_world.dtype)
+    return jnp.stack([q_world[p] if p >= 0 else ident for p in parents])
+
+
+def _set_many(offsets, character, q_world, joints, deltas_world):
+    """Compose world-space rotations ``deltas_world (n, 4)`` about distinct ``joints`` (static)
+    into ``offsets``, in one batched update."""
+    o = world_to_offset(_parents_world(character, q_world, joints), deltas_world)
+    return put_rows(offsets, joints, quat.multiply(o, take_rows(offsets, joints)))
+
+
 def _pose_world(character, pose: Pose):
     q, p = fk_transforms(character, pose)
     origin, axes = body_frame(character, q, p)
@@ -156,57 +170,72 @@ def _chest_point(character, p, axes):
     return p[character.rig.spine[-1]] + axes[0] * (0.08 * character.body.stature_m)
 
 
-def _hinge_bend_axis(character, q_world, j):
-    """World axis about which a positive rotation bends hinge ``j`` (None for a ball joint)."""
+def _hinge_bend_axes(character, q_world, joints):
+    """World bend axes ``(n, 3)`` of ``joints`` (static): a hinge's axis, signed so that a
+    positive rotation about it bends the joint, or zero for a ball joint."""
     skel = character.skeleton
-    if skel.joint_types[j] != "hinge":
-        return None
-    a_local = jnp.asarray(skel.hinge_axes, q_world.dtype)[j]
-    hi = jnp.sum(jnp.asarray(character.limits.hi, q_world.dtype)[j] * jnp.abs(a_local))
+    is_hinge = np.asarray([skel.joint_types[j] == "hinge" for j in joints])
+    if not is_hinge.any():
+        return jnp.zeros((len(joints), 3), q_world.dtype)
+    a_local = take_rows(jnp.asarray(skel.hinge_axes, q_world.dtype), joints)
+    hi = jnp.sum(take_rows(jnp.asarray(character.limits.hi, q_world.dtype), joints) * jnp.abs(a_local), -1)
     sign = jnp.where(hi <= 0, -1.0, 1.0)  # humanoid3d's knees bend negatively
-    return sign * quat.rotate(q_world[j], a_local)
+    axes = sign[:, None] * quat.rotate(take_rows(q_world, joints), a_local)
+    return jnp.where(is_hinge[:, None], axes, 0.0)
 
 
-def _limit_violation(character, j, q_local):
+def _limit_violation(character, joints, q_local):
+    """How far (rad, summed over components) local rotations ``q_local (..., n, 4)`` of
+    ``joints`` (static) lie outside their limits."""
     rv = quat.to_rotvec(q_local)
-    lo = jnp.asarray(character.limits.lo, rv.dtype)[j]
-    hi = jnp.asarray(character.limits.hi, rv.dtype)[j]
+    lo = take_rows(jnp.asarray(character.limits.lo, rv.dtype), joints)
+    hi = take_rows(jnp.asarray(character.limits.hi, rv.dtype), joints)
     return jnp.sum(jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), -1)
 
 
-def _limb_ik(character, q_world, p_world, offsets, chain, target, pole, weight, rotations=None, swivels=12):
-    """Two-bone IK for ``chain = (root, mid, end)`` composed into ``offsets`` with ``weight``.
+def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weights, rotations=None, swivels=12):
+    """Two-bone IK of two limbs at once, ``chains = ((root, mid, end), (root, mid, end))`` (left,
+    right; static) toward ``targets (2, 3)`` with ``poles (2, 3)``, composed into ``offsets`` with
+    ``weights (2,)``. Returns ``(offsets, results)`` (a batched :class:`~anticipax.ik.TwoBoneResult`).
 
-    With the pose's local ``rotations`` given, the elbow (knee) swivels about the root-target
-    axis to the first of ``swivels`` poles, in order of distance from ``pole``, that keeps the root
-    and middle joints inside their limits (or, failing that, the least violating one).
+    With the pose's local ``rotations`` given, each elbow (knee) swivels about the root-target
+    axis to the first of ``swivels`` poles, in order of distance from its pole, that keeps the
+    root and middle joints inside their limits (or, failing that, the least violating one).
     """
-    r, m, e = chain
-    hinge = _hinge_bend_axis(character, q_world, m)
-    res = two_bone_ik(p_world[r], p_world[m], p_world[e], target, pole, hinge)
+    r, m, e = (tuple(int(c[k]) for c in chains) for k in range(3))
+    P = lambda x, index: take_rows(x, index)
+    hinge = _hinge_bend_axes(character, q_world, m)
+    ik = jax.vmap(two_bone_ik)
     if rotations is not None and swivels > 1:
-        axis = safe_normalize(target - p_world[r])
-        ang = jnp.asarray([0.0] + [s * k for k in range(1, swivels // 2 + 1) for s in (1.0, -1.0)][: swivels - 1], q_world.dtype)
-        ang = ang * (jnp.pi / (swivels // 2))
-        poles = quat.rotate(quat.from_axis_angle(jnp.broadcast_to(axis, (swivels, 3)), ang), jnp.broadcast_to(pole, (swivels, 3)))
-
-        def candidate(pl):
-            c = two_bone_ik(p_world[r], p_world[m], p_world[e], target, pl, hinge)
-            o_m = world_to_offset(_parent_world(character, q_world, m), c.delta_mid)
-            o_r = world_to_offset(_parent_world(character, q_world, r), c.delta_root)
-            q_m = quat.multiply(quat.multiply(o_m, offsets[m]), rotations[m])
-            q_r = quat.multiply(quat.multiply(o_r, offsets[r]), rotations[r])
-            return c, _limit_violation(character, r, q_r) + _limit_violation(character, m, q_m)
-
-        cands, viol = jax.vmap(candidate)(poles)
+        axis = safe_normalize(targets - P(p_world, r))  # (2, 3)
+        steps = [0.0] + [sg * k for k in range(1, swivels // 2 + 1) for sg in (1.0, -1.0)][: swivels - 1]
+        ang = jnp.asarray(steps, q_world.dtype) * (jnp.pi / (swivels // 2))  # (K,)
+        K = ang.shape[0]
+        spin = quat.from_axis_angle(jnp.broadcast_to(axis[:, None], (2, K, 3)), jnp.broadcast_to(ang, (2, K)))
+        cand_poles = quat.rotate(spin, jnp.broadcast_to(poles[:, None], (2, K, 3)))  # (2, K, 3)
+        tile = lambda x: jnp.broadcast_to(x[:, None], (2, K, *x.shape[1:]))
+        cands = jax.vmap(ik)(tile(P(p_world, r)), tile(P(p_world, m)), tile(P(p_world, e)), tile(targets), cand_poles,
+                             tile(hinge))
+        q_par_m = _parents_world(character, q_world, m)
+        q_par_r = _parents_world(character, q_world, r)
+        o_m = world_to_offset(tile(q_par_m), cands.delta_mid)
+        o_r = world_to_offset(tile(q_par_r), cands.delta_root)
+        q_m = quat.multiply(quat.multiply(o_m, tile(P(offsets, m))), tile(P(rotations, m)))
+        q_r = quat.multiply(quat.multiply(o_r, tile(P(offsets, r))), tile(P(rotations, r)))
+        viol = (jax.vmap(lambda q: _limit_violation(character, r, q), in_axes=1, out_axes=1)(q_r)
+                + jax.vmap(lambda q: _limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (2, K)
         # order of preference: the given pole first, then swivelling away from it
-        k = jnp.argmax(viol <= 1e-9 + jnp.min(viol))
-        res = jax.tree_util.tree_map(lambda x: x[k], cands)
-    ident = quat.identity((), q_world.dtype)
-    o_mid = quat.slerp(ident, world_to_offset(_parent_world(character, q_world, m), res.delta_mid), weight)
-    o_root = quat.slerp(ident, world_to_offset(_parent_world(character, q_world, r), res.delta_root), weight)
-    offsets = offsets.at[m].set(quat.multiply(o_mid, offsets[m]))
-    offsets = offsets.at[r].set(quat.multiply(o_root, offsets[r]))
+        k = jnp.argmax(viol <= 1e-9 + jnp.min(viol, axis=1, keepdims=True), axis=1)  # (2,)
+        res = jax.tree_util.tree_map(lambda x: x[jnp.arange(2), k], cands)
+    else:
+        res = ik(P(p_world, r), P(p_world, m), P(p_world, e), targets, poles, hinge)
+    ident = quat.identity((2,), q_world.dtype)
+    d_mid = quat.slerp(ident, res.delta_mid, weights)
+    d_root = quat.slerp(ident, res.delta_root, weights)
+    # the middle joints first (their offsets do not depend on the roots' change: world_to_offset
+    # uses the pose's parent frames)
+    offsets = _set_many(offsets, character, q_world, m, d_mid)
+    offsets = _set_many(offsets, character, q_world, r, d_root)
     return offsets, res
 
 
@@ -271,12 +300,10 @@ def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     a_s = alpha * (1.0 - params.lean_pelvis_fraction) / len(rig.spine)
     offsets = _identity_offsets(character, q.dtype)
     d_p = quat.from_axis_angle(k, a_p)
-    offsets = _set(offsets, character, q, rig.pelvis, d_p)
-    for thigh in rig.thighs:
-        offsets = _set(offsets, character, q, thigh, quat.conjugate(d_p))
-    for j in rig.spine:
-        offsets = _set(offsets, character, q, j, quat.from_axis_angle(k, a_s))
-    return offsets
+    d_s = quat.from_axis_angle(k, a_s)
+    joints = (rig.pelvis, *rig.thighs, *rig.spine)
+    deltas = jnp.stack([d_p, quat.conjugate(d_p), quat.conjugate(d_p)] + [d_s] * len(rig.spine))
+    return _set_many(offsets, character, q, joints, deltas)
 
 
 def _face_away_yaw(character, q, p, axes, feats, params):
@@ -311,10 +338,8 @@ def turn(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     psi_neck = jnp.clip(psi, -n_max, n_max)
     psi_spine = (psi - psi_neck) / len(rig.spine)
     offsets = _identity_offsets(character, q.dtype)
-    offsets = _set(offsets, character, q, rig.neck, quat.from_axis_angle(up, psi_neck))
-    for j in rig.spine:
-        offsets = _set(offsets, character, q, j, quat.from_axis_angle(up, psi_spine))
-    return offsets
+    deltas = jnp.stack([quat.from_axis_angle(up, psi_neck)] + [quat.from_axis_angle(up, psi_spine)] * len(rig.spine))
+    return _set_many(offsets, character, q, (rig.neck, *rig.spine), deltas)
 
 
 def _pull_arms(character, q, p, axes, offsets, fraction, weights=(1.0, 1.0)):
@@ -322,13 +347,21 @@ def _pull_arms(character, q, p, axes, offsets, fraction, weights=(1.0, 1.0)):
     rig = character.rig
     chest = _chest_point(character, p, axes)
     up = jnp.asarray(_UP, q.dtype)
-    for s, side in enumerate((-1.0, 1.0)):
-        hand = p[rig.hands[s]]
-        target = hand + fraction * (chest - hand)
-        pole = -up + 0.6 * side * axes[2] - 0.3 * axes[0]
-        offsets, _ = _limb_ik(character, q, p, offsets, (rig.upper_arms[s], rig.forearms[s], rig.hands[s]),
-                              target, pole, weights[s])
+    hands = take_rows(p, rig.hands)
+    targets = hands + fraction * (chest[None] - hands)
+    side = jnp.asarray([-1.0, 1.0], q.dtype)[:, None]
+    poles = -up[None] + 0.6 * side * axes[2][None] - 0.3 * axes[0][None]
+    offsets, _ = _limbs_ik(character, q, p, offsets, _arm_chains(rig), targets, poles,
+                           jnp.broadcast_to(jnp.asarray(weights, q.dtype), (2,)))
     return offsets
+
+
+def _arm_chains(rig):
+    return tuple((rig.upper_arms[s], rig.forearms[s], rig.hands[s]) for s in range(2))
+
+
+def _leg_chains(rig):
+    return tuple((rig.thighs[s], rig.shins[s], rig.feet[s]) for s in range(2))
 
 
 def _elevate_clavicles(character, q, p, offsets, angle):
@@ -361,12 +394,11 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     offsets = _elevate_clavicles(character, q, p, offsets, _deg(params.recoil_clavicle_deg) * amount)
     offsets = _pull_arms(character, q, p, axes, offsets, amount)
     soles = foot_contact_points(character, pose)  # (2, P, 3)
-    for s in range(2):
-        height = jnp.min(soles[s, :, 1])
-        free = _smoothstep((height - params.free_foot_height_m) / 0.05)
-        foot = p[rig.feet[s]]
-        target = foot + 0.5 * amount * (p[rig.thighs[s]] - foot)
-        offsets, _ = _limb_ik(character, q, p, offsets, (rig.thighs[s], rig.shins[s], rig.feet[s]), target, axes[0], free)
+    height = jnp.min(soles[..., 1], axis=-1)
+    free = _smoothstep((height - params.free_foot_height_m) / 0.05)
+    feet = take_rows(p, rig.feet)
+    targets = feet + 0.5 * amount * (take_rows(p, rig.thighs) - feet)
+    offsets, _ = _limbs_ik(character, q, p, offsets, _leg_chains(rig), targets, jnp.stack([axes[0], axes[0]]), free)
     return offsets
 
 
@@ -424,15 +456,13 @@ def block(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     up = jnp.asarray(_UP, q.dtype)
     targets, weights = block_targets(character, q, p, axes, feats, params)
     offsets = _identity_offsets(character, q.dtype)
-    reach = []
-    for s, side in enumerate((-1.0, 1.0)):
-        pole = -up + 0.8 * side * axes[2]
-        offsets, res = _limb_ik(character, q, p, offsets, (rig.upper_arms[s], rig.forearms[s], rig.hands[s]),
-                                targets[s], pole, weights[s], rotations=pose.rotations)
-        reach.append(res.reachable)
+    side = jnp.asarray([-1.0, 1.0], q.dtype)[:, None]
+    poles = -up[None] + 0.8 * side * axes[2][None]
+    offsets, res = _limbs_ik(character, q, p, offsets, _arm_chains(rig), targets, poles, weights,
+                             rotations=pose.rotations)
     _, p_new = fk_transforms(character, _apply(character, pose, offsets))
     ik_err = jnp.linalg.norm(p_new[jnp.asarray(rig.hands)] - targets, axis=-1)
-    reach = jnp.stack(reach)
+    reach = res.reachable
     return offsets, BlockInfo(targets, weights, reach, ik_err, ik_err, jnp.zeros(2, bool))
 
 
@@ -447,16 +477,17 @@ def startle(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     s = jnp.tanh(feats.urgency / params.startle_urgency_ref)
     right = axes[2]
     offsets = _identity_offsets(character, q.dtype)
-    offsets = _set(offsets, character, q, rig.neck, quat.from_axis_angle(right, -_deg(params.startle_neck_deg) * s))
-    for j in rig.spine:
-        offsets = _set(offsets, character, q, j, quat.from_axis_angle(right, -_deg(params.startle_trunk_deg) * s / len(rig.spine)))
+    trunk = quat.from_axis_angle(right, -_deg(params.startle_trunk_deg) * s / len(rig.spine))
+    deltas = jnp.stack([quat.from_axis_angle(right, -_deg(params.startle_neck_deg) * s)] + [trunk] * len(rig.spine))
+    offsets = _set_many(offsets, character, q, (rig.neck, *rig.spine), deltas)
     offsets = _elevate_clavicles(character, q, p, offsets, _deg(params.startle_clavicle_deg) * s)
     offsets = _pull_arms(character, q, p, axes, offsets, params.startle_arm_pull * s)
-    for sh in rig.shins:
-        axis = _hinge_bend_axis(character, q, sh)
-        axis = -right if axis is None else axis  # knee flexion moves the foot back
-        offsets = _set(offsets, character, q, sh, quat.from_axis_angle(axis, _deg(params.startle_knee_deg) * s))
-    return offsets
+    # knee flexion moves the foot back: about a hinge's bend axis, else the body's -right
+    bend = _hinge_bend_axes(character, q, rig.shins)
+    is_hinge = np.asarray([character.skeleton.joint_types[j] == "hinge" for j in rig.shins])[:, None]
+    axis = jnp.where(is_hinge, bend, -right[None])
+    knees = quat.from_axis_angle(axis, jnp.broadcast_to(_deg(params.startle_knee_deg) * s, (2,)))
+    return _set_many(offsets, character, q, rig.shins, knees)
 
 
 def widened_limits(character, reference_rotations, rotations):
@@ -512,6 +543,7 @@ def _apply(character, pose, offsets):
     return Pose(pose.root_position, apply_offsets(pose.rotations, offsets), pose.translations)
 
 
+@compiled
 def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> Anticipation:
     """Startle pose (clip at ``appear_time + startle_latency`` plus the startle rule) and sustained
     pose (clip at contact plus lean, turn, recoil and block, in that order), limits enforced.

@@ -111,35 +111,42 @@ class Skeleton(eqx.Module):
 
 
 class Levels:
-    """Joints grouped by depth, for level-by-level tree walks (static numpy index arrays).
+    """Joints grouped by depth, for tree walks that loop over levels (static numpy tables).
 
-    ``order`` is a breadth-first permutation of the joints: level ``l`` occupies
-    ``order[starts[l]:starts[l+1]]``; ``parent_slot[l]`` indexes each of those joints' parents
-    inside level ``l-1``; ``inverse`` maps back from breadth-first to topological order.
+    ``joints (L, w)`` and ``parents (L, w)``: row ``k`` lists the joints at depth ``k + 1`` and
+    their parents, padded to the widest level with ``J`` (a spare slot); ``L`` is the depth of
+    the deepest joint (the root alone is depth 0). ``depth (J,)`` each joint's depth. ``order``,
+    ``starts``, ``parent_slot``, ``inverse``: the same levels as slices of a breadth-first order.
     """
 
     def __init__(self, parents: tuple[int, ...]):
-        depth = np.zeros(len(parents), int)
+        J = len(parents)
+        depth = np.zeros(J, int)
         for j, p in enumerate(parents):
             depth[j] = depth[p] + 1 if p >= 0 else 0
+        self.depth = depth
+        rows = [np.flatnonzero(depth == d) for d in range(1, int(depth.max()) + 1)]
+        width = max((len(r) for r in rows), default=1)
+        self.joints = np.full((len(rows), width), J, np.int32)
+        self.parents = np.full((len(rows), width), J, np.int32)
+        for k, r in enumerate(rows):
+            self.joints[k, :len(r)] = r
+            self.parents[k, :len(r)] = np.asarray(parents)[r]
+        # breadth-first order: level d is order[starts[d]:starts[d + 1]]; parent_slot[k] indexes
+        # the parents of level k + 1 inside level k; inverse maps back to topological order
         self.order = np.argsort(depth, kind="stable")
         self.inverse = np.argsort(self.order)
-        self.depth = depth
-        n_levels = int(depth.max()) + 1
-        self.starts = np.searchsorted(depth[self.order], np.arange(n_levels + 1))
-        self.parent_slot = [np.zeros(0, int)]
-        for lvl in range(1, n_levels):
-            prev = self.order[self.starts[lvl - 1] : self.starts[lvl]]
-            cur = self.order[self.starts[lvl] : self.starts[lvl + 1]]
+        self.starts = np.searchsorted(depth[self.order], np.arange(len(rows) + 2))
+        self.parent_slot = []
+        for k in range(len(rows)):
+            prev = self.order[self.starts[k]:self.starts[k + 1]]
             where = {int(j): i for i, j in enumerate(prev)}
-            self.parent_slot.append(np.array([where[parents[j]] for j in cur], int))
+            self.parent_slot.append(np.array([where[parents[j]] for j in rows[k]], int))
 
     @property
     def num_levels(self) -> int:
-        return len(self.starts) - 1
-
-    def members(self, lvl: int) -> np.ndarray:
-        return self.order[self.starts[lvl] : self.starts[lvl + 1]]
+        """Loop steps of a walk: the levels below the root."""
+        return self.joints.shape[0]
 
 
 @functools.lru_cache(maxsize=256)

@@ -19,6 +19,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
+from .character import compiled
 from .ik import safe_normalize
 from .kinematics import fk_transforms
 from .motion import Motion, halt, sample
@@ -123,7 +124,8 @@ def body_capsules(character) -> tuple[list, np.ndarray, np.ndarray]:
 
     Returns ``(ends, radii_m (C,), region (C,))``: ``ends`` lists for each capsule two endpoints as
     ``(joint, local offset or None)``; a None offset is the joint itself. Radii are fractions of
-    stature (approximate limb girths; Drillis-Contini proportions rounded), the head's the body's.
+    stature (approximate limb girths; Drillis-Contini proportions rounded), the head's the body's;
+    they are arrays of the body's numbers (traced inside a program), the rest is static.
     """
     rig, b = character.rig, character.body
     H = b.stature_m
@@ -149,7 +151,8 @@ def body_capsules(character) -> tuple[list, np.ndarray, np.ndarray]:
             cap((a, None), (c, None), r, "legs")
         toe = jnp.asarray(b.foot_contacts_local_m)[s]
         cap((rig.feet[s], None), (rig.feet[s], 0.5 * (toe[2] + toe[3])), 0.025 * H, "legs")
-    return ends, np.asarray(radii), np.asarray(region)
+    radii = jnp.stack([jnp.asarray(r) for r in radii])
+    return ends, radii, np.asarray(region)
 
 
 def capsule_segments(character, q_world, p_world) -> Float[Array, "... C 2 3"]:
@@ -205,6 +208,7 @@ class ThreatFeatures(eqx.Module):
     will_hit: Bool[Array, "*b"]
 
 
+@compiled
 def threat_features(character, motion: Motion, threat: Threat, params=None) -> ThreatFeatures:
     """Features of ``threat`` for ``character`` playing ``motion`` (see the module docstring).
 
@@ -316,10 +320,13 @@ def aimed_threat(character, motion: Motion, direction="front", target="chest", s
     from .rules import RuleParams
 
     over = float(RuleParams().plant_lookahead_s) if halted else None
-    return aim(character, motion, az, float(elevation_deg), height, float(speed_mps), float(flight_s),
-               float(appear_time_s), bool(thrown), float(radius_m), float(mass_kg), halt_over_s=over)
+    num = lambda x: np.asarray(float(x))  # arrays, not constants: one compiled program for every threat
+    return aim(character, motion, num(az), num(elevation_deg), num(height), num(speed_mps), num(flight_s),
+               num(appear_time_s), num(bool(thrown)), num(radius_m), num(mass_kg),
+               halt_over_s=None if over is None else num(over))
 
 
+@compiled
 def aim(character, motion: Motion, azimuth_deg, elevation_deg, height_m, speed_mps, flight_s, appear_time_s, thrown,
         radius_m, mass_kg, halt_over_s=None) -> Threat:
     """The threat of :func:`aimed_threat` from numbers, in JAX (traced, vmappable: the dataset

@@ -162,6 +162,7 @@ def collision_shapes(character) -> Shapes:
     skel, body = character.skeleton, character.body
     offsets = np.asarray(skel.offsets_m, float)
     ends, radii, _ = body_capsules(character)
+    radii = np.asarray(radii, float)
     _, rest, _ = skel.world_np()
     entries = []
     for ((ja, oa), (jb, ob)), r in zip(ends, radii):

@@ -102,12 +102,24 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
     """The ``response`` (a kinematic :class:`~anticipax.Response` of ``character`` to a threat while
     playing ``clip``) with its impact simulated (see the module docstring). ``lead_s``, ``window_s``
     and ``blend_s`` are static seconds: the simulation starts ``lead_s`` before contact and hands
-    over to the clip ``window_s`` after it, over ``blend_s``."""
+    over to the clip ``window_s`` after it, over ``blend_s``. ``model`` defaults to
+    :func:`~anticipax.dynamics.make_model` of the character (built from concrete numbers, before
+    the compiled program). Compiled on its own: the character, clip, response, parameters and
+    model are arguments."""
+    from ..character import strip_metadata
+
     for name, v in (("lead_s", lead_s), ("window_s", window_s), ("blend_s", blend_s)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"simulate: {name} must be a positive number of seconds; got {v!r}")
-    model = make_model(character) if model is None else model
+    stripped = strip_metadata(character)
+    model = make_model(stripped) if model is None else model
     sim_params = SimParams() if sim_params is None else sim_params
+    return _simulate_program(stripped, clip, response, sim_params, model, lead_s=float(lead_s),
+                             window_s=float(window_s), blend_s=float(blend_s))
+
+
+def _simulate_core(character, clip: Motion, response, sim_params: SimParams, model: Model, *, lead_s: float,
+                   window_s: float, blend_s: float) -> SimulatedResponse:
     kin = response.motion
     dtype = jnp.result_type(kin.rotations)
     ft = kin.frame_time_s
@@ -191,3 +203,6 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
     simulated = hit & (out_frames >= start) & (out_frames < reentry + int(math.ceil(blend_s / ft)))
     return SimulatedResponse(motion, response, start, reentry, cf, final.hit_time_s, final.impulse_ns, ball_m,
                              final.ball_vel_mps, simulated, err[cf])
+
+
+_simulate_program = eqx.filter_jit(_simulate_core)

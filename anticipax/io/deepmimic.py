@@ -113,7 +113,7 @@ def _body(names, masses, coms, shapes, source) -> tuple[Body, list, list]:
     tip = {names[p]: np.asarray(o, float) for p, o in zip(ep, eo)}
     table = make_shapes([(names.index(n), k, c, sz, None) for n, (k, sz, c) in shapes.items() if k is not None], source)
     body = Body(np.asarray(masses, float), np.asarray(coms, float), inertia, contacts, tip["neck"],
-                np.array([tip["left_wrist"], tip["right_wrist"]]), 0.0, head_r, source, table)
+                np.array([tip["left_wrist"], tip["right_wrist"]]), np.asarray(0.0), np.asarray(head_r, np.float64), source, table)
     return body, ep, eo
 
 
@@ -129,7 +129,7 @@ def _finish(names, parents, offsets, joint_types, hinge_axes, body, end_parents,
     sole = min(float(((pos[rig.feet[s]] + body.foot_contacts_local_m[s]) @ up).min()) for s in range(2))
     top = max(pos[e_p] @ up + np.asarray(e_o) @ up for e_p, e_o in zip(end_parents, end_offsets))
     body = Body(body.masses_kg, body.com_local_m, body.inertia_local, body.foot_contacts_local_m,
-                body.head_top_local_m, body.hand_tips_local_m, float(top - sole), body.head_radius_m, body.source,
+                body.head_top_local_m, body.hand_tips_local_m, np.asarray(top - sole, np.float64), body.head_radius_m, body.source,
                 body.shapes)
     return make_character(skel, rig=rig, body=body, limits=limits, name=name)
 
