@@ -1,51 +1,75 @@
 """anticipax: motion-captured characters that anticipate impacts, in JAX.
 
-Conventions: Y up, metres, seconds, radians; quaternions wxyz. See DESIGN in the README.
+The public API is what this module lists (and the packages :mod:`anticipax.dynamics`,
+:mod:`anticipax.io`, :mod:`anticipax.viz`, :mod:`anticipax.testing`, and the rotation helpers
+:mod:`anticipax.quaternion`); the implementation lives in ``anticipax._src``, whose modules may
+change without notice. Conventions: Y up, metres, seconds, radians; quaternions wxyz. The method,
+the data flow and the conventions: ``docs/design.md``.
 """
 
-from ._xla import apply_defaults as _apply_xla_defaults
+from ._src.xla import apply_defaults as _apply_xla_defaults
 
-_apply_xla_defaults()
+_apply_xla_defaults()  # before anything starts JAX's backend
 
-from . import quaternion  # noqa: E402
-from .balance import (BalanceResult, BalancedAnticipation, Support, balance, balance_anticipation, balanced_poses,
-                      desired_com, plant_feet)
-from .body import Body
-from .character import Character, JointLimits, make_character
-from .data import default_clips, load_default
-from .dataset import Dataset, generate, load_dataset, read_generate_config
-from .io import (BVHError, DeepMimicError, load_bvh, load_deepmimic_character, load_deepmimic_motion,
-                 load_humanoid_urdf, save_bvh)
-from .kinematics import (SupportPolygon, com, com_ground, end_site_positions, fk, fk_transforms,
-                         foot_contact_points, segment_coms, signed_distance_to_support, support_polygon)
-from .motion import Motion, Pose, cycle, halt
-from .metrics import Metrics
-from .respond import Response, load_response, respond, response_window_s
-from .timeline import Timeline
-from .rig import Rig, RigError, detect_rig
-from .rules import Anticipation, RuleParams, anticipate, anticipation_poses
-from .sampler import Sampler
-from .threat import Threat, ThreatFeatures, aim, aimed_threat, threat_features
-from . import ik
-from . import dynamics
-from .dynamics import SimParams, SimulatedResponse, to_mjcf
-from .skeleton import Skeleton, make_skeleton
-from . import objectives
-from .objectives import Objective
-from .tune import TuneResult, tune
-from .io.params import load_params, save_params
+# characters and clips
+from ._src.version import __version__  # noqa: E402
+from ._src.skeleton import Skeleton, make_skeleton  # noqa: E402
+from ._src.rig import Rig, RigError, detect_rig  # noqa: E402
+from ._src.body import Body  # noqa: E402
+from ._src.character import Character, JointLimits, make_character  # noqa: E402
+from ._src.motion import Motion, Pose, cycle, halt, sample  # noqa: E402
+from ._src.data import default_clips, load_default  # noqa: E402
+from ._src.io.bvh import BVHError, load_bvh, save_bvh  # noqa: E402
+from ._src.io.deepmimic import (DeepMimicError, load_deepmimic_character, load_deepmimic_motion,  # noqa: E402
+                                load_humanoid_urdf)
+from ._src.kinematics import (SupportPolygon, com, com_ground, end_site_positions, fk, fk_transforms,  # noqa: E402
+                              foot_contact_points, segment_coms, signed_distance_to_support, support_polygon)
 
-__version__ = "0.1.0"
+# the threat and the anticipation
+from ._src.rules import RuleParams  # noqa: E402
+from ._src.threat import (Threat, ThreatFeatures, aim, aimed_threat, body_frame, threat_features,  # noqa: E402
+                          threat_position, threat_velocity)
+from ._src.rules import Anticipation, anticipate, anticipation_poses  # noqa: E402
+from ._src.balance import (BalanceResult, BalancedAnticipation, Support, balance, balance_anticipation,  # noqa: E402
+                           balanced_poses, desired_com, plant_feet)
+
+# the response
+from ._src.timeline import Timeline  # noqa: E402
+from ._src.metrics import Metrics  # noqa: E402
+from ._src.respond import Response, load_response, respond, response_window_s  # noqa: E402
+from ._src.dynamics.transition import SimulatedResponse, simulate  # noqa: E402
+from ._src.dynamics.physics import SimParams  # noqa: E402
+from ._src.dynamics.mjcf import to_mjcf  # noqa: E402
+
+# datasets and tuning
+from ._src.sampler import Sampler  # noqa: E402
+from ._src.dataset import Dataset, DatasetError, generate, load_dataset, read_generate_config  # noqa: E402
+from ._src.objectives import Objective  # noqa: E402
+from ._src.tune import TuneResult, read_tune_config, tune  # noqa: E402
+from ._src.io.params import load_params, save_params  # noqa: E402
+from ._src.io.archive import ArchiveError  # noqa: E402
+from ._src.io.config import ConfigError  # noqa: E402
+
+from . import dynamics, io, quaternion, viz  # noqa: E402
 
 __all__ = [
-    "Body", "BVHError", "Character", "DeepMimicError", "JointLimits", "Motion", "Pose", "Rig", "RigError",
-    "Skeleton", "SupportPolygon", "com", "com_ground", "default_clips", "detect_rig", "end_site_positions", "fk",
-    "fk_transforms", "foot_contact_points", "load_bvh", "load_deepmimic_character", "load_deepmimic_motion",
-    "load_default", "load_humanoid_urdf", "make_character", "make_skeleton", "quaternion", "save_bvh",
-    "segment_coms", "signed_distance_to_support", "support_polygon", "Anticipation", "RuleParams", "Threat",
-    "ThreatFeatures", "anticipate", "anticipation_poses", "threat_features", "ik", "BalanceResult",
-    "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com", "plant_feet",
-    "aimed_threat", "aim", "cycle", "Dataset", "generate", "load_dataset", "read_generate_config", "Sampler", "halt", "Metrics", "Response", "load_response", "respond", "response_window_s", "Timeline",
-    "dynamics", "SimParams", "SimulatedResponse", "to_mjcf", "objectives", "Objective", "TuneResult", "tune",
-    "load_params", "save_params",
+    # characters and clips
+    "Skeleton", "make_skeleton", "Rig", "RigError", "detect_rig", "Body", "Character", "JointLimits",
+    "make_character", "Motion", "Pose", "cycle", "halt", "sample", "default_clips", "load_default", "BVHError",
+    "load_bvh", "save_bvh", "DeepMimicError", "load_deepmimic_character", "load_deepmimic_motion",
+    "load_humanoid_urdf", "SupportPolygon", "com", "com_ground", "end_site_positions", "fk", "fk_transforms",
+    "foot_contact_points", "segment_coms", "signed_distance_to_support", "support_polygon",
+    # the threat and the anticipation
+    "RuleParams", "Threat", "ThreatFeatures", "aim", "aimed_threat", "body_frame", "threat_features",
+    "threat_position", "threat_velocity", "Anticipation", "anticipate", "anticipation_poses", "BalanceResult",
+    "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com",
+    "plant_feet",
+    # the response
+    "Timeline", "Metrics", "Response", "load_response", "respond", "response_window_s", "SimulatedResponse",
+    "simulate", "SimParams", "to_mjcf",
+    # datasets and tuning
+    "Sampler", "Dataset", "DatasetError", "generate", "load_dataset", "read_generate_config", "Objective",
+    "TuneResult", "tune", "read_tune_config", "load_params", "save_params", "ArchiveError", "ConfigError",
+    # packages
+    "dynamics", "io", "quaternion", "viz", "__version__",
 ]

@@ -44,7 +44,7 @@ def main():
     from numpy_balance import NumpyBalance, problem_dict
     from test_rules import make_sweep
 
-    B = importlib.import_module("anticipax.balance")
+    B = importlib.import_module("anticipax._src.balance")
     print(header("balance: pelvis search, batched over threats"))
     print(f"versions: optimistix {optimistix.__version__}, scipy {scipy.__version__}")
     character, motion = ax.load_default()

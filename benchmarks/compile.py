@@ -77,9 +77,9 @@ def _programs(names):
         out["simulate"] = (lambda c, m, t, mdl: dyn.simulate(c, m, ax.respond(c, m, t), model=mdl),
                            (character, clip, th, model))
     if "dataset" in names:
-        from anticipax.dataset import _record
-        from anticipax.respond import pad_clip, window_frames
-        from anticipax.sampler import Sampler
+        from anticipax._src.dataset import _record
+        from anticipax._src.respond import pad_clip, window_frames
+        from anticipax._src.sampler import Sampler
 
         sampler = Sampler(seed=0)
         W = window_frames(clip, None, sampler.window_s())
@@ -87,7 +87,7 @@ def _programs(names):
                           (character, pad_clip(clip), jnp.asarray(clip.num_frames, jnp.int32),
                            jnp.arange(64, dtype=jnp.int32)))
     if "gradient" in names:
-        from anticipax.tune import PARAM_NAMES, as_program_input, batch_loss
+        from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss
 
         import numpy as np
 

@@ -48,8 +48,8 @@ def main():
     import anticipax as ax
     import hashlib
 
-    from anticipax import dataset as D
-    from anticipax.sampler import draw as draw_one
+    from anticipax._src import dataset as D
+    from anticipax._src.sampler import draw as draw_one
     from common import header, table
 
     print(header("generate: datasets of responses, end to end"))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from anticipax.quaternion import _np_mul
+from anticipax._src.quaternion import _np_mul
 
 
 def qmul(a, b):

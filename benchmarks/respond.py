@@ -61,12 +61,12 @@ def main():
     from numpy_balance import NumpyBalance, problem_dict
     from test_rules import make_sweep
 
-    B = importlib.import_module("anticipax.balance")
+    B = importlib.import_module("anticipax._src.balance")
     print(header("respond: whole responses, batched over threats"))
     print(f"versions: scipy {scipy.__version__}")
     character, motion = ax.load_default()
     motion = ax.cycle(motion, 3.8)
-    from anticipax.respond import window_frames
+    from anticipax._src.respond import window_frames
 
     W = window_frames(motion, None, WINDOW_S)
     print(f"clip: humanoid3d walk x{motion.num_frames} frames at {motion.fps:.0f} fps; window {WINDOW_S} s = {W} frames")

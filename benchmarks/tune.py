@@ -32,9 +32,9 @@ def main() -> None:
     import numpy as np
 
     import anticipax as ax
-    from anticipax.dataset import load_clip
-    from anticipax.sampler import Sampler, draw
-    from anticipax.tune import PARAM_NAMES, as_program_input, batch_loss
+    from anticipax._src.dataset import load_clip
+    from anticipax._src.sampler import Sampler, draw
+    from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss
     from common import header, table, time_compiled
 
     print(header("tuning gradient: reverse mode against central differences"))
@@ -58,8 +58,8 @@ def main() -> None:
                                        window_s, repeats=5, min_time=0.5)
 
         def loss(th, base, scale, character, clip, threats, examples, objective):
-            from anticipax.respond import _respond
-            from anticipax.tune import _params
+            from anticipax._src.respond import _respond
+            from anticipax._src.tune import _params
 
             params = _params(base + scale * th)
             terms = jax.vmap(lambda t, e: objective.terms(character, clip, _respond(character, clip, t, params,

@@ -77,7 +77,7 @@ def run_cli(*args, cwd, cache=None):
     """``anticipax ARGS`` in a subprocess, as a user runs it (persistent cache in ``cache``, by
     default ``cwd/.cache``)."""
     env = dict(os.environ, ANTICIPAX_CACHE=str(cache or pathlib.Path(cwd) / ".cache"))
-    return subprocess.run([sys.executable, "-m", "anticipax.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "anticipax", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, env=env, timeout=600)
 
 
@@ -93,7 +93,7 @@ def demo_run(tmp_path_factory):
 def cli(monkeypatch, capsys):
     """``anticipax ARGS`` in this process (no subprocess start-up, no persistent cache):
     returns ``(exit status, stdout, stderr)``."""
-    from anticipax.cli import main
+    from anticipax._src.cli import main
 
     monkeypatch.setenv("ANTICIPAX_CACHE", "off")
 

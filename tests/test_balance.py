@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import anticipax as ax
-from anticipax.motion import sample
-from anticipax.rules import RuleParams
+from anticipax._src.motion import sample
+from anticipax._src.rules import RuleParams
 from test_rules import _sweep_results
 
-B = importlib.import_module("anticipax.balance")  # the module (``anticipax.balance`` is the function)
+B = importlib.import_module("anticipax._src.balance")  # the module (``anticipax.balance`` is the function)
 
 
 @functools.lru_cache(maxsize=None)

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import anticipax as ax
-from anticipax.io.bvh import read_bvh_data
+from anticipax._src.io.bvh import read_bvh_data
 
 from conftest import CMU_FRAMES, shared_path
 
@@ -273,7 +273,7 @@ def test_property_write_read_fk_unchanged(tmp_path_factory, spec):
     assert [data.names[data.parents[perm[j]]] if j else None for j in range(J)] == [names[p] if p >= 0 else None for p in parents]
     assert [tuple(data.channels[perm[j]]) for j in range(J)] == chans
     # rebuild with the same scale (metres) and up (Y) the file was written in
-    from anticipax.io.bvh import _channel_arrays
+    from anticipax._src.io.bvh import _channel_arrays
 
     root2, trans2, rot2, _ = _channel_arrays(data, 1.0)
     m2 = ax.Motion(root2, rot2, data.frame_time, trans2)

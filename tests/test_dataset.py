@@ -23,11 +23,11 @@ import pytest
 import scipy.stats
 
 import anticipax as ax
-from anticipax.dataset import DatasetError, generate, load_dataset, read_generate_config
-from anticipax.io.config import ConfigError
-from anticipax.motion import sample
-from anticipax.sampler import Sampler, draw
-from anticipax.threat import body_frame, threat_features, threat_position
+from anticipax._src.dataset import DatasetError, generate, load_dataset, read_generate_config
+from anticipax._src.io.config import ConfigError
+from anticipax._src.motion import sample
+from anticipax._src.sampler import Sampler, draw
+from anticipax._src.threat import body_frame, threat_features, threat_position
 
 N, SHARD, LANES = 10, 8, 4
 DATASET_FILES = ("dataset.json", "context.npz", "manifest.jsonl", "shard-00000.npz", "shard-00000.sha256",
@@ -307,7 +307,7 @@ def test_corrupt_foreign_and_mismatched_folders(reference, scene, config, tmp_pa
 
 def _cli(*args, cwd, cache):
     env = dict(os.environ, ANTICIPAX_CACHE=str(cache), JAX_ENABLE_X64="1")
-    return subprocess.Popen([sys.executable, "-m", "anticipax.cli", "generate", *map(str, args)], cwd=cwd, env=env,
+    return subprocess.Popen([sys.executable, "-m", "anticipax", "generate", *map(str, args)], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import anticipax as ax
-from anticipax.data import pybullet_data_path
+from anticipax._src.data import pybullet_data_path
 
 from conftest import shared_path
 

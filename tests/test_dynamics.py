@@ -11,7 +11,7 @@ import pytest
 
 import anticipax as ax
 from anticipax import dynamics as dyn
-from anticipax.dynamics import physics
+from anticipax._src.dynamics import physics
 
 mujoco = pytest.importorskip("mujoco", reason="the dynamics tests compare with MuJoCo: pip install -e .[test]")
 
@@ -167,7 +167,7 @@ def _chain(links=4, length=0.3, mass=2.0, radius=0.04):
     """A pendulum of capsules hung from a fixed base: ball, hinge, ball, hinge joints."""
     from types import SimpleNamespace
 
-    from anticipax.body import Body, make_shapes, shape_inertia
+    from anticipax._src.body import Body, make_shapes, shape_inertia
 
     J = links + 1
     offsets = np.array([[0.0, 2.0, 0.0]] + [[0.0, -length, 0.0]] * links)
@@ -378,7 +378,7 @@ def test_an_archive_from_before_shapes_loads_and_still_simulates(humanoid, tmp_p
     then takes capsules sized from the skeleton and boxes under the soles (same mass)."""
     import json
 
-    from anticipax.io.archive import encode_tree, load_tree, write_npz
+    from anticipax._src.io.archive import encode_tree, load_tree, write_npz
 
     character, _, _ = humanoid
     arrays = encode_tree(character, "character")
@@ -390,7 +390,7 @@ def test_an_archive_from_before_shapes_loads_and_still_simulates(humanoid, tmp_p
     old = load_tree(tmp_path / "old.npz", "character")
     assert old.body.shapes is None
     model = dyn.make_model(old)
-    assert model.shapes.source == dyn.model.SHAPE_SOURCE_SKELETON
+    assert model.shapes.source == dyn.SHAPE_SOURCE_SKELETON
     assert set(model.shapes.kind) == {"capsule", "box"} and model.total_mass_kg == pytest.approx(45.0)
 
 
@@ -401,9 +401,9 @@ def test_a_cmu_character_models_and_exports(cmu_walk):
     character, motion = cmu_walk
     model = dyn.make_model(character)
     assert model.nv == 72 and model.total_mass_kg == pytest.approx(70.0)
-    assert model.shapes.source == dyn.model.SHAPE_SOURCE_SKELETON
+    assert model.shapes.source == dyn.SHAPE_SOURCE_SKELETON
     mm, md = _mj(dyn.to_mjcf(character, limits=False, ground=False))
-    q = np.asarray(dyn.pose_to_q(model, ax.motion.sample(motion, 0.5)))
+    q = np.asarray(dyn.pose_to_q(model, ax.sample(motion, 0.5)))
     dyn.to_mujoco_state(model, mm, md, q, np.zeros(model.nv))
     mujoco.mj_forward(mm, md)
     M_mj = np.zeros((mm.nv, mm.nv))

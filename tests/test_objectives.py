@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 import anticipax as ax
-from anticipax import objectives
-from anticipax.io.config import ConfigError
-from anticipax.objectives import TERMS, Objective
-from anticipax.tune import PARAM_NAMES, _tiled, as_program_input, batch_loss, default_bounds, read_tune_config
+from anticipax._src import objectives
+from anticipax._src.io.config import ConfigError
+from anticipax._src.objectives import TERMS, Objective
+from anticipax._src.tune import PARAM_NAMES, _tiled, as_program_input, batch_loss, default_bounds, read_tune_config
 
 N = 4  # threats per batch: training, held-out and the examples alike
 TUNE_TOML = """
@@ -105,7 +105,7 @@ def _as_response(motion, threat, W=40, start=0):
 def _first_region(character, motion, frame, threat):
     """numpy: the region of the capsule that a straight threat's path touches first (0.1 ms
     steps), the body held at ``frame``."""
-    from anticipax.threat import body_capsules, capsule_segments
+    from anticipax._src.threat import body_capsules, capsule_segments
 
     q, p = ax.fk_transforms(character, motion.pose(frame))
     seg = np.asarray(capsule_segments(character, q, p))  # (C, 2, 3)
@@ -126,8 +126,8 @@ def test_damage_of_a_body_standing_still_and_moving(setup):
     the region its path touches first (found in numpy along the path; a sharp contact, 2 mm); one
     that passes a metre wide costs nothing; a body moving away along the ball's path at 3 m/s
     takes (8 - 3)^2 / 8^2 of it."""
-    from anticipax.objectives import REGION_WEIGHTS
-    from anticipax.threat import REGIONS
+    from anticipax._src.objectives import REGION_WEIGHTS
+    from anticipax._src.threat import REGIONS
 
     s = setup
     still = _still(s.character, s.clip, 10, 60)

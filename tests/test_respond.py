@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import anticipax as ax
-from anticipax.io.archive import ArchiveError
-from anticipax.rules import RuleParams
-from anticipax.timeline import make_timeline, minimum_jerk, weights
+from anticipax._src.io.archive import ArchiveError
+from anticipax._src.rules import RuleParams
+from anticipax._src.timeline import make_timeline, minimum_jerk, weights
 from test_bvh import bvhio_world_positions
 from test_rules import make_sweep
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import anticipax as ax
-from anticipax.body import DE_LEVA_MALE
+from anticipax._src.body import DE_LEVA_MALE
 
 
 def _chain_skeleton(spec):

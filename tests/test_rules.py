@@ -10,9 +10,10 @@ import pytest
 
 import anticipax as ax
 from anticipax import quaternion as quat
-from anticipax.motion import sample
-from anticipax.rules import RuleParams, anticipate, lean, mirror_pose, recoil, turn
-from anticipax.threat import Threat, threat_features
+from anticipax._src.motion import sample
+from anticipax._src.rules import RuleParams, anticipate, lean, mirror_pose, recoil, turn
+from anticipax._src.ik import apply_offsets
+from anticipax._src.threat import REGIONS, Threat, threat_features
 
 N_SWEEP = 1024  # shared with tests/test_balance.py
 G = np.array([0.0, -9.81, 0.0])
@@ -34,7 +35,7 @@ def make_sweep(character, motion, n, seed=0, t0=0.3, halted=False):
     thrown = rng.random(n) < 0.25
     # the incoming direction in the character's frame at t0 (forward +X, right +Z for humanoid3d)
     q, p = ax.fk_transforms(character, sample(motion, t0))
-    from anticipax.threat import body_frame
+    from anticipax._src.threat import body_frame
 
     _, axes = body_frame(character, q, p)
     axes = np.asarray(axes)
@@ -92,7 +93,7 @@ def test_features_of_a_ball_at_the_head(default_character):
     # from 3 m ahead and 1 m to the left at head height, 8 m/s
     th = Threat([3.0, 1.5, -1.0], [-8.0, 0.0, 2.6], 0.11, 0.45, 0.2)
     f = jax.jit(threat_features)(character, motion, th)
-    assert bool(f.will_hit) and ax.threat.REGIONS[int(f.region)] == "head"
+    assert bool(f.will_hit) and REGIONS[int(f.region)] == "head"
     assert -0.5 < float(f.azimuth_rad) < -0.1  # front-left
     assert abs(float(f.elevation_rad)) < 0.1
     # 3.16 m at 8.4 m/s relative, stopping a head radius and the ball's short: about 0.32 s
@@ -119,7 +120,7 @@ def test_outputs_finite_and_limits_hold(sweep):
 
 
 def _head_point(character, pose):
-    from anticipax.rules import _head_top
+    from anticipax._src.rules import _head_top
 
     return jnp.vectorize(lambda q, p: _head_top(character, q, p), signature="(j,4),(j,3)->(3)")(*ax.fk_transforms(character, pose))
 
@@ -145,7 +146,7 @@ def _rule_only(rule, character, res, params=RuleParams()):
     def one(clip, feats):
         off = rule(character, clip, feats, params)
         off = off[0] if isinstance(off, tuple) else off
-        return ax.Pose(clip.root_position, ax.ik.apply_offsets(clip.rotations, off), clip.translations)
+        return ax.Pose(clip.root_position, apply_offsets(clip.rotations, off), clip.translations)
 
     return jax.jit(jax.vmap(one))(res.clip_sustained, res.features)
 
@@ -168,7 +169,7 @@ def test_turn_faces_away(sweep):
     character, motion, threats, res = sweep
     f = res.features
     turned = _rule_only(turn, character, res)
-    from anticipax.threat import body_frame
+    from anticipax._src.threat import body_frame
 
     def face_angle(pose_turned):
         q0, p0 = ax.fk_transforms(character, res.clip_sustained)
@@ -250,7 +251,7 @@ def test_effects_grow_with_threat_size(sweep):
 
     def effects(feats, clip, size):
         f = eqx.tree_at(lambda f: f.size_rel_head, feats, size)
-        P = lambda rule: ax.Pose(clip.root_position, ax.ik.apply_offsets(clip.rotations, rule(character, clip, f, RuleParams())))
+        P = lambda rule: ax.Pose(clip.root_position, apply_offsets(clip.rotations, rule(character, clip, f, RuleParams())))
         q0, p0 = ax.fk_transforms(character, clip)
         ql, pl = ax.fk_transforms(character, P(lean))
         qt, _ = ax.fk_transforms(character, P(turn))

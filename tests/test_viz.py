@@ -15,7 +15,7 @@ from scipy.spatial import ConvexHull
 
 import anticipax as ax
 from anticipax import viz
-from anticipax.threat import threat_position
+from anticipax._src.threat import threat_position
 
 BACKGROUND = (0xF4, 0xF5, 0xF7)  # the viewer's panel background (viewer.js)
 
@@ -70,7 +70,7 @@ def test_phases_follow_the_timeline():
 def test_a_thrown_object_is_drawn_from_its_appearance_until_it_lands():
     """A ballistic path extends below the ground before the object appears and after it lands:
     it is drawn from the appearance until its centre goes under the floor."""
-    from anticipax.viz.scene import _ball
+    from anticipax._src.viz.scene import _ball
 
     times = np.arange(0.0, 3.0, 1 / 30)
     th = ax.Threat([3.0, 1.0, 0.0], [-4.0, 3.0, 0.0], 0.1, 0.5, 0.5, gravity=True)

@@ -1,47 +1,13 @@
 """Seeing responses: a standalone browser viewer (:func:`write_viewer`) and PNG plots
-(:func:`plot_response`, :func:`metrics_plot`), both drawn from one :class:`Scene` per response."""
+(:func:`plot_response`, :func:`metrics_plot`, :func:`tuning_plot`), both drawn from one
+:class:`Scene` per response."""
 
-from __future__ import annotations
-
-import os
-from pathlib import Path
-
-from .html import scene_json, viewer_html, write_viewer
-from .plots import balance_plot, filmstrip, metrics_plot, offsets_plot, plot_response, tuning_plot
-from .scene import Phase, Scene, convex_hull, make_scene, phases
+from .._src.viz.files import response_files, scenes_from_files
+from .._src.viz.html import scene_json, viewer_html, write_viewer
+from .._src.viz.plots import (balance_plot, filmstrip, metrics_plot, offsets_plot, plot_response,
+                              tuning_plot)
+from .._src.viz.scene import Phase, Scene, convex_hull, make_scene, phases
 
 __all__ = ["Phase", "Scene", "make_scene", "phases", "convex_hull", "scene_json", "viewer_html", "write_viewer",
-           "filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "tuning_plot", "response_files",
-           "scenes_from_files"]
-
-
-def response_files(paths) -> list[Path]:
-    """The response archives named by ``paths``: files as given, folders for every ``*.npz`` in
-    them (sorted by name)."""
-    out = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(p.glob("*.npz"))
-            if not found:
-                raise ValueError(f"{p}: no response archives (*.npz) in this folder")
-            out += found
-        elif p.exists():
-            out.append(p)
-        else:
-            raise FileNotFoundError(f"{p}: no such file or folder")
-    return out
-
-
-def scenes_from_files(paths) -> list[Scene]:
-    """One scene per response archive (see :func:`response_files`); each archive must carry the
-    character it was made with (``Response.save(path, character, clip)``, as the command line
-    writes them)."""
-    from ..respond import load_response
-
-    scenes = []
-    for p in response_files(paths):
-        response, character, clip = load_response(p, with_context=True)
-        if character is None:
-            raise ValueError(f"{p}: saved without its character; write it with Response.save(path, character, clip)")
-        scenes.append(make_scene(character, response, clip, label=os.path.splitext(p.name)[0]))
-    return scenes
+           "filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "tuning_plot",
+           "response_files", "scenes_from_files"]

@@ -5,12 +5,12 @@ The assertion helpers are in :mod:`anticipax.testing`."""
 
 import pytest
 
+from .data import load_default
+
 
 @pytest.fixture(scope="session")
 def anticipax_default():
-    import anticipax as ax
-
-    return ax.load_default()
+    return load_default()
 
 
 @pytest.fixture(scope="session")

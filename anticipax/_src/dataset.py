@@ -237,7 +237,7 @@ def _versions() -> dict:
     import jax
     import jaxlib
 
-    from . import __version__
+    from .version import __version__
 
     return {"anticipax": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__}
 
@@ -915,7 +915,7 @@ def load_clip(clip: dict, path: str, need_s: float):
     """``(character, motion)`` of a ``[clip]`` table (:func:`read_clip_table`): the BVH file, or the
     embedded clip repeated to ``need_s`` seconds (or to ``duration_s``)."""
     from .data import load_default
-    from .io import load_bvh
+    from .io.bvh import load_bvh
     from .motion import cycle
 
     c = clip

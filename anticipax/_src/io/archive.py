@@ -28,10 +28,22 @@ import zipfile
 
 import numpy as np
 
-__all__ = ["save_tree", "load_tree", "encode_tree", "npz_bytes", "write_bytes", "write_npz", "sha256_file", "ArchiveError", "FORMAT"]
+__all__ = ["CLASSES", "save_tree", "load_tree", "encode_tree", "npz_bytes", "write_bytes", "write_npz", "sha256_file", "ArchiveError", "FORMAT"]
 
 FORMAT = "anticipax-archive/1"
-_MODULES = ("anticipax.",)
+#: Every class an archive may hold: the name archives store (``"anticipax:<name>"``, independent of
+#: where the class is implemented) and the module of ``anticipax._src`` it lives in now. Archives
+#: written by anticipax 0.1 name classes by their module paths then (``"anticipax.rules:RuleParams"``);
+#: they are found here by the class name, so they load after the move. Nothing outside this table
+#: is ever rebuilt from an archive.
+CLASSES = {
+    "Response": "respond", "Timeline": "timeline", "Weights": "timeline", "Metrics": "metrics",
+    "Motion": "motion", "Pose": "motion", "Threat": "threat", "ThreatFeatures": "threat",
+    "RuleParams": "rules", "Anticipation": "rules", "BlockInfo": "rules",
+    "Support": "balance", "BalanceResult": "balance", "SupportPolygon": "kinematics",
+    "Character": "character", "JointLimits": "character", "Skeleton": "skeleton", "Rig": "rig",
+    "Body": "body", "Shapes": "body", "SimulatedResponse": "dynamics.transition",
+}
 
 
 class ArchiveError(ValueError):
@@ -50,7 +62,10 @@ def _encode(obj, name, arrays):
         return None
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         cls = type(obj)
-        node = {"class": f"{cls.__module__}:{cls.__qualname__}", "fields": {}, "static": {}}
+        if CLASSES.get(cls.__qualname__) is None or _class("<writing>", f"anticipax:{cls.__qualname__}") is not cls:
+            raise TypeError(f"{cls.__module__}.{cls.__qualname__} cannot be archived (not in anticipax's archive "
+                            f"class table)")
+        node = {"class": f"anticipax:{cls.__qualname__}", "fields": {}, "static": {}}
         for f in dataclasses.fields(obj):
             v = getattr(obj, f.name)
             if _static(f):
@@ -138,16 +153,15 @@ def sha256_file(path, block: int = 1 << 20) -> str:
 
 
 def _class(path, spec):
-    module, _, qual = spec.partition(":")
-    if not module.startswith(_MODULES):
-        raise ArchiveError(path, f"refusing to rebuild class {spec!r}: not part of anticipax")
+    """The class an archive's ``spec`` names (``anticipax:Name``, or a 0.1 module path
+    ``anticipax.module:Name``), from :data:`CLASSES` only."""
+    module, _, name = spec.partition(":") if isinstance(spec, str) else ("", "", "")
+    if not (module == "anticipax" or module.startswith("anticipax.")) or name not in CLASSES:
+        raise ArchiveError(path, f"refusing to rebuild class {spec!r}: not one of anticipax's archive classes")
     try:
-        obj = importlib.import_module(module)
-        for part in qual.split("."):
-            obj = getattr(obj, part)
-    except (ImportError, AttributeError):
+        return getattr(importlib.import_module(f"anticipax._src.{CLASSES[name]}"), name)
+    except (ImportError, AttributeError):  # pragma: no cover - the table is checked by the tests
         raise ArchiveError(path, f"class {spec!r} does not exist in this version of anticipax") from None
-    return obj
 
 
 def _tuples(v):

@@ -64,7 +64,7 @@ def scene_json(scene: Scene) -> dict:
 
 
 def _asset(name: str) -> str:
-    return resources.files("anticipax.viz").joinpath(name).read_text(encoding="utf-8")
+    return resources.files("anticipax._src.viz").joinpath(name).read_text(encoding="utf-8")
 
 
 def viewer_html(scenes: list[Scene], title: str = "anticipax", per_page: int = 3, start_s: float = 0.0) -> str:

@@ -264,7 +264,7 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     response = _assemble(motion, response)
     if not simulate:
         return response
-    from .dynamics import simulate as _simulate
+    from .dynamics.transition import simulate as _simulate
 
     return _simulate(character, motion, response, sim_params, window_s=sim_window_s, blend_s=blend_s)
 

@@ -461,7 +461,7 @@ class TuneConfig:
             train = _rows(threats, slice(0, self.n_train))
             hold = _rows(threats, slice(self.n_train, None)) if self.n_holdout else None
             return character, clip, train, None, hold, None
-        from .io import load_bvh
+        from .io.bvh import load_bvh
 
         appear = []
         loaded = []

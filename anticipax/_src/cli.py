@@ -149,7 +149,7 @@ def _write(out_dir, stem, character, clip, response) -> list[str]:
     import json
 
     import anticipax as ax
-    from anticipax.metrics import summary
+    from anticipax._src.metrics import summary
 
     os.makedirs(out_dir, exist_ok=True)
     bvh = os.path.join(out_dir, f"{stem}.bvh")
@@ -218,7 +218,8 @@ def _run_responses(character, motion, threats, startle, out_dir, stems, simulate
 
 
 def _simulate(character, motion, response):
-    from anticipax.dynamics import SimParams, simulate
+    from anticipax._src.dynamics.physics import SimParams
+    from anticipax._src.dynamics.transition import simulate
 
     # one response at a time: the dense solve compiles faster and runs faster unbatched
     return simulate(character, motion, response, SimParams(solver="cholesky"))
@@ -249,7 +250,7 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
 
 
 def cmd_demo(args) -> int:
-    from anticipax.threat import threat_from_spec
+    from anticipax._src.threat import threat_from_spec
 
     t0 = time.perf_counter()
     character, motion = _load(args.motion, args.clip, None, 70.0)
@@ -322,11 +323,11 @@ def cmd_plot(args) -> int:
 
     target = args.responses
     if os.path.isdir(target):
-        from anticipax.metrics import summary
-        from anticipax.respond import load_response
+        from anticipax._src.metrics import summary
+        from anticipax._src.respond import load_response
 
         if os.path.exists(os.path.join(target, "dataset.json")):  # a dataset: its manifest has the metrics
-            from anticipax.dataset import load_dataset
+            from anticipax._src.dataset import load_dataset
 
             docs = [dict(row["metrics"], hit=row["timeline"]["active"]) for row in load_dataset(target).rows]
         else:
@@ -346,7 +347,7 @@ def cmd_plot(args) -> int:
 def cmd_respond(args) -> int:
     import json
 
-    from anticipax.threat import threat_from_spec
+    from anticipax._src.threat import threat_from_spec
 
     character, motion = _load(args.motion, args.clip, args.rig, args.body_mass)
     params = None
@@ -385,7 +386,7 @@ def cmd_respond(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from anticipax.dataset import generate, read_generate_config
+    from anticipax._src.dataset import generate, read_generate_config
 
     cfg = read_generate_config(args.config)
     n = args.n if args.n is not None else cfg.n
@@ -406,7 +407,7 @@ def cmd_generate(args) -> int:
 def cmd_tune(args) -> int:
     import anticipax as ax
     from anticipax import viz
-    from anticipax.tune import read_tune_config
+    from anticipax._src.tune import read_tune_config
 
     cfg = read_tune_config(args.config)
     character, clip, threats, examples, holdout, holdout_examples = cfg.load()

@@ -1,0 +1,1 @@
+"""Post-impact dynamics (implementation; the public names are in :mod:`anticipax.dynamics`)."""
