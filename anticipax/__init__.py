@@ -16,7 +16,8 @@ from ._src.version import __version__  # noqa: E402
 from ._src.skeleton import Skeleton, make_skeleton  # noqa: E402
 from ._src.rig import Rig, RigError, detect_rig  # noqa: E402
 from ._src.body import Body  # noqa: E402
-from ._src.character import Character, JointLimits, make_character  # noqa: E402
+from ._src.character import Character, make_character  # noqa: E402
+from ._src.limits import JointLimits  # noqa: E402
 from ._src.motion import Motion, Pose, cycle, halt, sample  # noqa: E402
 from ._src.data import default_clips, load_default  # noqa: E402
 from ._src.io.bvh import BVHError, load_bvh, save_bvh  # noqa: E402
@@ -26,7 +27,7 @@ from ._src.kinematics import (SupportPolygon, com, com_ground, end_site_position
                               foot_contact_points, segment_coms, signed_distance_to_support, support_polygon)
 
 # the threat and the anticipation
-from ._src.rules import RuleParams  # noqa: E402
+from ._src.params import RuleParams  # noqa: E402
 from ._src.threat import (Threat, ThreatFeatures, aim, aimed_threat, body_frame, threat_features,  # noqa: E402
                           threat_position, threat_velocity)
 from ._src.rules import Anticipation, anticipate, anticipation_poses  # noqa: E402
@@ -36,7 +37,8 @@ from ._src.balance import (BalanceResult, BalancedAnticipation, Support, balance
 # the response
 from ._src.timeline import Timeline  # noqa: E402
 from ._src.metrics import Metrics  # noqa: E402
-from ._src.respond import Response, load_response, respond, response_window_s  # noqa: E402
+from ._src.respond import Response, load_response, respond  # noqa: E402
+from ._src.timeline import response_window_s  # noqa: E402
 from ._src.dynamics.transition import SimulatedResponse, simulate  # noqa: E402
 from ._src.dynamics.physics import SimParams  # noqa: E402
 from ._src.dynamics.mjcf import to_mjcf  # noqa: E402

@@ -75,9 +75,8 @@ def main():
         ds = ax.load_dataset(out)
         with open(os.path.join(out, D.CONTEXT), "rb") as f:
             context = f.read()
-        program = D._program(*D._decode_context(context), sampler, True, ds.header["window_s"], args.lanes,
-                             hashlib.sha256(context).hexdigest())
-        compiled = program.compiled(devices)
+        program, arrays = D._program(*D._decode_context(context), sampler, True, ds.header["window_s"], args.lanes)
+        compiled = program.bind(arrays, devices)
         plan = D._Plan(args.n, args.shard_size, args.lanes)
         t0 = time.perf_counter()
         for k in range(plan.num_shards):

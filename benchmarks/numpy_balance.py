@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from anticipax._src.quaternion import _np_mul
+from anticipax._src.quaternion import multiply_np as _np_mul
 
 
 def qmul(a, b):

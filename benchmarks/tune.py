@@ -58,7 +58,7 @@ def main() -> None:
                                        window_s, repeats=5, min_time=0.5)
 
         def loss(th, base, scale, character, clip, threats, examples, objective):
-            from anticipax._src.respond import _respond
+            from anticipax._src.respond import respond_inline as _respond
             from anticipax._src.tune import _params
 
             params = _params(base + scale * th)

@@ -13,7 +13,7 @@ import pytest
 
 import anticipax as ax
 from anticipax._src.motion import sample
-from anticipax._src.rules import RuleParams
+from anticipax import RuleParams
 from test_rules import _sweep_results
 
 B = importlib.import_module("anticipax._src.balance")  # the module (``anticipax.balance`` is the function)

@@ -105,7 +105,7 @@ def _as_response(motion, threat, W=40, start=0):
 def _first_region(character, motion, frame, threat):
     """numpy: the region of the capsule that a straight threat's path touches first (0.1 ms
     steps), the body held at ``frame``."""
-    from anticipax._src.threat import body_capsules, capsule_segments
+    from anticipax._src.body import body_capsules, capsule_segments
 
     q, p = ax.fk_transforms(character, motion.pose(frame))
     seg = np.asarray(capsule_segments(character, q, p))  # (C, 2, 3)
@@ -127,7 +127,7 @@ def test_damage_of_a_body_standing_still_and_moving(setup):
     that passes a metre wide costs nothing; a body moving away along the ball's path at 3 m/s
     takes (8 - 3)^2 / 8^2 of it."""
     from anticipax._src.objectives import REGION_WEIGHTS
-    from anticipax._src.threat import REGIONS
+    from anticipax._src.body import REGIONS
 
     s = setup
     still = _still(s.character, s.clip, 10, 60)

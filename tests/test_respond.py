@@ -13,8 +13,9 @@ import pytest
 
 import anticipax as ax
 from anticipax._src.io.archive import ArchiveError
-from anticipax._src.rules import RuleParams
-from anticipax._src.timeline import make_timeline, minimum_jerk, weights
+from anticipax import RuleParams
+from anticipax._src.maths import minimum_jerk
+from anticipax._src.timeline import make_timeline, weights
 from test_bvh import bvhio_world_positions
 from test_rules import make_sweep
 

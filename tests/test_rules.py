@@ -11,9 +11,11 @@ import pytest
 import anticipax as ax
 from anticipax import quaternion as quat
 from anticipax._src.motion import sample
-from anticipax._src.rules import RuleParams, anticipate, lean, mirror_pose, recoil, turn
+from anticipax import RuleParams
+from anticipax._src.rules import anticipate, lean, mirror_pose, recoil, turn
 from anticipax._src.ik import apply_offsets
-from anticipax._src.threat import REGIONS, Threat, threat_features
+from anticipax import Threat, threat_features
+from anticipax._src.body import REGIONS
 
 N_SWEEP = 1024  # shared with tests/test_balance.py
 G = np.array([0.0, -9.81, 0.0])

@@ -37,12 +37,14 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
-from .character import compiled
-from .ik import aim_rotation, apply_offsets, put_rows, safe_normalize, take_rows, two_bone_ik
+from .character import compiled, upper_body_mask
+from .ik import aim_rotation, apply_offsets, bend_axes, compose_world, two_bone_ik
+from .limits import max_limit_excess
+from .maths import put_rows, safe_normalize, softmin, take_rows
 from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points, support_from_soles
 from .motion import Motion, Pose, sample
-from .rules import (Anticipation, RuleParams, _arm_chains, _hinge_bend_axes, _leg_chains, _set, _set_many, _upper_mask,
-                    anticipate, limit_excess)
+from .params import RuleParams
+from .rules import Anticipation, anticipate
 from .threat import Threat, ThreatFeatures
 
 __all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "BalanceResult",
@@ -227,11 +229,6 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
                     hand_targets, hand_weights, arms)
 
 
-def _softmin(values, tau):
-    v = jnp.stack(values)
-    return -tau * jax.nn.logsumexp(-v / tau, axis=0)
-
-
 def _pelvis_position(character, prob: _Problem, xz, turn):
     """The pelvis position over ``xz`` (its height found here) and the head's target there.
 
@@ -253,14 +250,14 @@ def _pelvis_position(character, prob: _Problem, xz, turn):
     # the spine reaches if (1 - f) u >= g; a raise over a tenth of the stature counts as out of
     # reach (the head will miss; keep the height)
     u = g / jnp.maximum(1.0 - f, 1e-6)
-    y = -_softmin([-y0, -(y0 + jnp.where(u <= 100.0 * tau, u, -1.0))], tau)  # soft max
+    y = -softmin([-y0, -(y0 + jnp.where(u <= 100.0 * tau, u, -1.0))], tau)  # soft max
     caps = []
     for s in range(2):
         off = quat.rotate(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
         h = xz + off[jnp.asarray([0, 2])] - prob.feet_pos[s, jnp.asarray([0, 2])]
         rise = jnp.sqrt(jax.nn.relu(prob.leg_reach[s] ** 2 - jnp.sum(h * h)) + 1e-12)
         caps.append(prob.feet_pos[s, 1] + rise - off[1])
-    y = _softmin([y, *caps], tau)
+    y = softmin([y, *caps], tau)
     x = jnp.stack([xz[0], y, xz[1]])
     return x, prob.head_base + f * (x - p0[rig.pelvis])
 
@@ -284,30 +281,29 @@ def _build(character, prob: _Problem, xz):
         head = _head_chain(character, prob, x, head_target)
         turn = head.delta_root
     offsets = quat.identity((character.num_joints,), q0.dtype)
-    offsets = _set(offsets, character, q0, rig.pelvis, head.delta_root)
-    offsets = _set(offsets, character, q0, chest, head.delta_mid)
+    offsets = compose_world(offsets, character, q0, (rig.pelvis, chest), jnp.stack([head.delta_root, head.delta_mid]))
     rot1 = apply_offsets(prob.pose.rotations, offsets)
     root = prob.pose.root_position + (x - prob.p0[rig.pelvis])  # the root carries the pelvis
     q1, p1 = fk_transforms(character, Pose(root, rot1, prob.pose.translations))
     offsets = quat.identity((character.num_joints,), q0.dtype)
-    th, sh, ft = (tuple(c[k] for c in _leg_chains(rig)) for k in range(3))
+    th, sh, ft = (tuple(c[k] for c in rig.leg_chains) for k in range(3))
     poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_poles)
     leg = jax.vmap(two_bone_ik)(take_rows(p1, th), take_rows(p1, sh), take_rows(p1, ft), prob.feet_pos, poles,
-                                _hinge_bend_axes(character, q1, sh))
-    offsets = _set_many(offsets, character, q1, sh, leg.delta_mid)
-    offsets = _set_many(offsets, character, q1, th, leg.delta_root)
+                                bend_axes(character, q1, sh))
+    offsets = compose_world(offsets, character, q1, sh, leg.delta_mid)
+    offsets = compose_world(offsets, character, q1, th, leg.delta_root)
     parent = tuple(character.skeleton.parents[f] for f in ft)  # the shins or joints below them
     new_shin = quat.multiply(leg.delta_root, quat.multiply(leg.delta_mid, take_rows(q1, parent)))
     if prob.arms:  # each hand toward its world target by the smallest change of the arm
-        ua, fa, hd = (tuple(c[k] for c in _arm_chains(rig)) for k in range(3))
+        ua, fa, hd = (tuple(c[k] for c in rig.arm_chains) for k in range(3))
         targets = take_rows(p1, hd) + prob.hand_weights[:, None] * (prob.hand_targets - take_rows(p1, hd))
         # the elbow's own direction, and down a little: a straight arm still has a bend plane
         down = jnp.zeros(3, q1.dtype).at[1].set(-0.05 * jnp.asarray(character.body.stature_m, q1.dtype))
         poles = _perp(take_rows(p1, fa), take_rows(p1, ua), take_rows(p1, hd)) + down[None]
         arm = jax.vmap(lambda *a: two_bone_ik(*a, swivel=False))(take_rows(p1, ua), take_rows(p1, fa), take_rows(p1, hd), targets, poles,
-                                                                 _hinge_bend_axes(character, q1, fa))
-        offsets = _set_many(offsets, character, q1, fa, arm.delta_mid)
-        offsets = _set_many(offsets, character, q1, ua, arm.delta_root)
+                                                                 bend_axes(character, q1, fa))
+        offsets = compose_world(offsets, character, q1, fa, arm.delta_mid)
+        offsets = compose_world(offsets, character, q1, ua, arm.delta_root)
     rot2 = apply_offsets(rot1, offsets)
     # the feet's local rotations that give them their planted world rotations
     rot2 = put_rows(rot2, ft, quat.normalize(quat.multiply(quat.conjugate(new_shin), prob.feet_rot)))
@@ -385,7 +381,7 @@ def moving_fraction(character):
     (whose feet stay put) counting half: about how far the projected COM moves per metre of
     pelvis shift."""
     masses = jnp.asarray(character.body.masses_kg)
-    legs = jnp.asarray(~_upper_mask(character))
+    legs = jnp.asarray(~upper_body_mask(character))
     return 1.0 - 0.5 * jnp.sum(jnp.where(legs, masses, 0.0)) / jnp.sum(masses)
 
 
@@ -425,12 +421,6 @@ def _bfgs_solve(character, prob, x0, tol, max_steps):
     sol = optx.minimise(lambda x, p: 0.5 * jnp.sum(_residuals(character, p, x)[0] ** 2),
                         optx.BFGS(rtol=1e-9, atol=0.1 * tol), x0, prob, max_steps=max_steps, throw=False)
     return sol.value, sol.stats["num_steps"]
-
-
-def _limit_excess(character, rotations, reference_rotations):
-    """Largest excursion (rad) of any limited joint past its limits widened by the reference."""
-    limited = jnp.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])[:, None]
-    return jnp.max(jnp.where(limited, limit_excess(character, reference_rotations, rotations), 0.0))
 
 
 def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0,
@@ -508,7 +498,7 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     soles = foot_contact_points(character, out)
     foot_err = jnp.max(jnp.linalg.norm(soles - support.contact_points(character), axis=-1), axis=-1)
     head_err = jnp.linalg.norm(p[rig.head] - head_target)
-    excess = _limit_excess(character, out.rotations, pose.rotations)
+    excess = max_limit_excess(character, out.rotations, pose.rotations)
     if prob.arms:
         hands = jnp.asarray(rig.hands)
         hand_err = jnp.where(prob.hand_weights > 0, jnp.linalg.norm(p[hands] - prob.hand_targets, axis=-1), 0.0)

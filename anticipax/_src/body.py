@@ -10,12 +10,15 @@ Every array is in the frame of the joint that carries the segment (the segment m
 from __future__ import annotations
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import quaternion as quat
 from .quaternion import quat_to_matrix_np
 
-__all__ = ["Body", "Shapes", "make_shapes", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "shape_inertia", "rest_frame"]
+__all__ = ["Body", "Shapes", "make_shapes", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "shape_inertia", "rest_frame",
+           "REGIONS", "body_capsules", "capsule_segments"]
 
 
 SHAPE_KINDS = ("sphere", "capsule", "box")
@@ -346,3 +349,61 @@ def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Refe
 def _shift(I: np.ndarray, m: float, d: np.ndarray) -> np.ndarray:
     """Parallel-axis theorem: inertia about a point displaced by ``d`` from the COM."""
     return I + m * ((d @ d) * np.eye(3) - np.outer(d, d))
+
+
+# ---------------------------------------------------------------------------------------------
+# The body as capsules: for contact prediction, the damage objective and the default collision shapes
+# ---------------------------------------------------------------------------------------------
+
+#: Targeted body regions, by index.
+REGIONS = ("head", "torso", "arms", "legs")
+
+
+def body_capsules(character) -> tuple[list, np.ndarray, np.ndarray]:
+    """The body as capsules for contact prediction (static description).
+
+    Returns ``(ends, radii_m (C,), region (C,))``: ``ends`` lists for each capsule two endpoints as
+    ``(joint, local offset or None)``; a None offset is the joint itself. Radii are fractions of
+    stature (approximate limb girths; Drillis-Contini proportions rounded), the head's the body's;
+    they are arrays of the body's numbers (traced inside a program), the rest is static.
+    """
+    rig, b = character.rig, character.body
+    H = b.stature_m
+    ends, radii, region = [], [], []
+
+    def cap(a, bb, r, reg):
+        ends.append((a, bb))
+        radii.append(r)
+        region.append(REGIONS.index(reg))
+
+    head_top = jnp.asarray(b.head_top_local_m)
+    cap((rig.neck, None), (rig.head, head_top * 0.7), b.head_radius_m, "head")
+    chain = [rig.pelvis, *rig.spine, rig.neck]
+    for a, c in zip(chain, chain[1:]):
+        cap((a, None), (c, None), 0.075 * H, "torso")
+    for s in range(2):
+        arm = [j for j in (rig.upper_arms[s], rig.forearms[s], rig.hands[s]) if j >= 0]
+        for a, c, r in zip(arm, arm[1:], (0.03 * H, 0.024 * H)):
+            cap((a, None), (c, None), r, "arms")
+        cap((rig.hands[s], None), (rig.hands[s], jnp.asarray(b.hand_tips_local_m)[s]), 0.02 * H, "arms")
+        leg = [rig.thighs[s], rig.shins[s], rig.feet[s]]
+        for a, c, r in zip(leg, leg[1:], (0.045 * H, 0.032 * H)):
+            cap((a, None), (c, None), r, "legs")
+        toe = jnp.asarray(b.foot_contacts_local_m)[s]
+        cap((rig.feet[s], None), (rig.feet[s], 0.5 * (toe[2] + toe[3])), 0.025 * H, "legs")
+    radii = jnp.stack([jnp.asarray(r) for r in radii])
+    return ends, radii, np.asarray(region)
+
+
+def capsule_segments(character, q_world, p_world) -> Float[Array, "... C 2 3"]:
+    """World endpoints of the body capsules at a pose."""
+    ends, _, _ = body_capsules(character)
+    pts = []
+    for e in ends:
+        for j, off in e:
+            if off is None:
+                pts.append(p_world[..., j, :])
+            else:
+                pts.append(p_world[..., j, :] + quat.rotate(q_world[..., j, :], jnp.broadcast_to(off.astype(p_world.dtype), p_world[..., j, :].shape)))
+    P = jnp.stack(pts, axis=-2)
+    return P.reshape(*P.shape[:-2], len(ends), 2, 3)

@@ -7,33 +7,11 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .body import Body, body_from_de_leva
+from .limits import JointLimits, anatomical_limits
 from .rig import Rig, detect_rig
 from .skeleton import Skeleton
 
-__all__ = ["Character", "JointLimits", "make_character", "strip_metadata", "compiled", "ANATOMICAL_LIMITS_DEG"]
-
-
-class JointLimits(eqx.Module):
-    """Per-joint limits on the local rotation vector (radians, joint frame), ``lo, hi (J, 3)``.
-
-    Hinges use the component along their axis. ``torque_nm (J,)`` is NaN where unknown.
-    ``source`` says where they came from.
-    """
-
-    lo: Float[Array, "J 3"]
-    hi: Float[Array, "J 3"]
-    torque_nm: Float[Array, " J"]
-    source: str = eqx.field(static=True)
-
-
-#: Documented anatomical defaults (degrees, symmetric about the rest pose, per rotation-vector
-#: component) for rigs whose files carry no limits. They bound the rule offsets added on top of
-#: the clip pose, and are deliberately generous: the ranges of motion reported by the American
-#: Academy of Orthopaedic Surgeons (Greene and Heckman 1994) rounded up.
-ANATOMICAL_LIMITS_DEG = {
-    "spine": 45.0, "neck": 70.0, "head": 70.0, "clavicle": 30.0, "upper_arm": 180.0, "forearm": 150.0,
-    "hand": 80.0, "thigh": 120.0, "shin": 150.0, "foot": 50.0, "toe": 45.0, "pelvis": 180.0, "other": 180.0,
-}
+__all__ = ["Character", "make_character", "strip_metadata", "compiled", "upper_body_mask"]
 
 
 class Character(eqx.Module):
@@ -71,6 +49,14 @@ class Character(eqx.Module):
         return "\n".join(lines)
 
 
+def upper_body_mask(character) -> np.ndarray:
+    """Static mask ``(J,)`` of the joints above the hips (everything but the legs)."""
+    m = np.ones(character.num_joints, bool)
+    for t in character.rig.thighs:
+        m[[t, *character.skeleton.descendants(t)]] = False
+    return m
+
+
 def compiled(fn):
     """``fn(character, ...)`` compiled on its own (``eqx.filter_jit``: arrays are arguments,
     everything else static), with the character's metadata stripped (:func:`strip_metadata`), so
@@ -104,24 +90,6 @@ def strip_metadata(character: Character) -> Character:
         body=dataclasses.replace(body, source="", shapes=shapes),
         limits=dataclasses.replace(character.limits, source=""),
     )
-
-
-def anatomical_limits(skeleton: Skeleton, rig: Rig) -> JointLimits:
-    J = skeleton.num_joints
-    deg = np.full(J, ANATOMICAL_LIMITS_DEG["other"])
-    for j in rig.spine:
-        deg[j] = ANATOMICAL_LIMITS_DEG["spine"]
-    deg[rig.pelvis] = ANATOMICAL_LIMITS_DEG["pelvis"]
-    deg[rig.neck] = ANATOMICAL_LIMITS_DEG["neck"]
-    deg[rig.head] = ANATOMICAL_LIMITS_DEG["head"]
-    for key, pair in (("clavicle", rig.clavicles), ("upper_arm", rig.upper_arms), ("forearm", rig.forearms),
-                      ("hand", rig.hands), ("thigh", rig.thighs), ("shin", rig.shins), ("foot", rig.feet),
-                      ("toe", rig.toes)):
-        for j in pair:
-            if j >= 0:
-                deg[j] = ANATOMICAL_LIMITS_DEG[key]
-    rad = np.deg2rad(deg)[:, None] * np.ones((1, 3))
-    return JointLimits(-rad, rad, np.full(J, np.nan), "anatomical defaults (anticipax.character.ANATOMICAL_LIMITS_DEG)")
 
 
 def make_character(skeleton: Skeleton, rig: Rig | dict | None = None, body: Body | None = None,

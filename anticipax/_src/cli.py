@@ -11,6 +11,24 @@ import os
 import sys
 import time
 
+from .data import load_default
+from .dataset import generate, load_dataset, read_generate_config
+from .dynamics.physics import SimParams
+from .dynamics.transition import simulate
+from .io.bvh import load_bvh, save_bvh
+from .io.params import load_params
+from .kinematics import com, com_ground, signed_distance_to_support, support_polygon
+from .metrics import summary
+from .motion import cycle
+from .respond import load_response, respond
+from .threat import threat_from_spec
+from .timeline import response_window_s
+from .tune import read_tune_config
+from .tune import tune as tune_params
+from .viz.files import response_files, scenes_from_files
+from .viz.html import write_viewer
+from .viz.plots import metrics_plot, plot_response, tuning_plot
+
 
 def _enable_compilation_cache() -> None:
     """Persist compiled programs across runs (``$ANTICIPAX_CACHE`` or ``~/.cache/anticipax/jax``;
@@ -31,10 +49,9 @@ def _enable_compilation_cache() -> None:
 def _load(motion: str | None, clip: str, rig_json: str | None, mass: float):
     import json
 
-    import anticipax as ax
 
     if motion is None:
-        return ax.load_default(clip)
+        return load_default(clip)
     if not os.path.exists(motion):
         raise FileNotFoundError(f"{motion}: no such file")
     rig = None
@@ -44,17 +61,16 @@ def _load(motion: str | None, clip: str, rig_json: str | None, mass: float):
                 rig = json.load(f)
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"{rig_json}: cannot read the rig mapping: {e}") from None
-    return ax.load_bvh(motion, rig=rig, body_mass_kg=mass)
+    return load_bvh(motion, rig=rig, body_mass_kg=mass)
 
 
 def _summary(character, motion) -> str:
     import numpy as np
 
-    import anticipax as ax
 
-    c = np.asarray(ax.com(character, motion))
-    sp = ax.support_polygon(character, motion)
-    margin = -np.asarray(ax.signed_distance_to_support(ax.com_ground(character, motion), sp))
+    c = np.asarray(com(character, motion))
+    sp = support_polygon(character, motion)
+    margin = -np.asarray(signed_distance_to_support(com_ground(character, motion), sp))
     lines = [
         character.summary(),
         f"clip: {motion.num_frames} frames at {motion.fps:.2f} fps ({motion.duration_s:.2f} s)",
@@ -95,18 +111,16 @@ def _shorthand_from_args(args) -> dict:
 
 def _clip_for(args, character, motion, appear_s, params=None):
     """The embedded walk is one 1.3 s cycle: repeat it to cover the response."""
-    import anticipax as ax
 
     if args.motion is not None:
         return motion
-    need = appear_s + ax.response_window_s(params) + 0.5
-    return ax.cycle(motion, need) if motion.duration_s < need else motion
+    need = appear_s + response_window_s(params) + 0.5
+    return cycle(motion, need) if motion.duration_s < need else motion
 
 
 def _responder(character, motion, startle: bool, params=None):
-    import anticipax as ax
 
-    return lambda th: ax.respond(character, motion, th, params, startle=startle)
+    return lambda th: respond(character, motion, th, params, startle=startle)
 
 
 class _CacheWatch:
@@ -148,14 +162,12 @@ def _cache_watch() -> _CacheWatch:
 def _write(out_dir, stem, character, clip, response) -> list[str]:
     import json
 
-    import anticipax as ax
-    from anticipax._src.metrics import summary
 
     os.makedirs(out_dir, exist_ok=True)
     bvh = os.path.join(out_dir, f"{stem}.bvh")
     npz = os.path.join(out_dir, f"{stem}.npz")
     js = os.path.join(out_dir, f"{stem}_metrics.json")
-    ax.save_bvh(bvh, character, response.motion)
+    save_bvh(bvh, character, response.motion)
     response.save(npz, character, clip)
     tl = response.timeline
     doc = {"metrics": summary(response.metrics),
@@ -218,8 +230,6 @@ def _run_responses(character, motion, threats, startle, out_dir, stems, simulate
 
 
 def _simulate(character, motion, response):
-    from anticipax._src.dynamics.physics import SimParams
-    from anticipax._src.dynamics.transition import simulate
 
     # one response at a time: the dense solve compiles faster and runs faster unbatched
     return simulate(character, motion, response, SimParams(solver="cholesky"))
@@ -231,11 +241,10 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
 
     import numpy as np
 
-    import anticipax as ax
 
     bvh = os.path.join(out_dir, f"{stem}_simulated.bvh")
     js = os.path.join(out_dir, f"{stem}_impact.json")
-    ax.save_bvh(bvh, character, s.motion)
+    save_bvh(bvh, character, s.motion)
     hit = bool(np.isfinite(float(s.hit_time_s)))
     ft = s.motion.frame_time_s
     doc = {"hit": hit, "hit_time_s": float(s.hit_time_s) if hit else None,
@@ -250,7 +259,6 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
 
 
 def cmd_demo(args) -> int:
-    from anticipax._src.threat import threat_from_spec
 
     t0 = time.perf_counter()
     character, motion = _load(args.motion, args.clip, None, 70.0)
@@ -273,14 +281,13 @@ def _pictures(archives, out_dir, labels=None) -> str:
     """The plots of each response and one page showing them side by side."""
     import dataclasses
 
-    from anticipax import viz
 
-    scenes = viz.scenes_from_files(archives)
+    scenes = scenes_from_files(archives)
     stems = [os.path.splitext(os.path.basename(p))[0] for p in archives]
     if labels:
         scenes = [dataclasses.replace(s, label=f"{stem}: {label}") for s, stem, label in zip(scenes, stems, labels)]
-    files = [f for scene, stem in zip(scenes, stems) for f in viz.plot_response(scene, out_dir, stem)]
-    page = viz.write_viewer(os.path.join(out_dir, "view.html"), scenes, title="anticipax demo")
+    files = [f for scene, stem in zip(scenes, stems) for f in plot_response(scene, out_dir, stem)]
+    page = write_viewer(os.path.join(out_dir, "view.html"), scenes, title="anticipax demo")
     return "  pictures: " + ", ".join(files) + f"\n  viewer (open in a browser): {page}"
 
 
@@ -289,7 +296,6 @@ def cmd_view(args) -> int:
     import tempfile
     import webbrowser
 
-    from anticipax import viz
 
     if args.per_page < 1:
         raise ValueError(f"--per-page must be at least 1 (got {args.per_page})")
@@ -297,49 +303,45 @@ def cmd_view(args) -> int:
         raise ValueError(f"--first must be >= 0 and --limit >= 1 (got {args.first} and {args.limit})")
     if not (math.isfinite(args.time) and args.time >= 0):
         raise ValueError(f"--time must be a finite number of seconds >= 0 (got {args.time})")
-    files = viz.response_files(args.responses)
+    files = response_files(args.responses)
     chosen = files[args.first:args.first + args.limit]
     if not chosen:
         raise ValueError(f"--first {args.first}: there are only {len(files)} responses")
     if len(chosen) < len(files):
         print(f"showing responses {args.first + 1} to {args.first + len(chosen)} of {len(files)} "
               f"(--first and --limit choose others)")
-    scenes = viz.scenes_from_files(chosen)
+    scenes = scenes_from_files(chosen)
     names = [os.path.basename(os.path.normpath(p)) for p in args.responses]
     title = args.title or "anticipax: " + ", ".join(names if len(names) < 4 else names[:3] + ["..."])
     if args.html:
-        print(f"wrote {viz.write_viewer(args.html, scenes, title=title, per_page=args.per_page, start_s=args.time)}")
+        print(f"wrote {write_viewer(args.html, scenes, title=title, per_page=args.per_page, start_s=args.time)}")
         return 0
     fd, path = tempfile.mkstemp(prefix="anticipax-view-", suffix=".html")
     os.close(fd)
-    viz.write_viewer(path, scenes, title=title, per_page=args.per_page, start_s=args.time)
+    write_viewer(path, scenes, title=title, per_page=args.per_page, start_s=args.time)
     opened = webbrowser.open("file://" + os.path.abspath(path))
     print(f"{'opened' if opened else 'no browser here: open'} {path}")
     return 0
 
 
 def cmd_plot(args) -> int:
-    from anticipax import viz
 
     target = args.responses
     if os.path.isdir(target):
-        from anticipax._src.metrics import summary
-        from anticipax._src.respond import load_response
 
         if os.path.exists(os.path.join(target, "dataset.json")):  # a dataset: its manifest has the metrics
-            from anticipax._src.dataset import load_dataset
 
             docs = [dict(row["metrics"], hit=row["timeline"]["active"]) for row in load_dataset(target).rows]
         else:
             docs = [dict(summary(r.metrics), hit=bool(r.timeline.active))
-                    for r in map(load_response, viz.response_files([target]))]
+                    for r in map(load_response, response_files([target]))]
         out = args.out or target
         os.makedirs(out, exist_ok=True)
-        print(f"wrote {viz.metrics_plot(docs, os.path.join(out, 'metrics.png'), title=f'{target}: {len(docs)} responses')}")
+        print(f"wrote {metrics_plot(docs, os.path.join(out, 'metrics.png'), title=f'{target}: {len(docs)} responses')}")
         return 0
-    scene, = viz.scenes_from_files([target])
+    scene, = scenes_from_files([target])
     stem = os.path.splitext(os.path.basename(target))[0]
-    files = viz.plot_response(scene, args.out or os.path.dirname(os.path.abspath(target)), stem)
+    files = plot_response(scene, args.out or os.path.dirname(os.path.abspath(target)), stem)
     print("wrote " + ", ".join(files))
     return 0
 
@@ -347,14 +349,12 @@ def cmd_plot(args) -> int:
 def cmd_respond(args) -> int:
     import json
 
-    from anticipax._src.threat import threat_from_spec
 
     character, motion = _load(args.motion, args.clip, args.rig, args.body_mass)
     params = None
     if args.params:
-        import anticipax as ax
 
-        params = ax.load_params(args.params)
+        params = load_params(args.params)
     shorthand = _shorthand_from_args(args)
     if args.threat:
         if shorthand:
@@ -386,7 +386,6 @@ def cmd_respond(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from anticipax._src.dataset import generate, read_generate_config
 
     cfg = read_generate_config(args.config)
     n = args.n if args.n is not None else cfg.n
@@ -405,9 +404,6 @@ def cmd_generate(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    import anticipax as ax
-    from anticipax import viz
-    from anticipax._src.tune import read_tune_config
 
     cfg = read_tune_config(args.config)
     character, clip, threats, examples, holdout, holdout_examples = cfg.load()
@@ -420,12 +416,12 @@ def cmd_tune(args) -> int:
     print(f"tuning {len(cfg.free)} fields ({cfg.kind}) on {int(threats.radius_m.shape[0])} threats"
           f"{f', judged on {n_h} held out' if n_h else ''}; the first step compiles (minutes) ...", flush=True)
     os.makedirs(args.out, exist_ok=True)
-    result = ax.tune(character, clip, threats, cfg.objective, cfg.params0, examples=examples, holdout=holdout,
+    result = tune_params(character, clip, threats, cfg.objective, cfg.params0, examples=examples, holdout=holdout,
                      holdout_examples=holdout_examples, free=cfg.free, progress=not args.quiet, **options)
     files = [os.path.join(args.out, "params.json"), os.path.join(args.out, "tune_log.csv")]
     result.save(files[0])
     result.save_log(files[1])
-    files.append(viz.tuning_plot(result, os.path.join(args.out, "tune.png")))
+    files.append(tuning_plot(result, os.path.join(args.out, "tune.png")))
     print(result.summary())
     print("wrote " + ", ".join(files))
     return 0
@@ -496,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.set_defaults(func=cmd_plot)
     t = sub.add_parser("tune", help="tune the rule parameters by gradient: an objective over threats (TOML or JSON)")
     t.add_argument("--config", required=True, help="TOML or JSON file: kind (protect or match), [objective], "
-                   "[threat], n_train, n_holdout, free, steps ... (see anticipax.tune.read_tune_config)")
+                   "[threat], n_train, n_holdout, free, steps ... (see anticipax.read_tune_config)")
     t.add_argument("--out", default="anticipax-tune", help="output folder (default: anticipax-tune)")
     t.add_argument("--steps", type=int, help="at most this many steps (default: steps in the file)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")

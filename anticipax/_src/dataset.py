@@ -51,9 +51,15 @@ import time
 
 import numpy as np
 
+from .character import strip_metadata
+from .data import load_default
 from .io.archive import encode_tree, load_tree, npz_bytes, sha256_file, write_bytes
+from .io.bvh import load_bvh
 from .io.config import ConfigError, Table, read_config
-from .sampler import Sampler
+from .motion import Motion, cycle
+from .respond import RESPONSE_SOLVER, respond_window, pad_clip, window_frames
+from .sampler import Sampler, draw
+from .version import __version__
 
 __all__ = ["generate", "load_dataset", "Dataset", "DatasetError", "GenerateConfig", "read_generate_config",
            "Report", "FORMAT", "DEFAULT_LANES"]
@@ -91,11 +97,8 @@ def _record(character, clip, n_frames, sampler: Sampler, startle: bool, W: int, 
     ``n_frames`` frames (:func:`~anticipax.respond.pad_clip`), ``W`` the response window's frames."""
     import jax.numpy as jnp
 
-    from .respond import RESPONSE_SOLVER, _respond_core
-    from .sampler import draw
-
     threat, params, drawn = draw(sampler, character, clip, index)
-    r = _respond_core(character, clip, n_frames, threat, params, startle=startle, W=W, solver=RESPONSE_SOLVER,
+    r = respond_window(character, clip, n_frames, threat, params, startle=startle, W=W, solver=RESPONSE_SOLVER,
                       max_steps=12)
     out = {"index": jnp.asarray(index, jnp.int32), "window_start": r.window_start,
            "root_positions": r.motion.root_positions, "rotations": r.motion.rotations,
@@ -112,9 +115,6 @@ def _program_data(character, clip):
     """The generation program's arguments: the character (metadata stripped) and the clip padded
     to its length bucket, with its real length, in the default float type."""
     import jax.numpy as jnp
-
-    from .character import strip_metadata
-    from .respond import pad_clip
 
     dtype = jnp.result_type(float)
     data = (strip_metadata(character), pad_clip(clip), np.asarray(clip.num_frames, np.int32))
@@ -190,8 +190,6 @@ def _program(character, clip, sampler, startle, window_s, lanes):
     import jax
     import jax.numpy as jnp
 
-    from .respond import window_frames
-
     data = _program_data(character, clip)
     arrays, static = eqx.partition(data, eqx.is_array)
     W = window_frames(clip, None, window_s)  # of the clip itself, not its padding
@@ -236,8 +234,6 @@ def _decode_context(context: bytes):
 def _versions() -> dict:
     import jax
     import jaxlib
-
-    from .version import __version__
 
     return {"anticipax": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__}
 
@@ -359,8 +355,6 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     """
     import jax
     import jax.numpy as jnp
-
-    from .respond import window_frames
 
     t_start = time.perf_counter()
     if not isinstance(sampler, Sampler):
@@ -768,8 +762,6 @@ class Dataset:
     def motion(self, i: int):
         """Sample ``i``'s whole motion: the clip before the window, the response in it, and the
         clip moved by the response's ground shift after it (as :func:`respond` returns it)."""
-        from .motion import Motion
-
         s = self.sample(i)
         clip = self.clip
         root = np.asarray(clip.root_positions).copy()
@@ -914,10 +906,6 @@ def read_clip_table(top: Table, path: str) -> dict:
 def load_clip(clip: dict, path: str, need_s: float):
     """``(character, motion)`` of a ``[clip]`` table (:func:`read_clip_table`): the BVH file, or the
     embedded clip repeated to ``need_s`` seconds (or to ``duration_s``)."""
-    from .data import load_default
-    from .io.bvh import load_bvh
-    from .motion import cycle
-
     c = clip
     if c.get("bvh"):
         rig = None

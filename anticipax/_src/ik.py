@@ -10,32 +10,14 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
+from .maths import put_rows, safe_normalize, take_rows
 
-__all__ = ["take_rows", "put_rows", "world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "safe_normalize"]
-
-
-def safe_normalize(v, eps=1e-9):
-    """Unit vector (zero where ``v`` is zero), with finite gradients."""
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = sq > eps * eps
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
-def take_rows(x, index):
-    """``x[..., index, :]`` for a static tuple of row indices, as stacked slices (XLA fuses those;
-    a gather with a constant index array it does not, and on the CPU it is slow)."""
-    return jnp.stack([x[..., int(i), :] for i in index], axis=-2)
-
-
-def put_rows(x, index, values):
-    """``x`` with rows ``index`` (static, distinct) set to ``values (..., len(index), k)``, as
-    in-place updates of single rows."""
-    for k, i in enumerate(index):
-        x = x.at[..., int(i), :].set(values[..., k, :])
-    return x
+__all__ = ["world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "identity_offsets",
+           "parents_world", "compose_world", "bend_axes"]
 
 
 def world_to_offset(q_parent_world, delta_world):
@@ -142,3 +124,37 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
         delta_root = aim
     end_world = root + quat.rotate(delta_root, end_bent - root)
     return TwoBoneResult(delta_root, delta_mid, reachable, end_world)
+
+
+def identity_offsets(num_joints: int, dtype):
+    """Offsets that change nothing: identity rotations ``(J, 4)``."""
+    return quat.identity((num_joints,), dtype)
+
+
+def parents_world(character, q_world, joints):
+    """World rotations ``(n, 4)`` of the parents of ``joints`` (static; identity above the root)."""
+    parents = [character.skeleton.parents[j] for j in joints]
+    ident = quat.identity((), q_world.dtype)
+    return jnp.stack([q_world[p] if p >= 0 else ident for p in parents])
+
+
+def compose_world(offsets, character, q_world, joints, deltas_world):
+    """Compose world-space rotations ``deltas_world (n, 4)`` about distinct ``joints`` (static), at
+    the pose of world rotations ``q_world``, into the local ``offsets`` (each turns its joint's
+    subtree about the joint), in one batched update."""
+    o = world_to_offset(parents_world(character, q_world, joints), deltas_world)
+    return put_rows(offsets, joints, quat.multiply(o, take_rows(offsets, joints)))
+
+
+def bend_axes(character, q_world, joints):
+    """World bend axes ``(n, 3)`` of ``joints`` (static): a hinge's axis, signed so that a
+    positive rotation about it bends the joint, or zero for a ball joint (see :func:`two_bone_ik`)."""
+    skel = character.skeleton
+    is_hinge = np.asarray([skel.joint_types[j] == "hinge" for j in joints])
+    if not is_hinge.any():
+        return jnp.zeros((len(joints), 3), q_world.dtype)
+    a_local = take_rows(jnp.asarray(skel.hinge_axes, q_world.dtype), joints)
+    hi = jnp.sum(take_rows(jnp.asarray(character.limits.hi, q_world.dtype), joints) * jnp.abs(a_local), -1)
+    sign = jnp.where(hi <= 0, -1.0, 1.0)  # humanoid3d's knees bend negatively
+    axes = sign[:, None] * quat.rotate(take_rows(q_world, joints), a_local)
+    return jnp.where(is_hinge[:, None], axes, 0.0)

@@ -11,7 +11,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
-from .ik import safe_normalize
+from .maths import safe_normalize
 from .kinematics import ground
 from .motion import Pose
 from .threat import body_frame

@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import quaternion as quat
+from .maths import minimum_jerk
 
 __all__ = ["Pose", "Motion"]
 
@@ -124,12 +125,12 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
     rot = np.asarray(motion.rotations, np.float64)
     T = motion.num_frames
     # close the cycle: q'_k = slerp(1, conj(delta), k / (T-1)) * q_k with delta = q_{T-1} conj(q_0)
-    delta = quat._np_mul(rot[-1], rot[0] * np.array([1.0, -1.0, -1.0, -1.0]))
+    delta = quat.multiply_np(rot[-1], rot[0] * np.array([1.0, -1.0, -1.0, -1.0]))
     inv = delta * np.array([1.0, -1.0, -1.0, -1.0])
     ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), (T, *inv.shape))
     u = np.broadcast_to(np.linspace(0.0, 1.0, T)[:, None], (T, inv.shape[0]))
     fix = quat.slerp_np(ident, np.broadcast_to(inv, ident.shape), u)
-    closed = quat._np_mul(fix, rot)
+    closed = quat.multiply_np(fix, rot)
     closed /= np.linalg.norm(closed, axis=-1, keepdims=True)
     step = root[-1] - root[0]
     step[1] = 0.0
@@ -145,12 +146,6 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
     dtype = jnp.result_type(motion.rotations)
     return Motion(jnp.asarray(np.concatenate(roots), dtype), jnp.asarray(np.concatenate(rots), dtype),
                   motion.frame_time_s, tr, None)
-
-
-def minimum_jerk(u):
-    """``10u^3 - 15u^4 + 6u^5`` on ``[0, 1]`` (clipped): the minimum-jerk profile from 0 to 1."""
-    u = jnp.clip(u, 0.0, 1.0)
-    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
 
 
 def halt(motion: Motion, t_s, over_s) -> Motion:

@@ -34,7 +34,9 @@ from jaxtyping import Array, Float
 
 from .kinematics import fk_transforms
 from .motion import Pose
-from .threat import REGIONS, _point_segment, body_capsules, capsule_segments, threat_position, threat_velocity
+from .body import REGIONS, body_capsules, capsule_segments
+from .maths import point_segment
+from .threat import threat_position, threat_velocity
 
 __all__ = ["Objective", "TERMS", "match_error", "predicted_damage", "effort", "balance_shortfall",
            "REGION_WEIGHTS"]
@@ -126,7 +128,7 @@ def predicted_damage(character, response, *, region_weights=None, contact_softne
     w_c = jnp.asarray(region_weights, dtype)[jnp.asarray(region)]  # (C,)
     K, C = seg.shape[:2]
     centre = jnp.broadcast_to(c[:, None, :], (K, C, 3))
-    closest, dist = _point_segment(centre, seg[..., 0, :], seg[..., 1, :])
+    closest, dist = point_segment(centre, seg[..., 0, :], seg[..., 1, :])
     gap = dist - jnp.asarray(radii, dtype)[None, :] - response.threat.radius_m
     # the fraction along the segment of the closest point: the body point's velocity there
     ab = seg[..., 1, :] - seg[..., 0, :]

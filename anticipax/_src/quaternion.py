@@ -38,6 +38,8 @@ __all__ = [
     "quat_to_euler_np",
     "quat_to_matrix_np",
     "slerp_np",
+    "multiply_np",
+    "safe_norm",
 ]
 
 
@@ -83,7 +85,7 @@ def rotate(q, v):
     return v + w * t + jnp.cross(u, t)
 
 
-def _safe_norm(x, axis=-1, keepdims=False):
+def safe_norm(x, axis=-1, keepdims=False):
     """Euclidean norm whose gradient is 0 (not NaN) at the zero vector."""
     sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
     ok = sq > _eps(x) ** 2
@@ -92,7 +94,7 @@ def _safe_norm(x, axis=-1, keepdims=False):
 
 def normalize(q):
     """Project onto unit norm (identity where ``q`` is zero)."""
-    n = _safe_norm(q, keepdims=True)
+    n = safe_norm(q, keepdims=True)
     ok = n > 0
     return jnp.where(ok, q / jnp.where(ok, n, 1.0), identity(q.shape[:-1], q.dtype))
 
@@ -120,7 +122,7 @@ def to_rotvec(q):
     q = jnp.where(q[..., :1] < 0, -q, q)
     w = q[..., 0]
     v = q[..., 1:]
-    s = _safe_norm(v)
+    s = safe_norm(v)
     small = s < 1e-6
     s_safe = jnp.where(small, 1.0, s)
     angle = 2.0 * jnp.arctan2(s_safe, w)
@@ -133,7 +135,7 @@ def to_rotvec_near(q, reference):
     rotation one turn back, ``v - 2 pi v/|v|`` (continuous through half turns, where the shortest
     form flips)."""
     v = to_rotvec(q)
-    n = _safe_norm(v)
+    n = safe_norm(v)
     alt = v - (2.0 * jnp.pi) * v / jnp.maximum(n, 1e-12)[..., None]
     d_v = jnp.sum((v - reference) ** 2, -1, keepdims=True)
     d_alt = jnp.sum((alt - reference) ** 2, -1, keepdims=True)
@@ -171,7 +173,7 @@ def slerp(a, b, t):
 
 def angle_between(a, b):
     """Angle in radians (``[0, pi]``) of the rotation taking ``a`` to ``b``."""
-    return _safe_norm(to_rotvec(multiply(conjugate(a), b)))
+    return safe_norm(to_rotvec(multiply(conjugate(a), b)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -188,7 +190,7 @@ def _np_axis_quat(axis: int, angle_rad: np.ndarray) -> np.ndarray:
     return q
 
 
-def _np_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def multiply_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _hamilton(np.asarray(a), np.asarray(b), np.stack)
 
 
@@ -201,7 +203,7 @@ def euler_to_quat_np(euler_deg: np.ndarray, order: str) -> np.ndarray:
     q = np.zeros(euler.shape[:-1] + (4,))
     q[..., 0] = 1.0
     for i, ax in enumerate(order):
-        q = _np_mul(q, _np_axis_quat(_AXIS[ax], np.deg2rad(euler[..., i])))
+        q = multiply_np(q, _np_axis_quat(_AXIS[ax], np.deg2rad(euler[..., i])))
     return q
 
 

@@ -22,16 +22,23 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .balance import BalanceResult, Support, balance, desired_com, moving_fraction, plant_feet
-from .ik import apply_offsets, take_rows
+from .character import strip_metadata
+from .dynamics.transition import simulate as _simulate
+from .ik import apply_offsets
+from .io.archive import load_tree, save_tree
+from .limits import enforce_limits, limit_excess
+from .maths import smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
 from .metrics import Metrics, measure
 from .motion import Motion, Pose, halt
-from .rules import Anticipation, RuleParams, _smoothstep, anticipate, enforce_limits, limit_excess
+from .params import RuleParams
+from .rules import Anticipation, anticipate
 from .threat import Threat
-from .timeline import Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, weights
+from .timeline import (Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, response_window_s,
+                       weights)
 
-__all__ = ["Response", "respond", "load_response", "response_window_s", "window_frames", "bucket_frames", "pad_clip",
+__all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip",
            "RESPONSE_SOLVER"]
 
 #: The per-frame balance search of a response (see :data:`anticipax.balance.SOLVERS`): every
@@ -81,33 +88,16 @@ class Response(eqx.Module):
         """Write the response as a numpy archive (``.npz``, no pickle); see :func:`load_response`.
         With the ``character`` and the ``clip`` it was made from, the archive is self-contained:
         ``anticipax view`` and ``anticipax plot`` need nothing else."""
-        from .io.archive import save_tree
-
         save_tree(path, self, kind="response", extras={"character": character, "clip": clip})
 
 
 def load_response(path, *, with_context: bool = False):
     """Read a response written by :meth:`Response.save`. With ``with_context``, return
     ``(response, character, clip)``, each of the last two None where the archive has none."""
-    from .io.archive import load_tree
-
     response = load_tree(path, kind="response")
     if not with_context:
         return response
     return response, load_tree(path, "response", "character"), load_tree(path, "response", "clip")
-
-
-def response_window_s(params: RuleParams | None = None) -> float:
-    """The longest response the parameters allow, in seconds: ``lookahead_s + startle_latency_s +
-    hold_s + return_s`` (contact comes within the look-ahead). Needs concrete parameters."""
-    names = ("lookahead_s", "startle_latency_s", "hold_s", "return_s")
-    try:
-        if params is None:  # the defaults, as Python numbers (RuleParams() inside jit is traced)
-            return sum(float(RuleParams.__dataclass_fields__[k].default) for k in names)
-        return sum(float(getattr(params, k)) for k in names)
-    except (jax.errors.ConcretizationTypeError, TypeError):
-        raise ValueError("respond: the parameters are traced (vmap or grad over params): pass window_s, "
-                         "the response window in seconds") from None
 
 
 def window_frames(motion: Motion, params: RuleParams | None = None, window_s: float | None = None) -> int:
@@ -155,7 +145,7 @@ def _despike(character, rotations, threshold_rad=0.3):
     joints = jnp.asarray([*rig.upper_arms, *rig.forearms])
     q = rotations[:, joints]  # (W, 4 joints, 4)
     half = lambda x, f: jnp.full(x.shape[:-1], f, x.dtype)
-    ramp = lambda d: _smoothstep((d - threshold_rad) / threshold_rad)
+    ramp = lambda d: smoothstep((d - threshold_rad) / threshold_rad)
     # two-frame pops: frames j, j+1 against the slerp between j-1 and j+2
     m1 = quat.slerp(q[:-3], q[3:], half(q[:-3], 1.0 / 3.0))
     m2 = quat.slerp(q[:-3], q[3:], half(q[:-3], 2.0 / 3.0))
@@ -253,8 +243,6 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     anticipation, impact, recovery over ``sim_window_s`` after contact, a ``blend_s`` blend, clip)
     and whose ``kinematic`` is the Response.
     """
-    from .character import strip_metadata
-
     W = window_frames(motion, params, window_s)
     if solver not in ("gauss-newton", "broyden", "bfgs"):
         raise ValueError(f"respond: solver must be gauss-newton, broyden or bfgs; got {solver!r}")
@@ -264,23 +252,21 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     response = _assemble(motion, response)
     if not simulate:
         return response
-    from .dynamics.transition import simulate as _simulate
-
     return _simulate(character, motion, response, sim_params, window_s=sim_window_s, blend_s=blend_s)
 
 
-def _respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
+def respond_inline(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
              window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
     """:func:`respond` traced inline into the caller's program (the tuning program differentiates
     it with the rest of its loss), without the padding."""
     W = window_frames(motion, params, window_s)
     params = RuleParams() if params is None else params
-    r = _respond_core(character, motion, jnp.asarray(motion.num_frames, jnp.int32), threat, params, startle=startle,
+    r = respond_window(character, motion, jnp.asarray(motion.num_frames, jnp.int32), threat, params, startle=startle,
                       W=W, solver=solver, max_steps=max_steps)
     return _assemble(motion, r)
 
 
-def _respond_core(character, motion: Motion, n_frames, threat: Threat, params: RuleParams, *, startle: bool, W: int,
+def respond_window(character, motion: Motion, n_frames, threat: Threat, params: RuleParams, *, startle: bool, W: int,
                   solver: str, max_steps: int) -> Response:
     """The response program: ``motion`` may be padded past its ``n_frames`` real frames (by
     repeating the last one). The Response it returns holds the window's motion only (``W``
@@ -395,4 +381,4 @@ def _respond_core(character, motion: Motion, n_frames, threat: Threat, params: R
                     hand_targets, out, metrics)
 
 
-_respond_program = eqx.filter_jit(_respond_core)
+_respond_program = eqx.filter_jit(respond_window)

@@ -48,6 +48,16 @@ class Rig(eqx.Module):
     toes: tuple[int, int] = eqx.field(static=True)
     family: str = eqx.field(static=True, default="custom")
 
+    @property
+    def arm_chains(self) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+        """``(upper arm, forearm, hand)`` of the left and the right arm."""
+        return tuple((self.upper_arms[s], self.forearms[s], self.hands[s]) for s in range(2))
+
+    @property
+    def leg_chains(self) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+        """``(thigh, shin, foot)`` of the left and the right leg."""
+        return tuple((self.thighs[s], self.shins[s], self.feet[s]) for s in range(2))
+
     def role(self, name: str):
         """Joint index (or tuple for ``spine``) of a role name such as ``"left_hand"``."""
         if name in ("pelvis", "spine", "neck", "head"):

@@ -18,94 +18,21 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
-from .character import compiled
-from .ik import apply_offsets, put_rows, safe_normalize, take_rows, two_bone_ik, world_to_offset
+from .character import compiled, upper_body_mask
+from .ik import (apply_offsets, bend_axes, compose_world, identity_offsets, parents_world, two_bone_ik,
+                 world_to_offset)
 from .kinematics import fk_transforms, foot_contact_points
+from .limits import enforce_limits, limit_violation
+from .maths import deg, dist_to_line, put_rows, safe_normalize, smoothstep, take_rows
 from .motion import Motion, Pose, sample
+from .params import RuleParams
 from .threat import Threat, ThreatFeatures, body_frame, threat_features
 
-__all__ = ["RuleParams", "lean", "turn", "recoil", "block", "startle", "enforce_limits", "Anticipation",
-           "anticipate", "anticipation_poses", "mirror_pose", "widened_limits", "limit_excess"]
-
-
-def _f(x):
-    return jnp.asarray(x, jnp.result_type(float))
-
-
-class RuleParams(eqx.Module):
-    """Every gain, limit and threshold of the rules: one pytree of scalar arrays (vmap, grad).
-
-    Angles are degrees, distances metres, times seconds. Sizes are relative to the head radius
-    (``size_rel_head``), masses to the body mass, speeds to stature per second.
-    """
-
-    # perception and timing
-    lookahead_s: Float[Array, ""] = eqx.field(default=1.5, converter=_f)  #: look-ahead of the clip
-    miss_margin_m: Float[Array, ""] = eqx.field(default=0.15, converter=_f)  #: a near miss still counts
-    startle_latency_s: Float[Array, ""] = eqx.field(default=0.08, converter=_f)  #: EMG onsets 55-83 ms
-    # startle: symmetric flinch, scaled by tanh(urgency / startle_urgency_ref)
-    startle_urgency_ref: Float[Array, ""] = eqx.field(default=8.0, converter=_f)  #: 1/s^2
-    startle_neck_deg: Float[Array, ""] = eqx.field(default=20.0, converter=_f)
-    startle_trunk_deg: Float[Array, ""] = eqx.field(default=10.0, converter=_f)
-    startle_clavicle_deg: Float[Array, ""] = eqx.field(default=12.0, converter=_f)
-    startle_arm_pull: Float[Array, ""] = eqx.field(default=0.35, converter=_f)  #: hands toward chest
-    startle_knee_deg: Float[Array, ""] = eqx.field(default=12.0, converter=_f)
-    # lean / pull away: lean_max * tanh(lean_gain * size)
-    lean_max_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)
-    lean_gain: Float[Array, ""] = eqx.field(default=0.8, converter=_f)
-    lean_pelvis_fraction: Float[Array, ""] = eqx.field(default=0.3, converter=_f)
-    # turn away: min(required, turn_max) * tanh(turn_gain * size), neck first
-    turn_max_deg: Float[Array, ""] = eqx.field(default=90.0, converter=_f)
-    turn_neck_max_deg: Float[Array, ""] = eqx.field(default=45.0, converter=_f)
-    turn_gain: Float[Array, ""] = eqx.field(default=1.0, converter=_f)
-    # recoil: recoil_max * tanh(recoil_gain * (size + recoil_mass_weight * mass))
-    recoil_max: Float[Array, ""] = eqx.field(default=0.6, converter=_f)
-    recoil_gain: Float[Array, ""] = eqx.field(default=0.7, converter=_f)
-    recoil_mass_weight: Float[Array, ""] = eqx.field(default=20.0, converter=_f)
-    recoil_neck_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)
-    recoil_clavicle_deg: Float[Array, ""] = eqx.field(default=15.0, converter=_f)
-    free_foot_height_m: Float[Array, ""] = eqx.field(default=0.05, converter=_f)
-    # block: intercept at block_reach_m + block_reach_per_size_m * size back along the path
-    block_reach_m: Float[Array, ""] = eqx.field(default=0.12, converter=_f)
-    block_reach_per_size_m: Float[Array, ""] = eqx.field(default=0.06, converter=_f)
-    block_frontal_deg: Float[Array, ""] = eqx.field(default=25.0, converter=_f)  #: both hands within
-    block_hand_spacing_m: Float[Array, ""] = eqx.field(default=0.12, converter=_f)
-    block_rear_deg: Float[Array, ""] = eqx.field(default=120.0, converter=_f)  #: no block from behind
-    # balance: a lifted foot lands where the clip puts it down within plant_lookahead_s; the COM is
-    # aimed brace_shift_m from the centre of support toward the threat; the head moves head_follow
-    # of the pelvis's displacement (1: the upper body keeps its place over the pelvis, 0: the head
-    # stays where the rules put it in the world)
-    plant_lookahead_s: Float[Array, ""] = eqx.field(default=0.2, converter=_f)
-    brace_shift_m: Float[Array, ""] = eqx.field(default=0.03, converter=_f)
-    head_follow: Float[Array, ""] = eqx.field(default=1.0, converter=_f)
-    # timeline: the sustained pose is reached sustain_lead_s before contact and held hold_s past
-    # it, then the clip returns over return_s (each foot stepping back to the clip in turn, lifted
-    # step_height_m at mid-step); the startle is left out when it would come less than startle_min_gap_s
-    # before the sustained pose
-    sustain_lead_s: Float[Array, ""] = eqx.field(default=0.05, converter=_f)
-    hold_s: Float[Array, ""] = eqx.field(default=0.15, converter=_f)
-    return_s: Float[Array, ""] = eqx.field(default=0.6, converter=_f)
-    startle_min_gap_s: Float[Array, ""] = eqx.field(default=0.1, converter=_f)
-    step_height_m: Float[Array, ""] = eqx.field(default=0.06, converter=_f)
+__all__ = ["lean", "turn", "recoil", "block", "startle", "BlockInfo", "Anticipation", "anticipate", "anticipation_poses",
+           "mirror_pose"]
 
 
 _UP = (0.0, 1.0, 0.0)
-
-
-def _smoothstep(x):
-    x = jnp.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-def _deg(x):
-    return x * (jnp.pi / 180.0)
-
-
-def _dist_to_line(x, point, direction):
-    rel = x - jnp.broadcast_to(point, x.shape)
-    direction = jnp.broadcast_to(direction, x.shape)
-    perp = rel - direction * jnp.sum(rel * direction, -1, keepdims=True)
-    return jnp.sqrt(jnp.sum(perp * perp, -1) + 1e-18)
 
 
 def _head_top(character, q, p):
@@ -114,49 +41,10 @@ def _head_top(character, q, p):
     return p[h] + quat.rotate(q[h], 0.5 * jnp.asarray(character.body.head_top_local_m, q.dtype))
 
 
-def _upper_mask(character):
-    """Static mask of the joints above the hips (everything but the legs)."""
-    m = np.ones(character.num_joints, bool)
-    for t in character.rig.thighs:
-        m[[t, *character.skeleton.descendants(t)]] = False
-    return m
-
-
 def _upper_body_com(character, q, p):
     c = p + quat.rotate(q, jnp.asarray(character.body.com_local_m, q.dtype))
-    m = jnp.asarray(character.body.masses_kg, q.dtype) * jnp.asarray(_upper_mask(character), q.dtype)
+    m = jnp.asarray(character.body.masses_kg, q.dtype) * jnp.asarray(upper_body_mask(character), q.dtype)
     return jnp.sum(c * m[:, None], 0) / jnp.sum(m)
-
-
-def _identity_offsets(character, dtype):
-    return quat.identity((character.num_joints,), dtype)
-
-
-def _parent_world(character, q_world, j):
-    p = character.skeleton.parents[j]
-    if p < 0:
-        return quat.identity((), q_world.dtype)
-    return q_world[p]
-
-
-def _set(offsets, character, q_world, j, delta_world):
-    """Compose a world-space rotation about joint ``j`` into ``offsets`` (parent frame)."""
-    o = world_to_offset(_parent_world(character, q_world, j), delta_world)
-    return offsets.at[j].set(quat.multiply(o, offsets[j]))
-
-
-def _parents_world(character, q_world, joints):
-    """World rotations ``(n, 4)`` of the parents of ``joints`` (a static tuple; identity above the root)."""
-    parents = [character.skeleton.parents[j] for j in joints]
-    ident = quat.identity((), q_world.dtype)
-    return jnp.stack([q_world[p] if p >= 0 else ident for p in parents])
-
-
-def _set_many(offsets, character, q_world, joints, deltas_world):
-    """Compose world-space rotations ``deltas_world (n, 4)`` about distinct ``joints`` (static)
-    into ``offsets``, in one batched update."""
-    o = world_to_offset(_parents_world(character, q_world, joints), deltas_world)
-    return put_rows(offsets, joints, quat.multiply(o, take_rows(offsets, joints)))
 
 
 def _pose_world(character, pose: Pose):
@@ -170,29 +58,6 @@ def _chest_point(character, p, axes):
     return p[character.rig.spine[-1]] + axes[0] * (0.08 * character.body.stature_m)
 
 
-def _hinge_bend_axes(character, q_world, joints):
-    """World bend axes ``(n, 3)`` of ``joints`` (static): a hinge's axis, signed so that a
-    positive rotation about it bends the joint, or zero for a ball joint."""
-    skel = character.skeleton
-    is_hinge = np.asarray([skel.joint_types[j] == "hinge" for j in joints])
-    if not is_hinge.any():
-        return jnp.zeros((len(joints), 3), q_world.dtype)
-    a_local = take_rows(jnp.asarray(skel.hinge_axes, q_world.dtype), joints)
-    hi = jnp.sum(take_rows(jnp.asarray(character.limits.hi, q_world.dtype), joints) * jnp.abs(a_local), -1)
-    sign = jnp.where(hi <= 0, -1.0, 1.0)  # humanoid3d's knees bend negatively
-    axes = sign[:, None] * quat.rotate(take_rows(q_world, joints), a_local)
-    return jnp.where(is_hinge[:, None], axes, 0.0)
-
-
-def _limit_violation(character, joints, q_local):
-    """How far (rad, summed over components) local rotations ``q_local (..., n, 4)`` of
-    ``joints`` (static) lie outside their limits."""
-    rv = quat.to_rotvec(q_local)
-    lo = take_rows(jnp.asarray(character.limits.lo, rv.dtype), joints)
-    hi = take_rows(jnp.asarray(character.limits.hi, rv.dtype), joints)
-    return jnp.sum(jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), -1)
-
-
 def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weights, rotations=None, swivels=12):
     """Two-bone IK of two limbs at once, ``chains = ((root, mid, end), (root, mid, end))`` (left,
     right; static) toward ``targets (2, 3)`` with ``poles (2, 3)``, composed into ``offsets`` with
@@ -204,7 +69,7 @@ def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weig
     """
     r, m, e = (tuple(int(c[k]) for c in chains) for k in range(3))
     P = lambda x, index: take_rows(x, index)
-    hinge = _hinge_bend_axes(character, q_world, m)
+    hinge = bend_axes(character, q_world, m)
     ik = jax.vmap(two_bone_ik)
     if rotations is not None and swivels > 1:
         axis = safe_normalize(targets - P(p_world, r))  # (2, 3)
@@ -216,14 +81,14 @@ def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weig
         tile = lambda x: jnp.broadcast_to(x[:, None], (2, K, *x.shape[1:]))
         cands = jax.vmap(ik)(tile(P(p_world, r)), tile(P(p_world, m)), tile(P(p_world, e)), tile(targets), cand_poles,
                              tile(hinge))
-        q_par_m = _parents_world(character, q_world, m)
-        q_par_r = _parents_world(character, q_world, r)
+        q_par_m = parents_world(character, q_world, m)
+        q_par_r = parents_world(character, q_world, r)
         o_m = world_to_offset(tile(q_par_m), cands.delta_mid)
         o_r = world_to_offset(tile(q_par_r), cands.delta_root)
         q_m = quat.multiply(quat.multiply(o_m, tile(P(offsets, m))), tile(P(rotations, m)))
         q_r = quat.multiply(quat.multiply(o_r, tile(P(offsets, r))), tile(P(rotations, r)))
-        viol = (jax.vmap(lambda q: _limit_violation(character, r, q), in_axes=1, out_axes=1)(q_r)
-                + jax.vmap(lambda q: _limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (2, K)
+        viol = (jax.vmap(lambda q: limit_violation(character, r, q), in_axes=1, out_axes=1)(q_r)
+                + jax.vmap(lambda q: limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (2, K)
         # order of preference: the given pole first, then swivelling away from it
         k = jnp.argmax(viol <= 1e-9 + jnp.min(viol, axis=1, keepdims=True), axis=1)  # (2,)
         res = jax.tree_util.tree_map(lambda x: x[jnp.arange(2), k], cands)
@@ -234,8 +99,8 @@ def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weig
     d_root = quat.slerp(ident, res.delta_root, weights)
     # the middle joints first (their offsets do not depend on the roots' change: world_to_offset
     # uses the pose's parent frames)
-    offsets = _set_many(offsets, character, q_world, m, d_mid)
-    offsets = _set_many(offsets, character, q_world, r, d_root)
+    offsets = compose_world(offsets, character, q_world, m, d_mid)
+    offsets = compose_world(offsets, character, q_world, r, d_root)
     return offsets, res
 
 
@@ -255,7 +120,7 @@ def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     rig = character.rig
     q, p, axes = _pose_world(character, pose)
     up = jnp.asarray(_UP, q.dtype)
-    alpha_max = _deg(params.lean_max_deg)
+    alpha_max = deg(params.lean_max_deg)
     pivot = p[rig.pelvis]
     pts = jnp.stack([_head_top(character, q, p), _upper_body_com(character, q, p)])  # (2, 3)
     ang = jnp.linspace(0.0, 2 * jnp.pi, 16, endpoint=False, dtype=q.dtype)
@@ -278,11 +143,11 @@ def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
             x = turn_about(x, jnp.broadcast_to(x[:, 2 + i : 3 + i], x.shape), angle * (1.0 - fp) / n_sp)
         return x[:, :2]
 
-    d0 = _dist_to_line(pts, feats.closest_point_m, feats.path_dir_world)[None, :]
+    d0 = dist_to_line(pts, feats.closest_point_m, feats.path_dir_world)[None, :]
     # a direction is as good as its worst gain, over both points and over the way to the full
     # lean (a path can be crossed: far on the other side at the end, on it half way)
     gain = jnp.min(jnp.stack([
-        jnp.min(_dist_to_line(moved_points(alpha_max * s), feats.closest_point_m, feats.path_dir_world) - d0, axis=-1)
+        jnp.min(dist_to_line(moved_points(alpha_max * s), feats.closest_point_m, feats.path_dir_world) - d0, axis=-1)
         for s in (0.25, 0.5, 0.75, 1.0)]), axis=0)
     # best of the 16, refined by a parabola through its neighbours (continuous within a basin;
     # a soft arg-max would average two good but opposite directions into a bad one)
@@ -295,15 +160,15 @@ def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     d = jnp.stack([jnp.cos(phi), jnp.zeros_like(phi), jnp.sin(phi)])
     k = safe_normalize(jnp.cross(up, d))
     # direction and fade are judged up to the largest lean, so neither depends on the threat size
-    alpha = alpha_max * jnp.tanh(params.lean_gain * feats.size_rel_head) * _smoothstep(jnp.max(gain) / 0.0025)
+    alpha = alpha_max * jnp.tanh(params.lean_gain * feats.size_rel_head) * smoothstep(jnp.max(gain) / 0.0025)
     a_p = alpha * params.lean_pelvis_fraction
     a_s = alpha * (1.0 - params.lean_pelvis_fraction) / len(rig.spine)
-    offsets = _identity_offsets(character, q.dtype)
+    offsets = identity_offsets(character.num_joints, q.dtype)
     d_p = quat.from_axis_angle(k, a_p)
     d_s = quat.from_axis_angle(k, a_s)
     joints = (rig.pelvis, *rig.thighs, *rig.spine)
     deltas = jnp.stack([d_p, quat.conjugate(d_p), quat.conjugate(d_p)] + [d_s] * len(rig.spine))
-    return _set_many(offsets, character, q, joints, deltas)
+    return compose_world(offsets, character, q, joints, deltas)
 
 
 def _face_away_yaw(character, q, p, axes, feats, params):
@@ -317,7 +182,7 @@ def _face_away_yaw(character, q, p, axes, feats, params):
     gamma = jnp.arctan2(jnp.sum(up * jnp.cross(face, t_h)), jnp.sum(face * t_h))  # face -> threat
     required = jnp.pi - jnp.abs(gamma)
     sign = -jnp.tanh(gamma / 0.15)
-    amount = jnp.minimum(required, _deg(params.turn_max_deg)) * jnp.tanh(params.turn_gain * feats.size_rel_head)
+    amount = jnp.minimum(required, deg(params.turn_max_deg)) * jnp.tanh(params.turn_gain * feats.size_rel_head)
     return sign * amount * h
 
 
@@ -334,12 +199,12 @@ def turn(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     q, p, axes = _pose_world(character, pose)
     up = jnp.asarray(_UP, q.dtype)
     psi = _face_away_yaw(character, q, p, axes, feats, params)
-    n_max = _deg(params.turn_neck_max_deg)
+    n_max = deg(params.turn_neck_max_deg)
     psi_neck = jnp.clip(psi, -n_max, n_max)
     psi_spine = (psi - psi_neck) / len(rig.spine)
-    offsets = _identity_offsets(character, q.dtype)
+    offsets = identity_offsets(character.num_joints, q.dtype)
     deltas = jnp.stack([quat.from_axis_angle(up, psi_neck)] + [quat.from_axis_angle(up, psi_spine)] * len(rig.spine))
-    return _set_many(offsets, character, q, (rig.neck, *rig.spine), deltas)
+    return compose_world(offsets, character, q, (rig.neck, *rig.spine), deltas)
 
 
 def _pull_arms(character, q, p, axes, offsets, fraction, weights=(1.0, 1.0)):
@@ -351,17 +216,9 @@ def _pull_arms(character, q, p, axes, offsets, fraction, weights=(1.0, 1.0)):
     targets = hands + fraction * (chest[None] - hands)
     side = jnp.asarray([-1.0, 1.0], q.dtype)[:, None]
     poles = -up[None] + 0.6 * side * axes[2][None] - 0.3 * axes[0][None]
-    offsets, _ = _limbs_ik(character, q, p, offsets, _arm_chains(rig), targets, poles,
+    offsets, _ = _limbs_ik(character, q, p, offsets, rig.arm_chains, targets, poles,
                            jnp.broadcast_to(jnp.asarray(weights, q.dtype), (2,)))
     return offsets
-
-
-def _arm_chains(rig):
-    return tuple((rig.upper_arms[s], rig.forearms[s], rig.hands[s]) for s in range(2))
-
-
-def _leg_chains(rig):
-    return tuple((rig.thighs[s], rig.shins[s], rig.feet[s]) for s in range(2))
 
 
 def _elevate_clavicles(character, q, p, offsets, angle):
@@ -372,7 +229,7 @@ def _elevate_clavicles(character, q, p, offsets, angle):
         if c < 0:
             continue
         r = p[rig.upper_arms[s]] - p[c]
-        offsets = _set(offsets, character, q, c, quat.from_axis_angle(safe_normalize(jnp.cross(r, up)), angle))
+        offsets = compose_world(offsets, character, q, (c,), quat.from_axis_angle(safe_normalize(jnp.cross(r, up)), angle)[None])
     return offsets
 
 
@@ -389,16 +246,17 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     rig = character.rig
     q, p, axes = _pose_world(character, pose)
     amount = params.recoil_max * jnp.tanh(params.recoil_gain * (feats.size_rel_head + params.recoil_mass_weight * feats.mass_rel))
-    offsets = _identity_offsets(character, q.dtype)
-    offsets = _set(offsets, character, q, rig.neck, quat.from_axis_angle(axes[2], -_deg(params.recoil_neck_deg) * amount))
-    offsets = _elevate_clavicles(character, q, p, offsets, _deg(params.recoil_clavicle_deg) * amount)
+    offsets = identity_offsets(character.num_joints, q.dtype)
+    neck = quat.from_axis_angle(axes[2], -deg(params.recoil_neck_deg) * amount)
+    offsets = compose_world(offsets, character, q, (rig.neck,), neck[None])
+    offsets = _elevate_clavicles(character, q, p, offsets, deg(params.recoil_clavicle_deg) * amount)
     offsets = _pull_arms(character, q, p, axes, offsets, amount)
     soles = foot_contact_points(character, pose)  # (2, P, 3)
     height = jnp.min(soles[..., 1], axis=-1)
-    free = _smoothstep((height - params.free_foot_height_m) / 0.05)
+    free = smoothstep((height - params.free_foot_height_m) / 0.05)
     feet = take_rows(p, rig.feet)
     targets = feet + 0.5 * amount * (take_rows(p, rig.thighs) - feet)
-    offsets, _ = _limbs_ik(character, q, p, offsets, _leg_chains(rig), targets, jnp.stack([axes[0], axes[0]]), free)
+    offsets, _ = _limbs_ik(character, q, p, offsets, rig.leg_chains, targets, jnp.stack([axes[0], axes[0]]), free)
     return offsets
 
 
@@ -421,13 +279,13 @@ def block_targets(character, q, p, axes, feats: ThreatFeatures, params: RulePara
     """Intercept points on the threat's path and which arms block (see :func:`block`)."""
     incoming = -feats.threat_dir_world
     sin_az = jnp.sum(incoming * axes[2])  # + from the right
-    b = jnp.sin(_deg(params.block_frontal_deg))
+    b = jnp.sin(deg(params.block_frontal_deg))
     eps = 0.1
     # no blocking behind the back: fade out past block_rear_deg of azimuth
     cos_az = jnp.sum(incoming * axes[0]) / jnp.maximum(jnp.linalg.norm(incoming - axes[1] * incoming[1]), 1e-9)
-    front = _smoothstep((cos_az - jnp.cos(_deg(params.block_rear_deg))) / 0.15 + 0.5)
-    w_right = _smoothstep((sin_az + b) / (2 * eps) + 0.5) * front
-    w_left = _smoothstep((b - sin_az) / (2 * eps) + 0.5) * front
+    front = smoothstep((cos_az - jnp.cos(deg(params.block_rear_deg))) / 0.15 + 0.5)
+    w_right = smoothstep((sin_az + b) / (2 * eps) + 0.5) * front
+    w_left = smoothstep((b - sin_az) / (2 * eps) + 0.5) * front
     D = params.block_reach_m + params.block_reach_per_size_m * feats.size_rel_head
     # on the threat's path, D back from where it would touch the body
     path = feats.path_dir_world
@@ -455,10 +313,10 @@ def block(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     q, p, axes = _pose_world(character, pose)
     up = jnp.asarray(_UP, q.dtype)
     targets, weights = block_targets(character, q, p, axes, feats, params)
-    offsets = _identity_offsets(character, q.dtype)
+    offsets = identity_offsets(character.num_joints, q.dtype)
     side = jnp.asarray([-1.0, 1.0], q.dtype)[:, None]
     poles = -up[None] + 0.8 * side * axes[2][None]
-    offsets, res = _limbs_ik(character, q, p, offsets, _arm_chains(rig), targets, poles, weights,
+    offsets, res = _limbs_ik(character, q, p, offsets, rig.arm_chains, targets, poles, weights,
                              rotations=pose.rotations)
     _, p_new = fk_transforms(character, _apply(character, pose, offsets))
     ik_err = jnp.linalg.norm(p_new[jnp.asarray(rig.hands)] - targets, axis=-1)
@@ -476,52 +334,18 @@ def startle(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     q, p, axes = _pose_world(character, pose)
     s = jnp.tanh(feats.urgency / params.startle_urgency_ref)
     right = axes[2]
-    offsets = _identity_offsets(character, q.dtype)
-    trunk = quat.from_axis_angle(right, -_deg(params.startle_trunk_deg) * s / len(rig.spine))
-    deltas = jnp.stack([quat.from_axis_angle(right, -_deg(params.startle_neck_deg) * s)] + [trunk] * len(rig.spine))
-    offsets = _set_many(offsets, character, q, (rig.neck, *rig.spine), deltas)
-    offsets = _elevate_clavicles(character, q, p, offsets, _deg(params.startle_clavicle_deg) * s)
+    offsets = identity_offsets(character.num_joints, q.dtype)
+    trunk = quat.from_axis_angle(right, -deg(params.startle_trunk_deg) * s / len(rig.spine))
+    deltas = jnp.stack([quat.from_axis_angle(right, -deg(params.startle_neck_deg) * s)] + [trunk] * len(rig.spine))
+    offsets = compose_world(offsets, character, q, (rig.neck, *rig.spine), deltas)
+    offsets = _elevate_clavicles(character, q, p, offsets, deg(params.startle_clavicle_deg) * s)
     offsets = _pull_arms(character, q, p, axes, offsets, params.startle_arm_pull * s)
     # knee flexion moves the foot back: about a hinge's bend axis, else the body's -right
-    bend = _hinge_bend_axes(character, q, rig.shins)
+    bend = bend_axes(character, q, rig.shins)
     is_hinge = np.asarray([character.skeleton.joint_types[j] == "hinge" for j in rig.shins])[:, None]
     axis = jnp.where(is_hinge, bend, -right[None])
-    knees = quat.from_axis_angle(axis, jnp.broadcast_to(_deg(params.startle_knee_deg) * s, (2,)))
-    return _set_many(offsets, character, q, rig.shins, knees)
-
-
-def widened_limits(character, reference_rotations, rotations):
-    """``(rv, lo, hi)``: the rotation vectors of ``rotations`` (on the branch nearest the
-    reference's, so a joint near a half turn does not wrap) and the character's limits widened to
-    include ``reference_rotations``, all ``(..., J, 3)``."""
-    rv_ref = quat.to_rotvec(reference_rotations)
-    rv = quat.to_rotvec_near(rotations, rv_ref)
-    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv.dtype), rv_ref)
-    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv.dtype), rv_ref)
-    return rv, lo, hi
-
-
-def limit_excess(character, reference_rotations, rotations):
-    """How far (rad) each rotation-vector component of ``rotations (J, 4)`` lies past the
-    character's limits widened to include ``reference_rotations``: ``(J, 3)``, zero inside."""
-    rv, lo, hi = widened_limits(character, reference_rotations, rotations)
-    return jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi)
-
-
-def enforce_limits(character, clip_rotations, rotations):
-    """Clamp local rotations into the character's limits (widened to include the clip's own pose,
-    which a rule never has to undo); hinges keep only their axis, fixed joints the clip's value,
-    the root (free) whatever the rules gave it."""
-    skel = character.skeleton
-    rv, lo, hi = widened_limits(character, clip_rotations, rotations)
-    axes = jnp.asarray(skel.hinge_axes, rv.dtype)
-    is_hinge = jnp.asarray([t == "hinge" for t in skel.joint_types])[:, None]
-    rv = jnp.where(is_hinge, jnp.sum(rv * axes, -1, keepdims=True) * axes, rv)
-    rv = jnp.clip(rv, lo, hi)
-    out = quat.from_rotvec(rv)
-    free = jnp.asarray([t == "free" for t in skel.joint_types])[:, None]
-    fixed = jnp.asarray([t == "fixed" for t in skel.joint_types])[:, None]
-    return jnp.where(free, rotations, jnp.where(fixed, clip_rotations, out))
+    knees = quat.from_axis_angle(axis, jnp.broadcast_to(deg(params.startle_knee_deg) * s, (2,)))
+    return compose_world(offsets, character, q, rig.shins, knees)
 
 
 class Anticipation(eqx.Module):

@@ -39,8 +39,9 @@ import jax
 import jax.numpy as jnp
 
 from .io.config import ConfigError, Table
-from .rules import RuleParams
+from .params import RuleParams
 from .threat import Threat, aim
+from .timeline import response_window_s
 
 __all__ = ["Sampler", "Drawn", "draw", "DRAW_ORDER", "PARAM_NAMES"]
 
@@ -138,10 +139,8 @@ class Sampler:
         ``flight_s[1]`` after it appears (contact comes before that, where the body meets it), so
         the response is over ``hold_s + return_s`` later; 0.1 s more for a path that grazes the
         body after its aim point. At most the longest any threat needs
-        (:func:`~anticipax.respond.response_window_s`); a later contact would shorten the return
+        (:func:`~anticipax.response_window_s`); a later contact would shorten the return
         (``timeline.compressed``)."""
-        from .respond import response_window_s
-
         p = self.longest_params()
         need = self.flight_s[1] + 0.1 + float(p.hold_s) + float(p.return_s)
         return round(min(float(response_window_s(p)), need), 6)

@@ -8,7 +8,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
-from .quaternion import _np_mul, quat_to_matrix_np
+from .quaternion import multiply_np, quat_to_matrix_np
 
 __all__ = ["Skeleton", "JOINT_TYPES", "ROTATION_CHANNELS", "POSITION_CHANNELS"]
 
@@ -87,7 +87,7 @@ class Skeleton(eqx.Module):
             if par < 0:
                 q[j], p[j] = rot[j], off[j]
             else:
-                q[j] = _np_mul(q[par], rot[j])
+                q[j] = multiply_np(q[par], rot[j])
                 p[j] = p[par] + quat_to_matrix_np(q[par]) @ off[j]
         ends = np.asarray(self.end_offsets_m, np.float64).reshape(-1, 3)
         e = np.array([p[par] + quat_to_matrix_np(q[par]) @ o for par, o in zip(self.end_site_parents, ends)]).reshape(-1, 3)

@@ -24,6 +24,11 @@ import functools
 
 import numpy as np
 
+from .kinematics import com_ground, foot_contact_points, signed_distance_to_support, support_from_soles
+from .limits import limit_excess
+from .metrics import CONTACT_HEIGHT_M, sole_contacts
+from .quaternion import angle_between, identity
+
 __all__ = ["assert_balanced", "assert_feet_planted", "assert_within_limits", "assert_smooth",
            "assert_finite_gradients"]
 
@@ -31,8 +36,6 @@ __all__ = ["assert_balanced", "assert_feet_planted", "assert_within_limits", "as
 @functools.cache
 def _compiled_limit_excess():
     import jax
-
-    from .rules import limit_excess
 
     return jax.jit(jax.vmap(limit_excess, in_axes=(None, 0, 0)))
 
@@ -88,9 +91,6 @@ def assert_balanced(character, motion_or_response, frames=None, min_margin_m: fl
     :data:`~anticipax.metrics.CONTACT_HEIGHT_M`) by at least ``min_margin_m`` in ``frames``
     (indices or a mask; default: every frame of a motion, and the frames where a response holds
     both feet). Frames where no foot is on the ground fail."""
-    from .kinematics import com_ground, foot_contact_points, signed_distance_to_support, support_from_soles
-    from .metrics import sole_contacts
-
     motion, response = _motion(motion_or_response)
     T = motion.num_frames
     soles = np.asarray(foot_contact_points(character, motion))  # (T, 2, P, 3)
@@ -132,9 +132,6 @@ def assert_feet_planted(character, motion_or_response, tol_cm: float = 1.0, fram
     rolling onto its toes keeps its toes still). ``frames`` default: every frame of a motion, the
     frames a response changes; ``height_m`` default
     :data:`~anticipax.metrics.CONTACT_HEIGHT_M`."""
-    from .kinematics import foot_contact_points
-    from .metrics import CONTACT_HEIGHT_M, sole_contacts
-
     motion, response = _motion(motion_or_response)
     T = motion.num_frames
     if frames is None and response is not None:
@@ -159,8 +156,6 @@ def assert_within_limits(character, motion_or_response, tol_rad: float = 1e-6, r
     poses never count as past a limit; without one, widened only to include the rest pose), to
     ``tol_rad``."""
     import jax.numpy as jnp
-
-    from .quaternion import identity
 
     motion, _ = _motion(motion_or_response)
     rot = jnp.asarray(motion.rotations)  # a clip's numpy float64 in a float32 session too
@@ -189,8 +184,6 @@ def assert_smooth(character, motion_or_response, max_speed_rps: float = 30.0, fr
     """No joint turns faster than ``max_speed_rps`` (local rotation, between consecutive frames):
     a jump of a frame or two shows up as a speed no body reaches. ``frames`` default: every frame
     of a motion, the frames a response changes."""
-    from .quaternion import angle_between
-
     motion, response = _motion(motion_or_response)
     rot = motion.rotations
     speed = np.asarray(angle_between(rot[:-1], rot[1:])) / motion.frame_time_s  # (T-1, J)

@@ -20,17 +20,16 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .character import compiled
-from .ik import safe_normalize
+from .body import REGIONS, body_capsules, capsule_segments
 from .kinematics import fk_transforms
+from .maths import point_segment, safe_normalize
 from .motion import Motion, halt, sample
+from .params import RuleParams
 
-__all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "body_capsules", "threat_position",
-           "aimed_threat", "aim", "DIRECTIONS", "TARGETS",
-           "REGIONS", "GRAVITY_MPS2", "threat_from_spec"]
+__all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "threat_position",
+           "threat_velocity", "aimed_threat", "aim", "DIRECTIONS", "TARGETS", "GRAVITY_MPS2", "threat_from_spec"]
 
 GRAVITY_MPS2 = 9.81
-#: Targeted body regions, by index.
-REGIONS = ("head", "torso", "arms", "legs")
 #: Number of samples of the look-ahead window (static: the features compile once per clip).
 LOOKAHEAD_SAMPLES = 64
 
@@ -119,68 +118,6 @@ def body_frame(character, q_world, p_world) -> tuple[Float[Array, "3"], Float[Ar
     return p_world[..., rig.pelvis, :], jnp.stack([fwd, jnp.broadcast_to(up, fwd.shape), right], axis=-2)
 
 
-def body_capsules(character) -> tuple[list, np.ndarray, np.ndarray]:
-    """The body as capsules for contact prediction (static description).
-
-    Returns ``(ends, radii_m (C,), region (C,))``: ``ends`` lists for each capsule two endpoints as
-    ``(joint, local offset or None)``; a None offset is the joint itself. Radii are fractions of
-    stature (approximate limb girths; Drillis-Contini proportions rounded), the head's the body's;
-    they are arrays of the body's numbers (traced inside a program), the rest is static.
-    """
-    rig, b = character.rig, character.body
-    H = b.stature_m
-    ends, radii, region = [], [], []
-
-    def cap(a, bb, r, reg):
-        ends.append((a, bb))
-        radii.append(r)
-        region.append(REGIONS.index(reg))
-
-    head_top = jnp.asarray(b.head_top_local_m)
-    cap((rig.neck, None), (rig.head, head_top * 0.7), b.head_radius_m, "head")
-    chain = [rig.pelvis, *rig.spine, rig.neck]
-    for a, c in zip(chain, chain[1:]):
-        cap((a, None), (c, None), 0.075 * H, "torso")
-    for s in range(2):
-        arm = [j for j in (rig.upper_arms[s], rig.forearms[s], rig.hands[s]) if j >= 0]
-        for a, c, r in zip(arm, arm[1:], (0.03 * H, 0.024 * H)):
-            cap((a, None), (c, None), r, "arms")
-        cap((rig.hands[s], None), (rig.hands[s], jnp.asarray(b.hand_tips_local_m)[s]), 0.02 * H, "arms")
-        leg = [rig.thighs[s], rig.shins[s], rig.feet[s]]
-        for a, c, r in zip(leg, leg[1:], (0.045 * H, 0.032 * H)):
-            cap((a, None), (c, None), r, "legs")
-        toe = jnp.asarray(b.foot_contacts_local_m)[s]
-        cap((rig.feet[s], None), (rig.feet[s], 0.5 * (toe[2] + toe[3])), 0.025 * H, "legs")
-    radii = jnp.stack([jnp.asarray(r) for r in radii])
-    return ends, radii, np.asarray(region)
-
-
-def capsule_segments(character, q_world, p_world) -> Float[Array, "... C 2 3"]:
-    """World endpoints of the body capsules at a pose."""
-    ends, _, _ = body_capsules(character)
-    pts = []
-    for e in ends:
-        for j, off in e:
-            if off is None:
-                pts.append(p_world[..., j, :])
-            else:
-                pts.append(p_world[..., j, :] + quat.rotate(q_world[..., j, :], jnp.broadcast_to(off.astype(p_world.dtype), p_world[..., j, :].shape)))
-    P = jnp.stack(pts, axis=-2)
-    return P.reshape(*P.shape[:-2], len(ends), 2, 3)
-
-
-def _point_segment(p, a, b):
-    """Closest point on segments ``a-b`` to points ``p`` and its distance (finite gradients)."""
-    ab = b - a
-    len2 = jnp.sum(ab * ab, -1)
-    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-    c = a + t[..., None] * ab
-    d = p - c
-    d2 = jnp.sum(d * d, -1)
-    ok = d2 > 1e-18
-    return c, jnp.where(ok, jnp.sqrt(jnp.where(ok, d2, 1.0)), 0.0)
-
-
 class ThreatFeatures(eqx.Module):
     """What the rules need to know about a threat, measured when it appears.
 
@@ -215,8 +152,6 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     Jittable and vmappable over threats. ``params`` (``RuleParams``) sets the look-ahead window
     and the miss margin.
     """
-    from .rules import RuleParams
-
     params = RuleParams() if params is None else params
     dtype = jnp.result_type(motion.rotations)
     t0 = jnp.asarray(threat.appear_time_s, dtype)
@@ -228,7 +163,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     _, radii, region_of = body_capsules(character)
     c = threat_position(threat, ts)  # (N, 3)
     C = seg.shape[1]
-    closest, dist = _point_segment(jnp.broadcast_to(c[:, None, :], (LOOKAHEAD_SAMPLES, C, 3)), seg[..., 0, :], seg[..., 1, :])
+    closest, dist = point_segment(jnp.broadcast_to(c[:, None, :], (LOOKAHEAD_SAMPLES, C, 3)), seg[..., 0, :], seg[..., 1, :])
     surf = dist - jnp.asarray(radii, dtype)[None, :] - threat.radius_m  # (N, C) surface gaps
     d_k = jnp.min(surf, axis=-1)  # (N,)
     k_min = jnp.argmin(d_k)
@@ -317,8 +252,6 @@ def aimed_threat(character, motion: Motion, direction="front", target="chest", s
                         ("target height", height, lambda x: x >= 0), ("appear time", appear_time_s, lambda x: True)):
         if not (np.isfinite(float(v)) and ok(float(v))):
             raise ValueError(f"threat {name} out of range: {v!r}")
-    from .rules import RuleParams
-
     over = float(RuleParams().plant_lookahead_s) if halted else None
     num = lambda x: np.asarray(float(x))  # arrays, not constants: one compiled program for every threat
     return aim(character, motion, num(az), num(elevation_deg), num(height), num(speed_mps), num(flight_s),

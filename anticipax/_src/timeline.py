@@ -25,14 +25,16 @@ All functions are pure JAX on one threat; ``t`` may carry frame axes.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
 from .kinematics import ground
-from .motion import minimum_jerk
+from .maths import minimum_jerk
+from .params import RuleParams
 
-__all__ = ["Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "hand_paths",
+__all__ = ["response_window_s", "Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "hand_paths",
            "foot_paths"]
 
 
@@ -180,3 +182,16 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     pos = pos.at[..., 1].add(jnp.where(returning, lift, clear))
     rot = quat.slerp(clip_foot_rot, planted_rot, to_spot_v)
     return rot, pos
+
+
+def response_window_s(params: RuleParams | None = None) -> float:
+    """The longest response the parameters allow, in seconds: ``lookahead_s + startle_latency_s +
+    hold_s + return_s`` (contact comes within the look-ahead). Needs concrete parameters."""
+    names = ("lookahead_s", "startle_latency_s", "hold_s", "return_s")
+    try:
+        if params is None:  # the defaults, as Python numbers (RuleParams() inside jit is traced)
+            return sum(float(RuleParams.__dataclass_fields__[k].default) for k in names)
+        return sum(float(getattr(params, k)) for k in names)
+    except (jax.errors.ConcretizationTypeError, TypeError):
+        raise ValueError("respond: the parameters are traced (vmap or grad over params): pass window_s, "
+                         "the response window in seconds") from None

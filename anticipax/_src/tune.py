@@ -27,10 +27,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .objectives import TERMS, Objective
-from .respond import _respond, response_window_s
-from .rules import RuleParams
-from .threat import Threat
+from .body import REGIONS
+from .dataset import load_clip, read_clip_table
+from .io.archive import write_bytes
+from .io.bvh import load_bvh
+from .io.config import ConfigError, Table, read_config
+from .io.params import load_params, params_from_dict, params_to_dict, save_params
+from .motion import Motion
+from .objectives import REGION_WEIGHTS, TERMS, Objective
+from .params import RuleParams
+from .respond import respond_inline
+from .sampler import Sampler, draw
+from .threat import Threat, threat_from_spec
+from .timeline import response_window_s
 
 __all__ = ["tune", "TuneResult", "DEFAULT_FREE", "default_bounds", "batch_loss", "as_program_input", "TuneConfig",
            "read_tune_config"]
@@ -85,7 +94,7 @@ def batch_loss(theta, base, scale, character, clip, threats, examples, objective
         params = _params(base + scale * th)
 
         def one(threat, example):
-            r = _respond(character, clip, threat, params, startle=startle, window_s=window_s)
+            r = respond_inline(character, clip, threat, params, startle=startle, window_s=window_s)
             return objective.terms(character, clip, r, example)
 
         terms = jax.vmap(one)(threats, examples)
@@ -143,8 +152,6 @@ class TuneResult:
     def save(self, path) -> None:
         """The best parameters as JSON (:func:`anticipax.io.params.save_params`), with how they were
         found; read them back with :func:`anticipax.load_params`."""
-        from .io.params import save_params
-
         h = self.history
         weights = {n: float(getattr(self.objective, n)) for n in TERMS}
         finite = lambda x: float(x) if np.isfinite(x) else None
@@ -162,8 +169,6 @@ class TuneResult:
             vals = [k, h["loss"][k], h["grad_norm"][k], h["holdout_loss"][k], h["seconds"][k], *h["terms"][k],
                     *h["holdout_terms"][k]]
             lines.append(",".join(str(v) if isinstance(v, int) else f"{v:.9g}" for v in vals))
-        from .io.archive import write_bytes
-
         write_bytes(path, ("\n".join(lines) + "\n").encode())
 
 
@@ -179,8 +184,6 @@ def _batched_threats(threats, where):
 
 
 def _batched_examples(examples, n, clip, where):
-    from .motion import Motion
-
     if examples is None:
         return None
     if isinstance(examples, (list, tuple)):
@@ -209,8 +212,6 @@ def _batched_examples(examples, n, clip, where):
 
 def _tiled(motion, n):
     """``n`` copies of ``motion`` as one batched Motion."""
-    from .motion import Motion
-
     tile = lambda x: None if x is None else jnp.broadcast_to(jnp.asarray(x), (n, *np.shape(x)))
     return Motion(tile(motion.root_positions), tile(motion.rotations), motion.frame_time_s, tile(motion.translations))
 
@@ -219,8 +220,6 @@ def as_program_input(tree, dtype=None):
     """A clip, threats or examples as :func:`batch_loss` takes them: every array a strong
     ``dtype`` array (default: the default float), and a clip without its Euler reference (so one
     compiled program serves every call of the same shapes)."""
-    from .motion import Motion
-
     if tree is None:
         return None
     dtype = jnp.result_type(float) if dtype is None else dtype
@@ -259,8 +258,6 @@ def tune(character, motion, threats, objective: Objective, params0: RuleParams |
       the end.
     """
     import optax
-
-    from .motion import Motion
 
     if not isinstance(objective, Objective):
         raise TypeError(f"tune: objective must be an anticipax.objectives.Objective; got {type(objective).__name__}")
@@ -445,10 +442,6 @@ class TuneConfig:
     def load(self):
         """``(character, clip, threats, examples, holdout, holdout_examples)``, ready for
         :func:`tune` (examples None for protect; holdout None without held-out threats)."""
-        from .dataset import load_clip
-        from .sampler import draw
-        from .threat import threat_from_spec
-
         window = self.options.get("window_s") or (response_window_s(self.params0) + 0.25)
         if self.kind == "protect":
             need = self.sampler.appear_s[1] + window + 0.5
@@ -461,8 +454,6 @@ class TuneConfig:
             train = _rows(threats, slice(0, self.n_train))
             hold = _rows(threats, slice(self.n_train, None)) if self.n_holdout else None
             return character, clip, train, None, hold, None
-        from .io.bvh import load_bvh
-
         appear = []
         loaded = []
         for bvh, spec, _ in self.examples:
@@ -514,11 +505,6 @@ def read_tune_config(path) -> TuneConfig:
         threat = { direction = "front", target = "head", speed = 8 }
         holdout = false
     """
-    from .dataset import read_clip_table
-    from .io.config import ConfigError, Table, read_config
-    from .io.params import load_params, params_from_dict, params_to_dict
-    from .sampler import Sampler
-
     path = os.fspath(path)
     doc = read_config(path)
     top = Table(doc, path, allowed=("seed", "threat"))
@@ -534,9 +520,6 @@ def read_tune_config(path) -> TuneConfig:
     if o.has("max_shift_s"):
         kw["max_shift_s"] = o.number("max_shift_s", None, minimum=0.0, maximum=1.0)
     if o.has("region_weights"):
-        from .objectives import REGION_WEIGHTS
-        from .threat import REGIONS
-
         rw = o.table("region_weights")
         kw["region_weights"] = tuple(rw.number(r, REGION_WEIGHTS[r], minimum=0.0) for r in REGIONS)
         rw.finish()

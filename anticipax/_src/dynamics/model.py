@@ -17,7 +17,8 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..body import Shapes, make_shapes
+from ..body import Shapes, body_capsules, make_shapes
+from ..quaternion import quat_to_matrix_np
 from ..skeleton import Skeleton
 
 __all__ = ["Model", "make_model", "collision_shapes", "SHAPE_SOURCE_SKELETON"]
@@ -157,8 +158,6 @@ def collision_shapes(character) -> Shapes:
     and a box under each sole (its four sole points, 2 cm thick)."""
     if character.body.shapes is not None:
         return character.body.shapes
-    from ..threat import body_capsules
-
     skel, body = character.skeleton, character.body
     offsets = np.asarray(skel.offsets_m, float)
     ends, radii, _ = body_capsules(character)
@@ -249,8 +248,6 @@ def make_model(character, *, shapes: Shapes | None = None, armature_kgm2: float 
         dof_joint += [j] * _NV[t]
     # rest-pose inertia of each joint's subtree about the joint
     q_w, p_w, _ = skel.world_np()
-    from ..quaternion import quat_to_matrix_np
-
     R = np.array([quat_to_matrix_np(q) for q in q_w])
     com_w = p_w + np.einsum("jab,jb->ja", R, np.asarray(body.com_local_m, float))
     I_w = np.einsum("jab,jbc,jdc->jad", R, np.asarray(body.inertia_local, float), R)

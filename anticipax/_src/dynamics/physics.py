@@ -32,7 +32,7 @@ from jaxtyping import Array, Float
 from .. import quaternion as quat
 from ..kinematics import fk_transforms
 from ..motion import Pose
-from ..threat import _point_segment
+from ..maths import point_segment
 from .model import Model
 
 __all__ = ["SimParams", "SimState", "Ball", "Forces", "step", "rollout", "initial_state", "mass_matrix", "bias_forces",
@@ -130,7 +130,7 @@ class Forces(eqx.Module):
 
 # --- coordinates --------------------------------------------------------------------------------
 
-def _index(model: Model):
+def joint_index_tables(model: Model):
     """Static index arrays of the joint kinds (numpy)."""
     t = model.joint_types
     ball = np.array([j for j, k in enumerate(t) if k == "ball"], int)
@@ -148,7 +148,7 @@ def _unit_axes(model: Model, dtype):
 def hinge_angles(model: Model, rotations):
     """The angles (rad) about their axes of the hinge joints' local rotations ``rotations (J, 4)``
     (the rotation's part about the axis), in the order of the model's hinges."""
-    _, hinge, _, _, _ = _index(model)
+    _, hinge, _, _, _ = joint_index_tables(model)
     r = rotations[hinge]
     ax = _unit_axes(model, rotations.dtype)[hinge]
     return 2.0 * jnp.arctan2(jnp.sum(r[:, 1:] * ax, -1), r[:, 0])
@@ -158,7 +158,7 @@ def local_pose(model: Model, q, welded_rotations=None) -> Pose:
     """The pose (root position, local rotations ``(J, 4)``) of coordinates ``q``. Welded joints
     take ``welded_rotations (J, 4)`` where given (they are massless: any rotation is free), else
     the identity."""
-    ball, hinge, qs, _, welded = _index(model)
+    ball, hinge, qs, _, welded = joint_index_tables(model)
     dtype = q.dtype
     J = model.num_joints
     rot = quat.identity((J,), dtype)
@@ -361,7 +361,7 @@ def energy(model: Model, q, qd, gravity_mps2=9.81):
 
 def integrate_positions(model: Model, q, qd, dt):
     """``q`` advanced by velocities ``qd`` over ``dt`` (quaternions by the exponential map)."""
-    ball, hinge, qs, vs, _ = _index(model)
+    ball, hinge, qs, vs, _ = joint_index_tables(model)
     out = q
     if model.joint_types[0] == "free":
         out = out.at[0:3].add(dt * qd[0:3])
@@ -430,7 +430,7 @@ def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     touching = depth > 0
     flat = jnp.array([[1.0, 0.0, 1.0]], dtype)
     trial = -(p.ground_stiffness_npm * (x - anchor) + p.friction_damping_nspm * v) * flat
-    mag = quat._safe_norm(trial)
+    mag = quat.safe_norm(trial)
     cap = p.friction * fn
     slipping = mag > cap
     scale = jnp.where(slipping, cap / jnp.where(mag > 0, mag, 1.0), 1.0)
@@ -461,7 +461,7 @@ def _closest_on_shapes(model: Model, k: _Kin, b):
     size = jnp.asarray(sh.size_m, dtype)
     axis = jnp.einsum("sab,sb->sa", R, jnp.asarray(sh.axis_local, dtype))
     # capsule: the closest point of its segment
-    on_seg, _ = _point_segment(b, centre - axis * size[:, 1:2], centre + axis * size[:, 1:2])
+    on_seg, _ = point_segment(b, centre - axis * size[:, 1:2], centre + axis * size[:, 1:2])
     # box: the point clamped into it, in its (the joint's) frame
     local = jnp.einsum("sba,sb->sa", R, b - centre)
     on_box = centre + jnp.einsum("sab,sb->sa", R, jnp.clip(local, -size, size))
@@ -475,7 +475,7 @@ def _ball_contact(model: Model, p: SimParams, k: _Kin, ball: Ball, bpos, bvel):
     dtype = bpos.dtype
     cp, rs = _closest_on_shapes(model, k, bpos)
     d_vec = bpos[None] - cp
-    d = quat._safe_norm(d_vec)
+    d = quat.safe_norm(d_vec)
     n = d_vec / jnp.maximum(d, 1e-9)[:, None]
     depth = ball.radius_m + rs - d
     x = cp + n * rs[:, None]
@@ -488,7 +488,7 @@ def _ball_contact(model: Model, p: SimParams, k: _Kin, ball: Ball, bpos, bvel):
     touching = depth > 0
     fn = jnp.where(touching, jnp.maximum(p.ball_stiffness_npm * depth - c * vn, 0.0), 0.0)
     vt = v_rel - vn[:, None] * n
-    vt_n = quat._safe_norm(vt)
+    vt_n = quat.safe_norm(vt)
     # Coulomb friction, capped so it cannot reverse the sliding in one step (a stiff viscous limit)
     ft_mag = jnp.minimum(p.ball_friction * fn, 0.5 * ball.mass_kg / p.dt_s * vt_n)
     ft = -ft_mag[:, None] * vt / jnp.maximum(vt_n, 1e-9)[:, None]
@@ -505,7 +505,7 @@ def _ball_contact(model: Model, p: SimParams, k: _Kin, ball: Ball, bpos, bvel):
 def _pd(model: Model, p: SimParams, q, qd, target_q, target_w, gain_scale):
     """PD torques ``(nv,)`` toward local rotations ``target_q (J, 4)`` at local angular velocities
     ``target_w (J, 3)`` (child frame), and the joint-limit springs."""
-    ball, hinge, qs, vs, _ = _index(model)
+    ball, hinge, qs, vs, _ = joint_index_tables(model)
     dtype = q.dtype
     err = jnp.zeros(model.nv, dtype)
     rate = jnp.zeros(model.nv, dtype)

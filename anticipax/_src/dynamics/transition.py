@@ -21,12 +21,13 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .. import quaternion as quat
+from ..character import strip_metadata
 from ..kinematics import foot_contact_points
 from ..motion import Motion, Pose, sample
 from ..threat import threat_position, threat_velocity
 from .model import Model, make_model
-from ..rules import _smoothstep
-from .physics import Ball, SimParams, _index, hinge_angles, initial_state, local_pose, local_rates, rollout
+from ..maths import smoothstep
+from .physics import Ball, SimParams, joint_index_tables, hinge_angles, initial_state, local_pose, local_rates, rollout
 
 __all__ = ["SimulatedResponse", "simulate", "pose_to_q", "pose_velocity"]
 
@@ -58,7 +59,7 @@ class SimulatedResponse(eqx.Module):
 
 def pose_to_q(model: Model, pose: Pose):
     """Generalized coordinates ``(nq,)`` of a pose (hinges take their rotation's angle about the axis)."""
-    ball, hinge, qs, _, _ = _index(model)
+    ball, hinge, qs, _, _ = joint_index_tables(model)
     dtype = pose.rotations.dtype
     q = jnp.zeros(model.nq, dtype)
     if model.joint_types[0] == "free":
@@ -72,7 +73,7 @@ def pose_to_q(model: Model, pose: Pose):
 
 def pose_velocity(model: Model, pose0: Pose, pose1: Pose, dt):
     """Generalized velocities ``(nv,)`` that take ``pose0`` to ``pose1`` in ``dt`` seconds."""
-    ball, hinge, _, vs, _ = _index(model)
+    ball, hinge, _, vs, _ = joint_index_tables(model)
     dtype = pose0.rotations.dtype
     qd = jnp.zeros(model.nv, dtype)
     if model.joint_types[0] == "free":
@@ -106,8 +107,6 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
     :func:`~anticipax.dynamics.make_model` of the character (built from concrete numbers, before
     the compiled program). Compiled on its own: the character, clip, response, parameters and
     model are arguments."""
-    from ..character import strip_metadata
-
     for name, v in (("lead_s", lead_s), ("window_s", window_s), ("blend_s", blend_s)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"simulate: {name} must be a positive number of seconds; got {v!r}")
@@ -177,7 +176,7 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     # the simulated poses on the output frames (clamped to the simulated span)
     rel_f = jnp.clip(out_frames - start, 0, n_frames - 1)
     s_root, s_rot = sim_pose.root_position[rel_f], sim_pose.rotations[rel_f]
-    u = _smoothstep((out_frames - reentry).astype(dtype) * ft / blend_s)
+    u = smoothstep((out_frames - reentry).astype(dtype) * ft / blend_s)
     in_sim = (out_frames >= start) & (out_frames < start + n_frames)
     blend_root = s_root + u[:, None] * (al_root - s_root)
     blend_rot = quat.slerp(s_rot, al_rot, jnp.broadcast_to(u[:, None], s_rot.shape[:-1]))

@@ -426,7 +426,7 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
     if up_arg != "y":
         q = _up_to_y_quat(up_arg)
         root = root @ quat.quat_to_matrix_np(q).T
-        rot[:, 0] = quat._np_mul(np.broadcast_to(q, rot[:, 0].shape), rot[:, 0])
+        rot[:, 0] = quat.multiply_np(np.broadcast_to(q, rot[:, 0].shape), rot[:, 0])
     if reference_frame == "rest" or T == 0:
         reference = Reference(skel)
     else:
@@ -509,7 +509,7 @@ def bvh_text(character: Character, motion: Motion, precision: int = 6, scale_m: 
         q_inv = _up_to_y_quat(up) * np.array([1.0, -1.0, -1.0, -1.0])
         root = root @ quat.quat_to_matrix_np(q_inv).T
         rot = rot.copy()
-        rot[:, 0] = quat._np_mul(np.broadcast_to(q_inv, rot[:, 0].shape), rot[:, 0])
+        rot[:, 0] = quat.multiply_np(np.broadcast_to(q_inv, rot[:, 0].shape), rot[:, 0])
     trans = None if motion.translations is None else np.asarray(motion.translations, np.float64) / scale
     ref = None if motion.euler_reference_deg is None else np.asarray(motion.euler_reference_deg, np.float64)
     cols = []

@@ -20,9 +20,10 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from ..body import Body, make_shapes, shape_inertia
+from ..body import Body, make_shapes, rest_frame, shape_inertia
 from ..quaternion import slerp_np
-from ..character import Character, JointLimits, make_character
+from ..character import Character, make_character
+from ..limits import JointLimits
 from ..motion import Motion
 from ..rig import detect_rig
 from ..skeleton import make_skeleton
@@ -122,8 +123,6 @@ def _finish(names, parents, offsets, joint_types, hinge_axes, body, end_parents,
     skel = make_skeleton(names, parents, offsets, channels, joint_types, end_parents, end_offsets, hinge_axes)
     rig = detect_rig(skel.names, skel.parents)
     # stature: the rest pose stands; head sphere top to the soles
-    from ..body import rest_frame
-
     pos = skel.rest_positions_np()
     up, _, _ = rest_frame(pos, rig)
     sole = min(float(((pos[rig.feet[s]] + body.foot_contacts_local_m[s]) @ up).min()) for s in range(2))

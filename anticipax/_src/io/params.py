@@ -19,6 +19,9 @@ import json
 import math
 import os
 
+from ..params import RuleParams
+from .archive import write_bytes
+
 __all__ = ["save_params", "load_params", "params_to_dict", "params_from_dict", "PARAMS_FORMAT"]
 
 PARAMS_FORMAT = "anticipax-rule-params/1"
@@ -39,8 +42,6 @@ def params_to_dict(params) -> dict:
 def params_from_dict(doc, where: str = "params"):
     """A RuleParams from ``{field: number}`` (fields left out keep their defaults); errors name
     ``where`` and the field."""
-    from ..rules import RuleParams
-
     if not isinstance(doc, dict):
         raise ValueError(f"{where}: expected an object of RuleParams fields; got {type(doc).__name__}")
     names = [f.name for f in dataclasses.fields(RuleParams)]
@@ -57,8 +58,6 @@ def params_from_dict(doc, where: str = "params"):
 def save_params(path, params, **tuning) -> None:
     """Write ``params`` (a RuleParams) as JSON, with ``tuning`` (JSON-able facts: objective, loss,
     steps) beside them. The file is written whole or not at all."""
-    from .archive import write_bytes
-
     doc = {"format": PARAMS_FORMAT, "params": params_to_dict(params)}
     if tuning:
         doc["tuning"] = tuning

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..respond import load_response
 from .scene import Scene, make_scene
 
 
@@ -29,8 +30,6 @@ def scenes_from_files(paths) -> list[Scene]:
     """One scene per response archive (see :func:`response_files`); each archive must carry the
     character it was made with (``Response.save(path, character, clip)``, as the command line
     writes them)."""
-    from ..respond import load_response
-
     scenes = []
     for p in response_files(paths):
         response, character, clip = load_response(p, with_context=True)

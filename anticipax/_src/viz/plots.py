@@ -16,6 +16,7 @@ import os
 
 import numpy as np
 
+from ..objectives import TERMS
 from .scene import Scene
 
 __all__ = ["filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "tuning_plot",
@@ -231,8 +232,6 @@ def tuning_plot(result, path, title: str | None = None) -> str:
     """The course of a tuning run (:class:`~anticipax.TuneResult`): the loss on the training and
     held-out threats over the steps, the best step marked, and each objective term (training, mean
     over threats). Returns the path written."""
-    from ..objectives import TERMS
-
     h = result.history
     steps = np.arange(len(h["loss"]))
     fig = _figure(9.0, 3.4)

@@ -17,7 +17,8 @@ from ..kinematics import (com_ground, end_site_positions, fk_transforms, foot_co
                           signed_distance_to_support, support_from_soles)
 from ..metrics import sole_contacts, summary
 from ..quaternion import angle_between
-from ..threat import body_capsules, capsule_segments, threat_position
+from ..body import body_capsules, capsule_segments
+from ..threat import threat_position
 
 __all__ = ["Phase", "Scene", "make_scene", "phases", "convex_hull"]
 

@@ -1,0 +1,74 @@
+"""Small numerical helpers shared by the stages, in one home: finite under autodiff at their
+singular points, and written so that XLA fuses them (slices, not gathers, for static rows)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["safe_normalize", "take_rows", "put_rows", "smoothstep", "minimum_jerk", "deg", "dist_to_line",
+           "point_segment", "softmin"]
+
+
+def safe_normalize(v, eps=1e-9):
+    """Unit vector (zero where ``v`` is zero), with finite gradients."""
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    ok = sq > eps * eps
+    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def take_rows(x, index):
+    """``x[..., index, :]`` for a static tuple of row indices, as stacked slices (XLA fuses those;
+    a gather with a constant index array it does not, and on the CPU it is slow)."""
+    return jnp.stack([x[..., int(i), :] for i in index], axis=-2)
+
+
+def put_rows(x, index, values):
+    """``x`` with rows ``index`` (static, distinct) set to ``values (..., len(index), k)``, as
+    in-place updates of single rows."""
+    for k, i in enumerate(index):
+        x = x.at[..., int(i), :].set(values[..., k, :])
+    return x
+
+
+def minimum_jerk(u):
+    """``10u^3 - 15u^4 + 6u^5`` on ``[0, 1]`` (clipped): the minimum-jerk profile from 0 to 1."""
+    u = jnp.clip(u, 0.0, 1.0)
+    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def smoothstep(x):
+    """``3x^2 - 2x^3`` on ``[0, 1]`` (clipped): a smooth step from 0 to 1."""
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def deg(x):
+    """Degrees to radians."""
+    return x * (jnp.pi / 180.0)
+
+
+def dist_to_line(x, point, direction):
+    """Distance of points ``x (..., 3)`` from the line through ``point`` along unit ``direction``."""
+    rel = x - jnp.broadcast_to(point, x.shape)
+    direction = jnp.broadcast_to(direction, x.shape)
+    perp = rel - direction * jnp.sum(rel * direction, -1, keepdims=True)
+    return jnp.sqrt(jnp.sum(perp * perp, -1) + 1e-18)
+
+
+def point_segment(p, a, b):
+    """Closest point on segments ``a-b`` to points ``p`` and its distance (finite gradients)."""
+    ab = b - a
+    len2 = jnp.sum(ab * ab, -1)
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+    c = a + t[..., None] * ab
+    d = p - c
+    d2 = jnp.sum(d * d, -1)
+    ok = d2 > 1e-18
+    return c, jnp.where(ok, jnp.sqrt(jnp.where(ok, d2, 1.0)), 0.0)
+
+
+def softmin(values, tau):
+    """Soft minimum of a list of arrays, within ``tau`` of the true one (``-tau logsumexp(-v/tau)``)."""
+    v = jnp.stack(values)
+    return -tau * jax.nn.logsumexp(-v / tau, axis=0)
