@@ -30,9 +30,10 @@ from ._src.kinematics import (SupportPolygon, com, com_ground, end_site_position
 from ._src.params import RuleParams  # noqa: E402
 from ._src.threat import (Threat, ThreatFeatures, aim, aimed_threat, body_frame, threat_features,  # noqa: E402
                           threat_position, threat_velocity)
-from ._src.rules import Anticipation, anticipate, anticipation_poses  # noqa: E402
-from ._src.balance import (BalanceResult, BalancedAnticipation, Support, balance, balance_anticipation,  # noqa: E402
-                           balanced_poses, desired_com, plant_feet)
+from ._src.anticipation import (Anticipation, BalancedAnticipation, anticipate, anticipation_poses,  # noqa: E402
+                                balance_anticipation, balanced_poses)
+from ._src.balance import BalanceResult, balance  # noqa: E402
+from ._src.support import Support, desired_com, plant_feet  # noqa: E402
 
 # the response
 from ._src.timeline import Timeline  # noqa: E402

@@ -14,7 +14,6 @@ loop per problem.
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import statistics
 import sys
@@ -42,9 +41,9 @@ def main():
     import anticipax as ax
     from common import header, table, time_compiled
     from numpy_balance import NumpyBalance, problem_dict
-    from test_rules import make_sweep
+    from helpers import make_sweep
 
-    B = importlib.import_module("anticipax._src.balance")
+    from anticipax._src import balance as B, support as S
     print(header("balance: pelvis search, batched over threats"))
     print(f"versions: optimistix {optimistix.__version__}, scipy {scipy.__version__}")
     character, motion = ax.load_default()
@@ -53,8 +52,8 @@ def main():
 
     def setup(th):
         a = ax.anticipate(character, motion, th)
-        sup = B.plant_feet(character, motion, a.sustained_time_s)
-        return a.sustained, sup, B.desired_com(character, sup, a.features)
+        sup = S.plant_feet(character, motion, a.sustained_time_s)
+        return a.sustained, sup, S.desired_com(character, sup, a.features)
 
     poses, supports, targets = jax.jit(jax.vmap(setup))(threats)
     take = lambda tree, k: jax.tree_util.tree_map(lambda x: x[:k], tree)
@@ -78,7 +77,7 @@ def main():
     m = args.scipy
 
     def problem(p, s, d):
-        stood = B.ground_pose(character, p, s)
+        stood = S.ground_pose(character, p, s)
         head = ax.fk(character, stood)[character.rig.head]
         return B._make_problem(character, stood, s, d, head, jnp.asarray(1.0, d.dtype))
 

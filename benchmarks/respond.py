@@ -19,7 +19,6 @@ at batch 1024; first response from a cold start in < 30 s.
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import statistics
 import subprocess
@@ -59,9 +58,9 @@ def main():
     import anticipax as ax
     from common import header, table, time_compiled
     from numpy_balance import NumpyBalance, problem_dict
-    from test_rules import make_sweep
+    from helpers import make_sweep
 
-    B = importlib.import_module("anticipax._src.balance")
+    from anticipax._src import balance as B, support as S
     print(header("respond: whole responses, batched over threats"))
     print(f"versions: scipy {scipy.__version__}")
     character, motion = ax.load_default()
@@ -98,7 +97,7 @@ def main():
         for k in np.flatnonzero(np.asarray(ri.weights.engaged))[:: max(1, W // 8)]:
             pose = jax.tree_util.tree_map(lambda x: x[k], ri.outcomes.pose)
             sup = ax.Support(ri.support.positions_m, ri.support.rotations, ri.support.placed)
-            stood = B.ground_pose(character, pose, sup)
+            stood = S.ground_pose(character, pose, sup)
             head = ax.fk(character, stood)[character.rig.head]
             probs.append(B._make_problem(character, stood, sup, ri.com_m[k, jnp.asarray([0, 2])], head,
                                          jnp.asarray(1.0, head.dtype)))

@@ -3,7 +3,6 @@ solver (kinematics module, numpy), foot planting, the bracing target, gradients 
 differences, the two solvers against each other, a numpy second implementation, and float32."""
 
 import functools
-import importlib
 
 import equinox as eqx
 import jax
@@ -14,16 +13,16 @@ import pytest
 import anticipax as ax
 from anticipax._src.motion import sample
 from anticipax import RuleParams
-from test_rules import _sweep_results
+from helpers import sweep_results as _sweep_results
 
-B = importlib.import_module("anticipax._src.balance")  # the module (``anticipax.balance`` is the function)
+from anticipax._src import balance as B, support as S
 
 
 @functools.lru_cache(maxsize=None)
 def _balanced(which):
     """The rules' 1024-threat sweep (shared with tests/test_rules.py), balanced."""
     character, motion, threats, ant = _sweep_results(which)
-    bal = jax.jit(jax.vmap(lambda a: B.balance_anticipation(character, motion, a)))(ant)
+    bal = jax.jit(jax.vmap(lambda a: ax.balance_anticipation(character, motion, a)))(ant)
     return character, motion, threats, ant, bal
 
 
@@ -50,7 +49,7 @@ def test_sweep_meets_the_targets(balanced):
         soles = np.asarray(ax.foot_contact_points(character, res.pose))
         foot_err = np.max(np.linalg.norm(soles - np.asarray(support.contact_points(character)), axis=-1), axis=(-1, -2))
         # the head's target: where the rules put it (stood on the support), moved with the pelvis
-        stood = jax.vmap(lambda p, s: B.ground_pose(character, p, s))(rule_pose, support)
+        stood = jax.vmap(lambda p, s: S.ground_pose(character, p, s))(rule_pose, support)
         p_in, p_out = np.asarray(ax.fk(character, stood)), np.asarray(ax.fk(character, res.pose))
         head_target = p_in[:, rig.head] + (p_out[:, rig.pelvis] - p_in[:, rig.pelvis])
         head_err = np.linalg.norm(p_out[:, rig.head] - head_target, axis=-1)
@@ -116,7 +115,7 @@ def test_plant_feet_holds_lands_and_levels(default_character):
     cand = [i for i in range(len(ts)) if h[i, 0] > free + 0.03 and (h[i:i + 6, 0] <= free).any() and h[i, 1] <= free]
     assert cand, "the walk clip should have a swing phase of the left foot"
     t = float(ts[cand[0]])
-    sup = B.plant_feet(character, motion, t, params)
+    sup = S.plant_feet(character, motion, t, params)
     clip = sample(motion, t)
     q, p = ax.fk_transforms(character, clip)
     feet = list(character.rig.feet)
@@ -126,12 +125,12 @@ def test_plant_feet_holds_lands_and_levels(default_character):
     pts = np.asarray(sup.contact_points(character))
     assert abs(pts[0, :, 1].min()) < 1e-12
     # it lands where the clip puts it: one of the look-ahead samples, dropped vertically
-    k_ts = t + np.asarray(params.plant_lookahead_s) * np.linspace(0, 1, B.PLANT_SAMPLES)
+    k_ts = t + np.asarray(params.plant_lookahead_s) * np.linspace(0, 1, S.PLANT_SAMPLES)
     pos = np.asarray(ax.fk(character, sample(motion, jnp.asarray(k_ts))))[:, feet[0]]
     d = np.linalg.norm(pos[:, [0, 2]] - np.asarray(sup.positions_m[0])[[0, 2]], axis=-1)
     assert d.min() < 1e-12 and d.argmin() > 0
     # no look-ahead: levelled and dropped
-    sup0 = B.plant_feet(character, motion, t, eqx.tree_at(lambda r: r.plant_lookahead_s, params, jnp.asarray(0.0)))
+    sup0 = S.plant_feet(character, motion, t, eqx.tree_at(lambda r: r.plant_lookahead_s, params, jnp.asarray(0.0)))
     pts0 = np.asarray(sup0.contact_points(character))
     np.testing.assert_allclose(pts0[0, :, 1], 0.0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(sup0.positions_m[0])[[0, 2]], np.asarray(p[feet[0]])[[0, 2]], atol=1e-12)
@@ -158,7 +157,7 @@ def test_gradient_matches_finite_differences():
     solver = "gauss-newton"
     character, motion, _, ant = _sweep_results("humanoid3d")  # the rules' sweep, already computed
     a = jax.tree_util.tree_map(lambda x: x[3], ant)
-    support = B.plant_feet(character, motion, a.sustained_time_s)
+    support = S.plant_feet(character, motion, a.sustained_time_s)
     knee, chest = character.rig.shins[0], character.rig.spine[-1]
     from anticipax import quaternion as quat
 
@@ -168,7 +167,7 @@ def test_gradient_matches_finite_differences():
         pose = eqx.tree_at(lambda p: p.rotations, a.sustained, a.sustained.rotations.at[chest].set(
             quat.multiply(turn, a.sustained.rotations[chest])))
         sup = eqx.tree_at(lambda s: s.positions_m, support, support.positions_m.at[0, 0].add(theta[2]))
-        d = B.desired_com(character, sup, a.features, params)
+        d = S.desired_com(character, sup, a.features, params)
         res = B.balance(character, pose, sup, d, solver=solver, com_tol_m=1e-11, max_steps=60)
         return jnp.concatenate([res.pose.root_position, res.pose.rotations[knee]])
 
@@ -216,7 +215,7 @@ def test_float32_meets_the_same_targets():
 def test_bad_arguments_are_named(default_character):
     character, motion = default_character
     pose = sample(motion, 0.5)
-    sup = B.plant_feet(character, motion, 0.5)
+    sup = S.plant_feet(character, motion, 0.5)
     with pytest.raises(ValueError, match="solver must be one of gauss-newton, broyden, bfgs; got 'newton'"):
         B.balance(character, pose, sup, jnp.zeros(2), solver="newton")
     with pytest.raises(ValueError, match="max_steps must be a positive integer; got 0"):
@@ -238,7 +237,7 @@ def test_numpy_objective_agrees():
         character, poses, supports, targets, _ = _sub_batch(which, 6)
 
         def problem(p, s, d):
-            stood = B.ground_pose(character, p, s)
+            stood = S.ground_pose(character, p, s)
             return B._make_problem(character, stood, s, d, ax.fk(character, stood)[character.rig.head], jnp.asarray(0.6))
 
         probs = jax.jit(jax.vmap(problem))(poses, supports, targets)

@@ -12,19 +12,9 @@ import anticipax as ax
 from anticipax._src.io.bvh import read_bvh_data
 
 from conftest import CMU_FRAMES, shared_path
+from helpers import bvhio_world_positions
 
 ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
-
-
-def bvhio_world_positions(path, frames):
-    """Joint world positions (file units) per frame from bvhio, in its depth-first joint order."""
-    root = bvhio.readAsHierarchy(str(path))
-    layout = root.layout()
-    out = []
-    for f in frames:
-        root.loadPose(f)
-        out.append([tuple(j.PositionWorld) for j, _, _ in layout])
-    return [j.Name for j, _, _ in layout], np.array(out, np.float64)
 
 
 def scipy_fk_from_bvhio_parse(path):

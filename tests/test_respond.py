@@ -16,8 +16,7 @@ from anticipax._src.io.archive import ArchiveError
 from anticipax import RuleParams
 from anticipax._src.maths import minimum_jerk
 from anticipax._src.timeline import make_timeline, weights
-from test_bvh import bvhio_world_positions
-from test_rules import make_sweep
+from helpers import bvhio_world_positions, make_sweep
 
 N = {"humanoid3d": 96, "cmu": 32}
 WINDOW_S = 2.4  # covers the longest response of the default parameters (2.33 s)

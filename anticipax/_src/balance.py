@@ -1,12 +1,9 @@
-"""Balance: plant both feet, aim the projected centre of mass, and move the pelvis to get it there.
+"""Balance: move the pelvis so the projected centre of mass reaches its target, the feet planted
+where :mod:`~anticipax._src.support` put them.
 
-From the method (../shared/reference/seed-anticipation-sketch.txt): *"our algorithm ensures that
-both feet are on the ground and then positions the projected center of mass (COM) to control
-balance. If a foot is not on the ground, it is placed at the nearest ground position (following a
-short look-ahead in time) and the center of support is computed. A numerical optimization adjusts
-the character's pelvis to move the COM toward a desired value, while maintaining the pose created
-by the rules. The desired COM is based on the center of support but is shifted slightly in the
-direction of the threat"*, and *"treats the pelvis as the end effector of three IK chains rooted at
+From the method (../shared/reference/seed-anticipation-sketch.txt): *"A numerical optimization
+adjusts the character's pelvis to move the COM toward a desired value, while maintaining the pose
+created by the rules"*; our balancing algorithm *"treats the pelvis as the end effector of three IK chains rooted at
 the head and each foot and we perform a quasi-Newton based search that adjusts the position of the
 pelvis"*.
 
@@ -18,7 +15,8 @@ chain pelvis -> top spine joint -> head is solved by two-bone IK so the head rea
 leg (hip -> knee -> ankle) by two-bone IK so the ankle reaches its planted position, and the foot
 turns to its planted orientation. Every other joint keeps the local rotation the rules gave it.
 The residual is the projected COM minus the desired point: two equations in two unknowns, solved
-by one of :data:`SOLVERS`, differentiated implicitly at the solution.
+by one of :data:`SOLVERS` (:mod:`~anticipax._src.solver`), differentiated implicitly at the
+solution.
 
 The head target moves ``head_follow`` of the pelvis's displacement: 1 (the default in
 :class:`~anticipax.rules.RuleParams`) keeps the upper body's posture over the pelvis, 0 holds
@@ -37,19 +35,16 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
-from .character import compiled, upper_body_mask
-from .ik import aim_rotation, apply_offsets, bend_axes, compose_world, two_bone_ik
+from .character import upper_body_mask
+from .ik import apply_offsets, bend_axes, compose_world, two_bone_ik
 from .limits import max_limit_excess
+from .kinematics import com, fk_transforms, foot_contact_points, ground
 from .maths import put_rows, safe_normalize, softmin, take_rows
-from .kinematics import SupportPolygon, com, fk_transforms, foot_contact_points, ground, sole_points, support_from_soles
-from .motion import Motion, Pose, sample
-from .params import RuleParams
-from .rules import Anticipation, anticipate
-from .threat import Threat, ThreatFeatures
+from .motion import Pose
+from .solver import solve
+from .support import Support, ground_pose
 
-__all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "BalanceResult",
-           "BalancedAnticipation", "balance_anticipation", "balanced_poses", "moving_fraction", "SOLVERS",
-           "DEFAULT_SOLVER"]
+__all__ = ["balance", "BalanceResult", "moving_fraction", "SOLVERS", "DEFAULT_SOLVER"]
 
 #: The pelvis searches on offer: ``"gauss-newton"`` (Levenberg-Marquardt-damped Gauss-Newton on
 #: the residuals, one linearisation per step, written here), ``"broyden"`` (the same damped
@@ -60,97 +55,10 @@ __all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "balance", "Ba
 SOLVERS = ("gauss-newton", "broyden", "bfgs")
 DEFAULT_SOLVER = "gauss-newton"
 
-#: Number of clip samples in the foot-planting look-ahead (static).
-PLANT_SAMPLES = 16
 
 _LEG_REACH_MARGIN = 0.003  # of the leg's length: a planted leg never locks perfectly straight
 _SOFTNESS = 0.001  # of stature: how softly the pelvis height meets the legs' and spine's reach
 _HEIGHT_PASSES = 2  # height -> spine -> pelvis turn -> hips -> height
-
-
-class Support(eqx.Module):
-    """Where the feet are held: foot joint ``positions_m (..., 2, 3)`` and world ``rotations
-    (..., 2, 4)`` (left, right), and ``placed (..., 2)``: True for a foot that was in the air and
-    has been put down, False for one held where the clip has it."""
-
-    positions_m: Float[Array, "*b 2 3"]
-    rotations: Float[Array, "*b 2 4"]
-    placed: Bool[Array, "*b 2"]
-
-    def contact_points(self, character) -> Float[Array, "*b 2 P 3"]:
-        """Sole contact points of the planted feet in the world."""
-        return sole_points(character, self.rotations, self.positions_m)
-
-    def polygon(self, character) -> SupportPolygon:
-        """The support polygon of both planted feet."""
-        return support_from_soles(self.contact_points(character))
-
-
-def _sole_heights(character, q, p):
-    """Lowest sole point of each foot, ``(..., 2)``, from world transforms."""
-    feet = jnp.asarray(character.rig.feet)
-    return jnp.min(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
-
-
-@compiled
-def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None) -> Support:
-    """Plant both feet for a response at clip time ``t_s``.
-
-    A foot whose lowest sole point is within ``params.free_foot_height_m`` of the ground at
-    ``t_s`` is held where the clip has it. A lifted foot is put where it next lands within
-    ``params.plant_lookahead_s`` (the first of :data:`PLANT_SAMPLES` clip samples in which it is
-    that low), dropped onto the ground; if it does not land in that window, its lowest position in
-    the window is levelled (sole flat) and dropped vertically onto the ground.
-    """
-    params = RuleParams() if params is None else params
-    dtype = jnp.result_type(motion.rotations)
-    t = jnp.asarray(t_s, dtype)
-    ts = t + params.plant_lookahead_s * jnp.linspace(0.0, 1.0, PLANT_SAMPLES, dtype=dtype)
-    q, p = fk_transforms(character, sample(motion, ts))  # (K, J, .)
-    height = _sole_heights(character, q, p)  # (K, 2)
-    low = height <= params.free_foot_height_m
-    first = jnp.argmax(low, axis=0)  # (2,)
-    lowest = jnp.argmin(height, axis=0)
-    lands = jnp.any(low, axis=0)
-    k = jnp.where(lands, first, lowest)
-    feet = jnp.asarray(character.rig.feet)
-    pos = p[k, feet]  # (2, 3)
-    rot = q[k, feet]
-    up = jnp.asarray([0.0, 1.0, 0.0], dtype)
-    # level a foot that does not land: turn its sole normal onto +Y
-    local = jnp.asarray(character.body.foot_contacts_local_m, dtype)  # (2, P, 3)
-    normal_local = jnp.cross(local[:, 2] - local[:, 0], local[:, 1] - local[:, 0])  # toe x width
-    normal = safe_normalize(quat.rotate(rot, normal_local))
-    normal = normal * jnp.sign(normal[:, 1:2] + 1e-12)
-    level = aim_rotation(normal, jnp.broadcast_to(up, normal.shape))
-    rot = jnp.where(lands[:, None], rot, quat.normalize(quat.multiply(level, rot)))
-    held = lands & (k == 0)
-    sole = sole_points(character, rot, pos)
-    drop = jnp.where(held, 0.0, jnp.min(sole[..., 1], axis=-1))
-    pos = pos.at[:, 1].add(-drop)
-    return Support(pos, rot, ~held)
-
-
-def desired_com(character, support: Support, features: ThreatFeatures, params: RuleParams | None = None):
-    """The balance target on the ground ``(x, z)``: the centre of support (mean of the planted
-    soles' contact points), shifted ``params.brace_shift_m`` horizontally toward where the threat
-    comes from (bracing; no shift for a threat that misses)."""
-    params = RuleParams() if params is None else params
-    centre = support.polygon(character).centre
-    toward = -ground(features.threat_dir_world)
-    n = jnp.linalg.norm(toward, axis=-1, keepdims=True)
-    toward = jnp.where(n > 1e-6, toward / jnp.maximum(n, 1e-6), 0.0)
-    shift = params.brace_shift_m * jnp.where(features.will_hit, 1.0, 0.0)
-    return centre + shift[..., None] * toward
-
-
-def ground_pose(character, pose: Pose, support: Support) -> Pose:
-    """Shift ``pose`` vertically so its lower foot is as high as the lower planted foot (a rule
-    that bends the knees with the pelvis fixed lifts the feet; standing on them lowers the body)."""
-    q, p = fk_transforms(character, pose)
-    have = jnp.min(_sole_heights(character, q, p), -1)
-    want = jnp.min(support.contact_points(character)[..., 1], axis=(-1, -2))
-    return Pose(pose.root_position.at[..., 1].add(-(have - want)), pose.rotations, pose.translations)
 
 
 class BalanceResult(eqx.Module):
@@ -318,64 +226,6 @@ def _residuals(character, prob: _Problem, xz):
     return ground(com(character, pose)) - prob.target_com, (pose, head_target)
 
 
-def _gauss_newton(fn, x0, aux0, tol, max_steps, m, J0=None):
-    """Levenberg-Marquardt-damped Gauss-Newton on ``fn(x) -> (residuals (m,), aux)``.
-
-    One linearisation per step, all of them inside one ``lax.while_loop`` (the start is the
-    first candidate, so the residual graph appears once). With ``J0 (m, n)`` the Jacobian is not
-    differentiated but estimated: it starts at ``J0`` and every candidate, kept or not, corrects
-    it by Broyden's rank-one secant update. A candidate that does not lower the residual is
-    rejected and the damping grows; an accepted one shrinks it. Steps are capped at a fifth of a
-    metre. Stops when ``|r| <= tol``, when the damping blows up (no progress) or after
-    ``max_steps`` steps. Returns ``(x, steps, aux)`` at the best point found; ``aux0`` (and
-    ``x0``) stand where no candidate was finite.
-    """
-    dtype = x0.dtype
-    n = x0.shape[-1]
-    eye = jnp.eye(n, dtype=dtype)
-    secant = J0 is not None
-
-    def evaluate(x):
-        if secant:
-            r, aux = fn(x)
-            return r, None, aux
-        r, lin, aux = jax.linearize(fn, x, has_aux=True)
-        return r, jax.vmap(lin, out_axes=-1)(eye), aux
-
-    def cond(s):
-        x, r, J, aux, x_try, mu, k = s
-        return (k <= max_steps) & (jnp.linalg.norm(r) > tol) & (mu < 1e10)
-
-    def body(s):
-        x, r, J, aux, x_try, mu, k = s
-        rn, Jn, auxn = evaluate(x_try)
-        finite = jnp.all(jnp.isfinite(rn))
-        if secant:  # the secant through the last base point and the candidate (none at the start)
-            dx, dr = x_try - x, rn - r
-            ss = jnp.sum(dx * dx)
-            upd = jnp.outer(dr - J @ dx, dx) / jnp.maximum(ss, 1e-30)
-            J = jnp.where((k > 0) & finite & (ss > 1e-24), J + upd, J)
-            Jn = J
-        else:
-            Jn = jnp.where(jnp.isfinite(Jn), Jn, 0.0)  # a lost derivative stalls the step, not the solve
-        accept = finite & (jnp.sum(rn * rn) < jnp.sum(r * r))
-        pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(accept, u, v), a, b)
-        x, r, J, aux = pick((x_try, rn, Jn, auxn), (x, r, J, aux))
-        mu = jnp.where(accept, jnp.maximum(mu * 0.1, 1e-12), mu * 10.0)
-        JtJ = J.T @ J
-        A = JtJ + mu * (jnp.diag(jnp.diag(JtJ)) + 1e-12 * eye)
-        dx = -jnp.linalg.solve(A, J.T @ r)
-        dx = dx * jnp.minimum(1.0, 0.2 / jnp.maximum(jnp.linalg.norm(dx), 1e-30))
-        dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, 0.0)
-        return x, r, J, aux, x + dx, mu, k + 1
-
-    r_none = jnp.full((m,), 1e15, dtype)  # worse than any candidate
-    J_start = jnp.zeros((m, n), dtype) if J0 is None else jnp.asarray(J0, dtype)
-    init = (x0, r_none, J_start, aux0, x0, jnp.asarray(1e-5, dtype), jnp.asarray(0, jnp.int32))
-    x, r, J, aux, x_try, mu, k = jax.lax.while_loop(cond, body, init)
-    return x, jnp.maximum(k - 1, 0), aux
-
-
 def moving_fraction(character):
     """Share of the body's mass that moves with the pelvis when balance shifts it, the legs
     (whose feet stay put) counting half: about how far the projected COM moves per metre of
@@ -383,38 +233,6 @@ def moving_fraction(character):
     masses = jnp.asarray(character.body.masses_kg)
     legs = jnp.asarray(~upper_body_mask(character))
     return 1.0 - 0.5 * jnp.sum(jnp.where(legs, masses, 0.0)) / jnp.sum(masses)
-
-
-@eqx.filter_custom_jvp
-def _gauss_newton_solve(prob, x0, *, character, tol, max_steps, secant=False):
-    J0 = moving_fraction(character).astype(x0.dtype) * jnp.eye(2, dtype=x0.dtype) if secant else None
-    x, k, aux = _gauss_newton(lambda x: _residuals(character, prob, x), x0, (prob.pose, prob.head_base), tol,
-                              max_steps, prob.target_com.shape[-1], J0)
-    return x, k.astype(x.dtype), aux
-
-
-@_gauss_newton_solve.def_jvp
-def _gauss_newton_solve_jvp(primals, tangents, *, character, tol, max_steps, secant=False):
-    """Implicit differentiation: at the solution ``r(x, prob) = 0``, so
-    ``dx = -(dr/dx)^-1 (dr/dprob . dprob)``; the pose follows from ``dprob`` and ``dx``."""
-    prob, x0 = primals
-    t_prob, _ = tangents
-    x, k, aux = _gauss_newton_solve(prob, x0, character=character, tol=tol, max_steps=max_steps, secant=secant)
-    if t_prob is None:
-        t_prob = jax.tree_util.tree_map(jnp.zeros_like, prob)
-    else:  # symbolic zeros (None) become zeros, flattened along the primal's structure
-        t_prob = jax.tree_util.tree_map(lambda p, t: jnp.zeros_like(p) if t is None else t, prob, t_prob)
-    x = jax.lax.stop_gradient(x)
-    # one linearisation of the residuals and the pose at the solution serves the Jacobian in x,
-    # the residuals' change with the problem, and the pose's change with both
-    _, lin = jax.linearize(lambda pp, xx: _residuals(character, pp, xx), prob, x)
-    zero_prob = jax.tree_util.tree_map(jnp.zeros_like, prob)
-    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
-    dr_x, daux_x = jax.vmap(lambda e: lin(zero_prob, e))(eye)  # (n, m), (n, ...)
-    dr_p, daux_p = lin(t_prob, jnp.zeros_like(x))
-    dx = -jnp.linalg.solve(dr_x.T, dr_p)
-    d_aux = jax.tree_util.tree_map(lambda a, b: a + jnp.tensordot(dx, b, axes=1), daux_p, daux_x)
-    return (x, k, aux), (dx, jnp.zeros_like(k), d_aux)
 
 
 def _bfgs_solve(character, prob, x0, tol, max_steps):
@@ -484,8 +302,10 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
             raise ValueError(f"balance: initial_xz must be (x, z): 2 numbers; got shape {initial_xz.shape}")
         x0 = jnp.where(jnp.all(jnp.isfinite(initial_xz)), initial_xz, x0)
     if solver in ("gauss-newton", "broyden"):
-        x, k, (out, head_target) = _gauss_newton_solve(prob, x0, character=character, tol=0.5 * com_tol_m,
-                                                       max_steps=int(max_steps), secant=solver == "broyden")
+        # Broyden's secant steps start from the moving mass fraction (about d COM / d pelvis)
+        J0 = moving_fraction(character).astype(dtype) * jnp.eye(2, dtype=dtype) if solver == "broyden" else None
+        x, k, (out, head_target) = solve(prob, x0, fn=_residuals, context=character, aux0=(prob.pose, prob.head_base),
+                                         tol=0.5 * com_tol_m, max_steps=int(max_steps), jacobian0=J0)
         k = k.astype(jnp.int32)
         ok = jnp.all(jnp.isfinite(x))
     else:
@@ -517,42 +337,3 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
                          p[rig.pelvis] - prob.p0[rig.pelvis])
 
 
-class BalancedAnticipation(eqx.Module):
-    """The balanced key poses of an :class:`~anticipax.rules.Anticipation`: ``startle`` and
-    ``sustained`` :class:`BalanceResult` s, the supports they stand on and the COM targets."""
-
-    startle: BalanceResult
-    sustained: BalanceResult
-    support_startle: Support
-    support_sustained: Support
-    desired_com_startle: Float[Array, "2"]
-    desired_com_sustained: Float[Array, "2"]
-
-
-@compiled
-def balance_anticipation(character, motion: Motion, anticipation: Anticipation, params: RuleParams | None = None,
-                         **options) -> BalancedAnticipation:
-    """Balance the startle and sustained poses: each stands on the feet planted at its own time
-    (:func:`plant_feet`), its COM aimed at :func:`desired_com`, its head following
-    ``params.head_follow`` of the pelvis. ``options`` go to :func:`balance` (solver, tolerances).
-    The two solves run as one batch of two."""
-    params = RuleParams() if params is None else params
-    a = anticipation
-    poses = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), a.startle, a.sustained)
-    times = jnp.stack([a.startle_time_s, a.sustained_time_s])
-    supports = jax.vmap(lambda t: plant_feet(character, motion, t, params))(times)
-    targets = jax.vmap(lambda s: desired_com(character, s, a.features, params))(supports)
-    res = jax.vmap(lambda p, s, d: balance(character, p, s, d, head_follow=params.head_follow, **options))(
-        poses, supports, targets)
-    first = lambda i: jax.tree_util.tree_map(lambda x: x[i], res)
-    sup = lambda i: jax.tree_util.tree_map(lambda x: x[i], supports)
-    return BalancedAnticipation(first(0), first(1), sup(0), sup(1), targets[0], targets[1])
-
-
-@compiled
-def balanced_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None,
-                   **options) -> tuple[Pose, Pose]:
-    """``(startle, sustained)`` poses, balanced: :func:`~anticipax.rules.anticipate` then
-    :func:`balance_anticipation`."""
-    b = balance_anticipation(character, motion, anticipate(character, motion, threat, params), params, **options)
-    return b.startle.pose, b.sustained.pose

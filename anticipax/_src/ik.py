@@ -17,7 +17,7 @@ from . import quaternion as quat
 from .maths import put_rows, safe_normalize, take_rows
 
 __all__ = ["world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "identity_offsets",
-           "parents_world", "compose_world", "bend_axes"]
+           "parents_world", "compose_world", "bend_axes", "offset_pose"]
 
 
 def world_to_offset(q_parent_world, delta_world):
@@ -158,3 +158,8 @@ def bend_axes(character, q_world, joints):
     sign = jnp.where(hi <= 0, -1.0, 1.0)  # humanoid3d's knees bend negatively
     axes = sign[:, None] * quat.rotate(take_rows(q_world, joints), a_local)
     return jnp.where(is_hinge[:, None], axes, 0.0)
+
+
+def offset_pose(pose, offsets):
+    """``pose`` with its local rotations turned by ``offsets (J, 4)`` (:func:`apply_offsets`)."""
+    return type(pose)(pose.root_position, apply_offsets(pose.rotations, offsets), pose.translations)

@@ -21,7 +21,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
-from .balance import BalanceResult, Support, balance, desired_com, moving_fraction, plant_feet
+from .anticipation import Anticipation, anticipate
+from .balance import BalanceResult, balance, moving_fraction
 from .character import strip_metadata
 from .dynamics.transition import simulate as _simulate
 from .ik import apply_offsets
@@ -33,7 +34,7 @@ from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_d
 from .metrics import Metrics, measure
 from .motion import Motion, Pose, halt
 from .params import RuleParams
-from .rules import Anticipation, anticipate
+from .support import Support, desired_com, plant_feet
 from .threat import Threat
 from .timeline import (Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, response_window_s,
                        weights)

@@ -18,15 +18,14 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
-from .character import compiled, upper_body_mask
-from .ik import (apply_offsets, bend_axes, compose_world, identity_offsets, parents_world, two_bone_ik,
-                 world_to_offset)
+from .character import upper_body_mask
+from .ik import bend_axes, compose_world, identity_offsets, offset_pose, parents_world, two_bone_ik, world_to_offset
 from .kinematics import fk_transforms, foot_contact_points
-from .limits import enforce_limits, limit_violation
+from .limits import limit_violation
 from .maths import deg, dist_to_line, put_rows, safe_normalize, smoothstep, take_rows
-from .motion import Motion, Pose, sample
+from .motion import Pose
 from .params import RuleParams
-from .threat import Threat, ThreatFeatures, body_frame, threat_features
+from .threat import ThreatFeatures, body_frame
 
 __all__ = ["lean", "turn", "recoil", "block", "startle", "BlockInfo", "Anticipation", "anticipate", "anticipation_poses",
            "mirror_pose"]
@@ -318,7 +317,7 @@ def block(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     poles = -up[None] + 0.8 * side * axes[2][None]
     offsets, res = _limbs_ik(character, q, p, offsets, rig.arm_chains, targets, poles, weights,
                              rotations=pose.rotations)
-    _, p_new = fk_transforms(character, _apply(character, pose, offsets))
+    _, p_new = fk_transforms(character, offset_pose(pose, offsets))
     ik_err = jnp.linalg.norm(p_new[jnp.asarray(rig.hands)] - targets, axis=-1)
     reach = res.reachable
     return offsets, BlockInfo(targets, weights, reach, ik_err, ik_err, jnp.zeros(2, bool))
@@ -348,67 +347,3 @@ def startle(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     return compose_world(offsets, character, q, rig.shins, knees)
 
 
-class Anticipation(eqx.Module):
-    """Key poses and what went into them: ``startle`` and ``sustained`` poses, the clip poses they
-    were built on, their times, the threat features and the block diagnostics."""
-
-    startle: Pose
-    sustained: Pose
-    clip_startle: Pose
-    clip_sustained: Pose
-    startle_time_s: Float[Array, ""]
-    sustained_time_s: Float[Array, ""]
-    features: ThreatFeatures
-    block: BlockInfo
-    hands_m: Float[Array, "2 3"]  # where the hands are in the sustained pose
-
-
-def _apply(character, pose, offsets):
-    return Pose(pose.root_position, apply_offsets(pose.rotations, offsets), pose.translations)
-
-
-@compiled
-def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> Anticipation:
-    """Startle pose (clip at ``appear_time + startle_latency`` plus the startle rule) and sustained
-    pose (clip at contact plus lean, turn, recoil and block, in that order), limits enforced.
-    A threat that misses (``features.will_hit`` False) gets the clip's own poses."""
-    params = RuleParams() if params is None else params
-    feats = threat_features(character, motion, threat, params)
-    t_s = threat.appear_time_s + params.startle_latency_s
-    t_c = feats.contact_time_s
-    clip_s = sample(motion, t_s)
-    clip_c = sample(motion, t_c)
-    st = _apply(character, clip_s, startle(character, clip_s, feats, params))
-    st = Pose(st.root_position, enforce_limits(character, clip_s.rotations, st.rotations), st.translations)
-    pose = clip_c
-    for rule in (lean, turn, recoil):
-        pose = _apply(character, pose, rule(character, pose, feats, params))
-    off, info = block(character, pose, feats, params)
-    pose = _apply(character, pose, off)
-    sus = Pose(pose.root_position, enforce_limits(character, clip_c.rotations, pose.rotations), pose.translations)
-    hit = feats.will_hit
-    pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(hit, x, y), a, b)
-    st, sus = pick(st, clip_s), pick(sus, clip_c)
-    _, p_sus = fk_transforms(character, sus)
-    hands = p_sus[jnp.asarray(character.rig.hands)]
-    err = jnp.linalg.norm(hands - info.targets, axis=-1)
-    info = eqx.tree_at(lambda i: (i.error_m, i.limited), info, (err, info.reachable & (err > 0.02) & hit))
-    return Anticipation(st, sus, clip_s, clip_c, t_s, t_c, feats, info, hands)
-
-
-def anticipation_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> tuple[Pose, Pose]:
-    """``(startle, sustained)`` target poses (unbalanced); see :func:`anticipate`."""
-    a = anticipate(character, motion, threat, params)
-    return a.startle, a.sustained
-
-
-def mirror_pose(character, pose: Pose, pairs: list[tuple[int, int]], axis: int = 2) -> Pose:
-    """Reflect a pose across the world plane normal to ``axis`` (default Z, humanoid3d's left-right),
-    swapping the joints in ``pairs``. Exact for characters symmetric about that plane."""
-    perm = list(range(character.num_joints))
-    for a, b in pairs:
-        perm[a], perm[b] = b, a
-    # a reflection maps (w, v) to (w, -v) except the component along the mirror normal
-    sign = jnp.asarray([1.0] + [1.0 if k == axis else -1.0 for k in range(3)], pose.rotations.dtype)
-    r = pose.root_position.at[..., axis].multiply(-1.0)
-    return Pose(r, pose.rotations[..., jnp.asarray(perm), :] * jnp.broadcast_to(sign, pose.rotations.shape), None)

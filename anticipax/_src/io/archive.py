@@ -39,9 +39,9 @@ FORMAT = "anticipax-archive/1"
 CLASSES = {
     "Response": "respond", "Timeline": "timeline", "Weights": "timeline", "Metrics": "metrics",
     "Motion": "motion", "Pose": "motion", "Threat": "threat", "ThreatFeatures": "threat",
-    "RuleParams": "rules", "Anticipation": "rules", "BlockInfo": "rules",
-    "Support": "balance", "BalanceResult": "balance", "SupportPolygon": "kinematics",
-    "Character": "character", "JointLimits": "character", "Skeleton": "skeleton", "Rig": "rig",
+    "RuleParams": "params", "Anticipation": "anticipation", "BlockInfo": "rules",
+    "Support": "support", "BalanceResult": "balance", "SupportPolygon": "kinematics",
+    "Character": "character", "JointLimits": "limits", "Skeleton": "skeleton", "Rig": "rig",
     "Body": "body", "Shapes": "body", "SimulatedResponse": "dynamics.transition",
 }
 

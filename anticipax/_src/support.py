@@ -1,0 +1,115 @@
+"""Where the feet stand: both planted for a response (a lifted foot put down where the clip next
+lands it), the support they give, and the balance target on the ground.
+
+From the method (../shared/reference/seed-anticipation-sketch.txt): *"our algorithm ensures that
+both feet are on the ground ... If a foot is not on the ground, it is placed at the nearest ground
+position (following a short look-ahead in time) and the center of support is computed ... The
+desired COM is based on the center of support but is shifted slightly in the direction of the
+threat in order to brace for the impending impact."*
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from . import quaternion as quat
+from .character import compiled
+from .ik import aim_rotation
+from .kinematics import SupportPolygon, fk_transforms, ground, sole_points, support_from_soles
+from .maths import safe_normalize, take_rows
+from .motion import Motion, Pose, sample
+from .params import RuleParams
+from .threat import ThreatFeatures
+
+__all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "PLANT_SAMPLES"]
+
+
+#: Number of clip samples in the foot-planting look-ahead (static).
+PLANT_SAMPLES = 16
+
+
+class Support(eqx.Module):
+    """Where the feet are held: foot joint ``positions_m (..., 2, 3)`` and world ``rotations
+    (..., 2, 4)`` (left, right), and ``placed (..., 2)``: True for a foot that was in the air and
+    has been put down, False for one held where the clip has it."""
+
+    positions_m: Float[Array, "*b 2 3"]
+    rotations: Float[Array, "*b 2 4"]
+    placed: Bool[Array, "*b 2"]
+
+    def contact_points(self, character) -> Float[Array, "*b 2 P 3"]:
+        """Sole contact points of the planted feet in the world."""
+        return sole_points(character, self.rotations, self.positions_m)
+
+    def polygon(self, character) -> SupportPolygon:
+        """The support polygon of both planted feet."""
+        return support_from_soles(self.contact_points(character))
+
+
+def _sole_heights(character, q, p):
+    """Lowest sole point of each foot, ``(..., 2)``, from world transforms."""
+    feet = jnp.asarray(character.rig.feet)
+    return jnp.min(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
+
+
+@compiled
+def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None) -> Support:
+    """Plant both feet for a response at clip time ``t_s``.
+
+    A foot whose lowest sole point is within ``params.free_foot_height_m`` of the ground at
+    ``t_s`` is held where the clip has it. A lifted foot is put where it next lands within
+    ``params.plant_lookahead_s`` (the first of :data:`PLANT_SAMPLES` clip samples in which it is
+    that low), dropped onto the ground; if it does not land in that window, its lowest position in
+    the window is levelled (sole flat) and dropped vertically onto the ground.
+    """
+    params = RuleParams() if params is None else params
+    dtype = jnp.result_type(motion.rotations)
+    t = jnp.asarray(t_s, dtype)
+    ts = t + params.plant_lookahead_s * jnp.linspace(0.0, 1.0, PLANT_SAMPLES, dtype=dtype)
+    q, p = fk_transforms(character, sample(motion, ts))  # (K, J, .)
+    height = _sole_heights(character, q, p)  # (K, 2)
+    low = height <= params.free_foot_height_m
+    first = jnp.argmax(low, axis=0)  # (2,)
+    lowest = jnp.argmin(height, axis=0)
+    lands = jnp.any(low, axis=0)
+    k = jnp.where(lands, first, lowest)
+    feet = jnp.asarray(character.rig.feet)
+    pos = p[k, feet]  # (2, 3)
+    rot = q[k, feet]
+    up = jnp.asarray([0.0, 1.0, 0.0], dtype)
+    # level a foot that does not land: turn its sole normal onto +Y
+    local = jnp.asarray(character.body.foot_contacts_local_m, dtype)  # (2, P, 3)
+    normal_local = jnp.cross(local[:, 2] - local[:, 0], local[:, 1] - local[:, 0])  # toe x width
+    normal = safe_normalize(quat.rotate(rot, normal_local))
+    normal = normal * jnp.sign(normal[:, 1:2] + 1e-12)
+    level = aim_rotation(normal, jnp.broadcast_to(up, normal.shape))
+    rot = jnp.where(lands[:, None], rot, quat.normalize(quat.multiply(level, rot)))
+    held = lands & (k == 0)
+    sole = sole_points(character, rot, pos)
+    drop = jnp.where(held, 0.0, jnp.min(sole[..., 1], axis=-1))
+    pos = pos.at[:, 1].add(-drop)
+    return Support(pos, rot, ~held)
+
+
+def desired_com(character, support: Support, features: ThreatFeatures, params: RuleParams | None = None):
+    """The balance target on the ground ``(x, z)``: the centre of support (mean of the planted
+    soles' contact points), shifted ``params.brace_shift_m`` horizontally toward where the threat
+    comes from (bracing; no shift for a threat that misses)."""
+    params = RuleParams() if params is None else params
+    centre = support.polygon(character).centre
+    toward = -ground(features.threat_dir_world)
+    n = jnp.linalg.norm(toward, axis=-1, keepdims=True)
+    toward = jnp.where(n > 1e-6, toward / jnp.maximum(n, 1e-6), 0.0)
+    shift = params.brace_shift_m * jnp.where(features.will_hit, 1.0, 0.0)
+    return centre + shift[..., None] * toward
+
+
+def ground_pose(character, pose: Pose, support: Support) -> Pose:
+    """Shift ``pose`` vertically so its lower foot is as high as the lower planted foot (a rule
+    that bends the knees with the pelvis fixed lifts the feet; standing on them lowers the body)."""
+    q, p = fk_transforms(character, pose)
+    have = jnp.min(_sole_heights(character, q, p), -1)
+    want = jnp.min(support.contact_points(character)[..., 1], axis=(-1, -2))
+    return Pose(pose.root_position.at[..., 1].add(-(have - want)), pose.rotations, pose.translations)
