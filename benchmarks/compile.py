@@ -8,7 +8,7 @@ Programs (humanoid3d, its walk repeated to 3.8 s, float32 unless --x64):
 
 - ``respond``: one response, ``ax.respond(character, clip, threat)``;
 - ``batch``: a batch of 1024 threats, ``jax.vmap`` of the same;
-- ``simulate``: one response with its impact simulated (``simulate=True``);
+- ``simulate``: one response with its impact simulated (``ax.simulate(character, clip, response)``);
 - ``dataset``: the generation program of ``anticipax generate`` (64 lanes of the draw and the
   response);
 - ``gradient``: the tuning program (loss and gradient over 4 threats, reverse mode through the

@@ -58,11 +58,10 @@ def main() -> None:
                                        window_s, repeats=5, min_time=0.5)
 
         def loss(th, base, scale, character, clip, threats, examples, objective):
-            from anticipax._src.respond import respond_inline as _respond
             from anticipax._src.tune import _params
 
             params = _params(base + scale * th)
-            terms = jax.vmap(lambda t, e: objective.terms(character, clip, _respond(character, clip, t, params,
+            terms = jax.vmap(lambda t, e: objective.terms(character, clip, ax.respond(character, clip, t, params,
                                                                                     window_s=window_s), e))(threats, examples)
             return jnp.mean(terms @ objective.weights)
 

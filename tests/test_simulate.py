@@ -1,4 +1,4 @@
-"""``respond(simulate=True)``: the kinematic response handed to the integrator at contact and back
+"""``ax.simulate(character, clip, ax.respond(...))``: the kinematic response handed to the integrator at contact and back
 to the clip (float64, the embedded walk): continuity at both hand-overs, the clip after them, the
 ball's momentum, a miss left alone, batches."""
 
@@ -18,7 +18,7 @@ def struck(default_character):
                ax.aimed_threat(character, clip, direction="left", target="head", speed_mps=10.0, mass_kg=0.3),
                ax.aimed_threat(character, clip, direction="front", target=3.0, speed_mps=8.0)]  # passes overhead
     batch = jax.tree.map(lambda *x: jnp.stack(x), *threats)
-    run = jax.jit(jax.vmap(lambda th: ax.respond(character, clip, th, simulate=True)))
+    run = jax.jit(jax.vmap(lambda th: ax.simulate(character, clip, ax.respond(character, clip, th))))
     out = run(batch)
     return character, clip, threats, out
 

@@ -1,13 +1,21 @@
 """The response: the anticipation turned into motion, every frame re-balanced.
 
-:func:`respond` runs the whole kinematic pipeline for one threat: the rules' key poses
-(:func:`~anticipax.rules.anticipate`), the feet planted when the threat appears
-(:func:`~anticipax.balance.plant_feet`), the timeline (:mod:`anticipax.timeline`), and then, for
-every frame of a fixed-length response window, the blended pose re-balanced with the feet on
-their paths, the hands on theirs and the COM on its target (:func:`~anticipax.balance.balance`,
-``vmap`` over frames, each warm-started from a prediction of its pelvis shift). Frames outside the
-response are the clip itself. It is one pure function of arrays: ``jit`` it, ``vmap`` it over
-threats or parameters, differentiate it.
+:func:`respond_window` is the method's pipeline, one stage per line, each a pure function of
+arrays with its own result type:
+
+1. :func:`~anticipax.halt`: the character stops travelling when the threat appears;
+2. :func:`~anticipax.anticipate`: the threat's features and the rules' key poses;
+3. :func:`clip_window`: the clip's frames the response spans;
+4. :func:`~anticipax.timeline.make_timeline` and its weights: the phases;
+5. :func:`plan_feet`: both feet planted, their paths, the clip resuming from where they stand;
+6. :func:`blend_frames`: the key poses blended onto the clip, with COM and hand targets;
+7. :func:`balance_frames`: every frame re-balanced (``vmap`` over frames);
+8. :func:`finish`: arms kept within their limits, frames outside the response put back to the clip;
+9. :func:`measure_response`: balance per frame and the metrics.
+
+:func:`respond` is the public call: it compiles that program once per rig and clip length
+bucket, with the character, clip, threat and parameters as arguments, and puts the window into
+the whole clip. ``jit`` it, ``vmap`` it over threats or parameters, differentiate it.
 """
 
 from __future__ import annotations
@@ -24,7 +32,6 @@ from . import quaternion as quat
 from .anticipation import Anticipation, anticipate
 from .balance import BalanceResult, balance, moving_fraction
 from .character import strip_metadata
-from .dynamics.transition import simulate as _simulate
 from .ik import apply_offsets
 from .io.archive import load_tree, save_tree
 from .limits import enforce_limits, limit_excess
@@ -224,9 +231,205 @@ def _assemble(clip: Motion, response: Response) -> Response:
     return eqx.tree_at(lambda r: r.motion, response, motion)
 
 
+class ClipWindow(eqx.Module):
+    """The clip's ``W`` frames a response spans, from ``start`` (the frame at or just before the
+    threat's appearance): their ``times_s (W,)``, the travelling clip's poses ``travel`` and world
+    transforms ``q_world (W, J, 4)``, ``p_world (W, J, 3)``, the halted clip's poses ``halted``
+    (:func:`~anticipax.halt`), and ``end_limit_s``, the latest time the return may end (inside
+    the window and the clip)."""
+
+    start: Int[Array, ""]
+    times_s: Float[Array, " W"]
+    travel: Pose
+    halted: Pose
+    q_world: Float[Array, "W J 4"]
+    p_world: Float[Array, "W J 3"]
+    end_limit_s: Float[Array, ""]
+
+
+def clip_window(character, motion: Motion, halted: Motion, n_frames, t_appear_s, W: int) -> ClipWindow:
+    """The response window of ``motion`` (padded past its ``n_frames`` frames) for a threat
+    appearing at ``t_appear_s``."""
+    T, dt = motion.num_frames, motion.frame_time_s
+    dtype = jnp.result_type(motion.rotations)
+    start = jnp.clip(jnp.floor(t_appear_s / dt).astype(jnp.int32), 0, jnp.maximum(jnp.minimum(n_frames, T) - W, 0))
+    idx = start + jnp.arange(W, dtype=jnp.int32)
+    frames = lambda m: Pose(jnp.asarray(m.root_positions)[idx], jnp.asarray(m.rotations)[idx],
+                            None if m.translations is None else jnp.asarray(m.translations)[idx])
+    travel = frames(motion)
+    q, p = fk_transforms(character, travel)
+    last = jnp.minimum(start + W, n_frames) - 1
+    return ClipWindow(start, idx.astype(dtype) * dt, travel, frames(halted), q, p, last.astype(dtype) * dt)
+
+
+class FeetPlan(eqx.Module):
+    """Where the feet go, and the clip under the response: ``planted`` (both feet put down when the
+    threat appears, :func:`~anticipax.plant_feet`); ``frames`` the feet on their paths in every
+    frame (:func:`~anticipax._src.timeline.foot_paths`); ``shift_m (3,)`` the ground shift of the clip
+    after the response (a travelling clip resumes from where the character stands); ``clip`` the
+    clip under the response (halted, then resuming toward the shifted clip) and its world
+    transforms ``q_world``, ``p_world``."""
+
+    planted: Support
+    frames: Support
+    shift_m: Float[Array, " 3"]
+    clip: Pose
+    q_world: Float[Array, "W J 4"]
+    p_world: Float[Array, "W J 3"]
+
+
+def plan_feet(character, halted: Motion, win: ClipWindow, tl: Timeline, w: Weights, params: RuleParams) -> FeetPlan:
+    """Both feet planted when the threat appears, and their paths through the response and the
+    return; the clip underneath resumes from where they stand."""
+    rig = character.rig
+    planted = plant_feet(character, halted, tl.appear_s, params)
+    # the ground shift that puts the clip's feet at the end of the return over the planted ones
+    # (near zero for a clip in place, zero for a miss)
+    end_feet = take_rows(win.p_world[jnp.argmin(jnp.abs(win.times_s - tl.end_s))], rig.feet)
+    shift = jnp.mean(planted.positions_m - end_feet, axis=0) * jnp.asarray([1.0, 0.0, 1.0], end_feet.dtype)
+    shift = jnp.where(tl.active, shift, 0.0)
+    back = win.travel.root_position + shift[None]
+    u = w.resume[:, None]
+    root = jnp.where(u >= 1.0, back, win.halted.root_position + u * (back - win.halted.root_position))  # exact once back
+    clip = Pose(root, win.travel.rotations, win.travel.translations)
+    # the same joint rotations, the root moved: the travelling clip's transforms, moved
+    q_c, p_c = win.q_world, win.p_world + (root - win.travel.root_position)[:, None, :]
+    back_feet = take_rows(win.p_world, rig.feet) + shift[None, None]
+    foot_rot, foot_pos = foot_paths(tl, win.times_s, planted, take_rows(q_c, rig.feet), take_rows(p_c, rig.feet),
+                                    params, back_feet)
+    frames = Support(foot_pos, foot_rot, jnp.broadcast_to(planted.placed, foot_pos.shape[:-1]))
+    return FeetPlan(planted, frames, shift, clip, q_c, p_c)
+
+
+class Frames(eqx.Module):
+    """Every frame of the window before balance: the blended ``pose`` (the key poses' offsets on
+    the clip, limits enforced), and what balance aims each frame at: ``com_targets (W, 2)``,
+    ``hand_targets (W, 2, 3)`` with ``hand_weights (W, 2)``, and the warm start ``initial_xz (W, 2)``."""
+
+    pose: Pose
+    com_targets: Float[Array, "W 2"]
+    hand_targets: Float[Array, "W 2 3"]
+    hand_weights: Float[Array, "W 2"]
+    initial_xz: Float[Array, "W 2"]
+
+
+def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: FeetPlan, params: RuleParams) -> Frames:
+    """The frames the timeline blends from the clip and the key poses, with their targets: the
+    COM from the clip's to the braced target while the feet settle, and straight hand paths
+    between the key poses' hands (where balance will carry them)."""
+    rig, clip = character.rig, feet.clip
+    dtype = jnp.result_type(clip.rotations)
+    offsets = blend_offsets(w, _offsets(a.startle, a.clip_startle), _offsets(a.sustained, a.clip_sustained))
+    rot = jax.vmap(lambda c, o: enforce_limits(character, c, apply_offsets(c, o)))(clip.rotations, offsets)
+    pose = Pose(clip.root_position, rot, clip.translations)
+    centre = feet.planted.polygon(character).centre
+    braced = desired_com(character, feet.planted, a.features, params)
+    clip_com = ground(com_at(character, feet.q_world, feet.p_world))
+    key_target = centre[None] + w.sustained[:, None] * (braced - centre)[None]
+    targets = clip_com + w.balance[:, None] * (key_target - clip_com)
+    frac = moving_fraction(character).astype(dtype)  # turns a wanted COM shift into a pelvis shift
+    w_s = weights(tl, tl.startle_s)
+    keys = jax.tree_util.tree_map(lambda *x: jnp.stack(x), a.startle, a.sustained, a.clip_startle)
+    q_k, p_k = fk_transforms(character, keys)  # the startle, the sustained pose, the clip at the startle
+    target_s = ground(com_at(character, q_k[2], p_k[2]))
+    target_s = target_s + w_s.balance * (centre + w_s.sustained * (braced - centre) - target_s)
+    hands_s = take_rows(p_k[0], rig.hands) + _predicted_shift(character, q_k[0], p_k[0], feet.planted, target_s,
+                                                              frac)[None]
+    # a blocking hand stays where the rules put it (on the threat's path, inside the arm's limits);
+    # the other moves with the body
+    hands_p = a.hands_m + (1.0 - a.block.weights[:, None]) * _predicted_shift(character, q_k[1], p_k[1], feet.planted,
+                                                                              braced, frac)[None]
+    hand_targets = hand_paths(w, take_rows(feet.p_world, rig.hands), hands_s, hands_p)
+    # a blocking hand follows its straight path as the sustained pose comes in (from the startle
+    # through the hold), handing back to the joint-space blend over the return; an arm that does
+    # not block keeps the blend (the rules' recoil and startle already place it)
+    hand_weights = w.sustained[:, None] * a.block.weights[None, :]
+    # each frame starts at its predicted pelvis shift
+    q_0, p_0 = fk_transforms(character, pose)
+    x_init = ground(p_0[:, rig.pelvis]) + (targets - ground(com_at(character, q_0, p_0))) / frac
+    return Frames(pose, targets, hand_targets, hand_weights, x_init)
+
+
+def balance_frames(character, frames: Frames, feet: FeetPlan, params: RuleParams, *, solver: str,
+                   max_steps: int) -> BalanceResult:
+    """Every frame re-balanced (:func:`~anticipax.balance`, ``vmap`` over the frames): the feet on
+    their paths, the hands on theirs, the COM on its target."""
+    solve = lambda p, s, d, h, hw, x: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
+                                              hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps)
+    return jax.vmap(solve)(frames.pose, feet.frames, frames.com_targets, frames.hand_targets, frames.hand_weights,
+                           frames.initial_xz)
+
+
+def finish(character, frames: Frames, solved: BalanceResult, feet: FeetPlan, w: Weights) -> tuple[Pose, BalanceResult]:
+    """The response's frames: an arm the straight hand path would take past its joint limits goes
+    back toward its blended (limit-respecting) pose, smoothly with the excess, and frames outside
+    the response are the clip. Returns the frames and the balance outcomes with those arms."""
+    arms = _despike(character, _arms_within_limits(character, frames.pose.rotations, solved.pose.rotations))
+    solved = eqx.tree_at(lambda o: o.pose.rotations, solved, arms)
+    clip = feet.clip
+    pick = lambda x, y: jnp.where(jnp.reshape(w.engaged, w.engaged.shape + (1,) * (x.ndim - 1)), x, y)
+    final = Pose(pick(solved.pose.root_position, clip.root_position), pick(solved.pose.rotations, clip.rotations),
+                 clip.translations)
+    return final, solved
+
+
+class Measured(eqx.Module):
+    """What the response's frames do: ``com_m (W, 3)``, the ``polygon`` of the feet on the ground,
+    ``margin_m (W,)`` (the projected COM inside its boundary), ``planted (W,)`` (both feet held by
+    the response: the frames whose margin counts) and the :class:`~anticipax.Metrics`."""
+
+    com_m: Float[Array, "W 3"]
+    polygon: SupportPolygon
+    margin_m: Float[Array, " W"]
+    planted: Bool[Array, " W"]
+    metrics: Metrics
+
+
+def measure_response(character, win: ClipWindow, feet: FeetPlan, final: Pose, solved: BalanceResult,
+                     a: Anticipation, tl: Timeline, w: Weights, params: RuleParams) -> Measured:
+    """Balance per frame (both feet count while the response holds them, else a foot near the
+    ground) and the metrics of the window."""
+    rig = character.rig
+    q_f, p_f = fk_transforms(character, final)
+    c = com_at(character, q_f, p_f)
+    soles = sole_points(character, take_rows(q_f, rig.feet), take_rows(p_f, rig.feet))  # (W, 2, P, 3)
+    low = jnp.min(soles[..., 1], axis=-1) <= params.free_foot_height_m
+    planted = w.engaged & (win.times_s >= tl.settle_s) & (win.times_s <= tl.release_s)
+    polygon = support_from_soles(soles, low | planted[:, None])
+    margin = -signed_distance_to_support(ground(c), polygon)
+    margin = jnp.where(jnp.isfinite(margin), margin, -1.0)  # no foot on the ground: 1 m outside
+    clip_soles = sole_points(character, take_rows(win.q_world, rig.feet), take_rows(win.p_world, rig.feet))
+    metrics = measure(character, feet.clip, final, win.times_s, tl, a, w, planted, margin, solved, soles, clip_soles,
+                      (q_f, p_f), (feet.q_world, feet.p_world))
+    return Measured(c, polygon, margin, planted, metrics)
+
+
+def respond_window(character, motion: Motion, n_frames, threat: Threat, params: RuleParams, *, startle: bool, W: int,
+                   solver: str, max_steps: int) -> Response:
+    """The response program, stage by stage (``motion`` may be padded past its ``n_frames`` real
+    frames, by repeating the last). The Response it returns holds the window's motion only
+    (``W`` frames from ``window_start``); :func:`respond` puts it into the whole clip."""
+    t_a = jnp.asarray(threat.appear_time_s, jnp.result_type(motion.rotations))
+    halted = halt(motion, t_a, params.plant_lookahead_s)  # the character stops to respond; the joints play on
+    a = anticipate(character, halted, threat, params)  # the threat's features and the key poses
+    win = clip_window(character, motion, halted, n_frames, t_a, W)
+    tl = make_timeline(t_a, a.features.contact_time_s, a.features.will_hit, params, startle, win.end_limit_s)
+    w = weights(tl, win.times_s)
+    feet = plan_feet(character, halted, win, tl, w, params)
+    frames = blend_frames(character, a, tl, w, feet, params)
+    solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps)
+    final, solved = finish(character, frames, solved, feet, w)
+    m = measure_response(character, win, feet, final, solved, a, tl, w, params)
+    window = Motion(final.root_position, final.rotations, motion.frame_time_s, final.translations, None)
+    return Response(window, threat, params, tl, a, feet.planted, feet.shift_m, win.start, win.times_s, w, m.com_m,
+                    m.polygon, m.margin_m, m.planted, frames.hand_targets, solved, m.metrics)
+
+
+_respond_program = eqx.filter_jit(respond_window)
+
+
 def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
-            window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12,
-            simulate: bool = False, sim_params=None, sim_window_s: float = 0.6, blend_s: float = 0.4):
+            window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
     """The response of ``character`` playing ``motion`` to ``threat`` (see the module docstring
     and :mod:`anticipax.timeline` for the phases).
 
@@ -238,11 +441,10 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     the parameters are arguments, so another clip of the same rig, frame rate and length bucket, or
     another threat, runs the same compiled program; a plain call costs milliseconds after the first.
 
-    ``simulate``: take the impact physically (:func:`anticipax.dynamics.simulate`, with
-    ``sim_params``, a :class:`~anticipax.dynamics.SimParams`): the result is then a
-    :class:`~anticipax.dynamics.SimulatedResponse` whose ``motion`` is the whole motion (clip,
-    anticipation, impact, recovery over ``sim_window_s`` after contact, a ``blend_s`` blend, clip)
-    and whose ``kinematic`` is the Response.
+    The impact is taken physically by :func:`anticipax.simulate` (``ax.simulate(character, motion,
+    response)``), which returns a :class:`~anticipax.dynamics.SimulatedResponse`.
+
+    Inside another traced program (a loss, a ``vmap``) the call is traced inline with the rest.
     """
     W = window_frames(motion, params, window_s)
     if solver not in ("gauss-newton", "broyden", "bfgs"):
@@ -250,136 +452,4 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     params = RuleParams() if params is None else params
     response = _respond_program(strip_metadata(character), pad_clip(motion), jnp.asarray(motion.num_frames, jnp.int32),
                                 threat, params, startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps))
-    response = _assemble(motion, response)
-    if not simulate:
-        return response
-    return _simulate(character, motion, response, sim_params, window_s=sim_window_s, blend_s=blend_s)
-
-
-def respond_inline(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
-             window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
-    """:func:`respond` traced inline into the caller's program (the tuning program differentiates
-    it with the rest of its loss), without the padding."""
-    W = window_frames(motion, params, window_s)
-    params = RuleParams() if params is None else params
-    r = respond_window(character, motion, jnp.asarray(motion.num_frames, jnp.int32), threat, params, startle=startle,
-                      W=W, solver=solver, max_steps=max_steps)
-    return _assemble(motion, r)
-
-
-def respond_window(character, motion: Motion, n_frames, threat: Threat, params: RuleParams, *, startle: bool, W: int,
-                  solver: str, max_steps: int) -> Response:
-    """The response program: ``motion`` may be padded past its ``n_frames`` real frames (by
-    repeating the last one). The Response it returns holds the window's motion only (``W``
-    frames from ``window_start``); :func:`_assemble` makes it the whole clip's."""
-    T = motion.num_frames
-
-    rig = character.rig
-    dtype = jnp.result_type(motion.rotations)
-    dt = motion.frame_time_s
-    # the character stops travelling when the threat appears (the joints keep playing): the
-    # threat is judged, and the feet planted, against that
-    t_a = jnp.asarray(threat.appear_time_s, dtype)
-    halted = halt(motion, t_a, params.plant_lookahead_s)
-    a = anticipate(character, halted, threat, params)
-    feats = a.features
-
-    # the window: W clip frames from the one at (or just before) the appearance
-    i0 = jnp.clip(jnp.floor(t_a / dt).astype(jnp.int32), 0, jnp.maximum(jnp.minimum(n_frames, T) - W, 0))
-    idx = i0 + jnp.arange(W, dtype=jnp.int32)
-    times = idx.astype(dtype) * dt
-    window = lambda m: Pose(jnp.asarray(m.root_positions)[idx], jnp.asarray(m.rotations)[idx],
-                            None if m.translations is None else jnp.asarray(m.translations)[idx])
-    clip_travel, clip_halted = window(motion), window(halted)
-    q_t, p_t = fk_transforms(character, clip_travel)
-    clip_soles = sole_points(character, take_rows(q_t, rig.feet), take_rows(p_t, rig.feet))
-
-    last = jnp.minimum(i0 + W, n_frames) - 1  # the return ends inside the window and the clip
-    tl = make_timeline(t_a, feats.contact_time_s, feats.will_hit, params, startle,
-                       end_limit_s=last.astype(dtype) * dt)
-    w = weights(tl, times)
-    support = plant_feet(character, halted, t_a, params)
-    # a travelling clip (a walk) resumes from where the character stands: the clip underneath goes
-    # over the return from the halted clip to the clip moved by the ground-plane shift that puts
-    # its feet at the end of the return over the planted ones (near zero for a clip in place)
-    k_end = jnp.argmin(jnp.abs(times - tl.end_s))
-    end_feet = take_rows(p_t[k_end], rig.feet)
-    shift = jnp.mean(support.positions_m - end_feet, axis=0) * jnp.asarray([1.0, 0.0, 1.0], dtype)
-    shift = jnp.where(tl.active, shift, 0.0)
-    def resumed(r_halted, r_clip, u):
-        back = r_clip + jnp.broadcast_to(shift, r_clip.shape)
-        return jnp.where(u[:, None] >= 1.0, back, r_halted + u[:, None] * (back - r_halted))  # exact once back
-
-    clip = Pose(resumed(clip_halted.root_position, clip_travel.root_position, w.resume), clip_travel.rotations,
-                clip_travel.translations)
-    # the same joint rotations, the root moved: the travelling clip's transforms, moved
-    q_c, p_c = q_t, p_t + (clip.root_position - clip_travel.root_position)[:, None, :]
-
-    # joint rotations: the key poses' offsets on the clip, blended, limits enforced
-    offsets = blend_offsets(w, _offsets(a.startle, a.clip_startle), _offsets(a.sustained, a.clip_sustained))
-    rot0 = jax.vmap(lambda c, o: enforce_limits(character, c, apply_offsets(c, o)))(clip.rotations, offsets)
-    pose0 = Pose(clip.root_position, rot0, clip.translations)
-
-    # feet on their paths, the COM on its target
-    back_feet = take_rows(p_t, rig.feet) + jnp.broadcast_to(shift, (W, 2, 3))  # the clip moved by the shift
-    foot_rot, foot_pos = foot_paths(tl, times, support, take_rows(q_c, rig.feet), take_rows(p_c, rig.feet), params,
-                                    back_feet)
-    supports = Support(foot_pos, foot_rot, jnp.broadcast_to(support.placed, (W, 2)))
-    centre = support.polygon(character).centre
-    braced = desired_com(character, support, feats, params)
-    clip_com = ground(com_at(character, q_c, p_c))
-    key_target = centre[None] + w.sustained[:, None] * (braced - centre)[None]
-    targets = clip_com + w.balance[:, None] * (key_target - clip_com)
-
-    # hands: straight lines between the key poses' hands (where balance will carry them)
-    frac = moving_fraction(character).astype(dtype)  # turns a wanted COM shift into a pelvis shift
-    w_s = weights(tl, tl.startle_s)
-    keys = jax.tree_util.tree_map(lambda *x: jnp.stack(x), a.startle, a.sustained, a.clip_startle)
-    q_k, p_k = fk_transforms(character, keys)  # the startle, the sustained pose, the clip at the startle
-    target_s = ground(com_at(character, q_k[2], p_k[2]))
-    target_s = target_s + w_s.balance * (centre + w_s.sustained * (braced - centre) - target_s)
-    hands_s = take_rows(p_k[0], rig.hands) + _predicted_shift(character, q_k[0], p_k[0], support, target_s, frac)[None]
-    # a blocking hand stays where the rules put it (on the threat's path, inside the arm's limits);
-    # the other moves with the body
-    hands_p = a.hands_m + (1.0 - a.block.weights[:, None]) * _predicted_shift(character, q_k[1], p_k[1], support,
-                                                                              braced, frac)[None]
-    hand_targets = hand_paths(w, take_rows(p_c, rig.hands), hands_s, hands_p)
-
-    # every frame re-balanced, warm-started at its predicted pelvis shift
-    q_0, p_0 = fk_transforms(character, pose0)
-    x_init = ground(p_0[:, rig.pelvis]) + (targets - ground(com_at(character, q_0, p_0))) / frac
-    # a blocking hand follows its straight path as the sustained pose comes in (from the startle
-    # through the hold), handing back to the joint-space blend over the return; an arm that does
-    # not block keeps the blend (the rules' recoil and startle already place it)
-    hand_weights = w.sustained[:, None] * a.block.weights[None, :]
-    solve = lambda p, s, d, h, hw, x: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
-                                              hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps)
-    out = jax.vmap(solve)(pose0, supports, targets, hand_targets, hand_weights, x_init)
-    # an arm the straight path would take past its joint limits goes back toward its blended
-    # (limit-respecting) pose, smoothly with the excess, so nothing jumps between frames
-    arms_rot = _despike(character, _arms_within_limits(character, pose0.rotations, out.pose.rotations))
-    out = eqx.tree_at(lambda o: o.pose.rotations, out, arms_rot)
-    pick = lambda x, y: jnp.where(jnp.reshape(w.engaged, (W,) + (1,) * (x.ndim - 1)), x, y)
-    final = Pose(pick(out.pose.root_position, clip.root_position), pick(out.pose.rotations, clip.rotations),
-                 clip.translations)
-
-    # the window's motion; :func:`respond` puts it into the whole clip (:func:`_assemble`)
-    window_motion = Motion(final.root_position, final.rotations, motion.frame_time_s, clip.translations, None)
-
-    # per-frame balance: both feet count while the response holds them, else a foot near the ground
-    q_f, p_f = fk_transforms(character, final)
-    c = com_at(character, q_f, p_f)
-    soles = sole_points(character, take_rows(q_f, rig.feet), take_rows(p_f, rig.feet))  # (W, 2, P, 3)
-    low = jnp.min(soles[..., 1], axis=-1) <= params.free_foot_height_m
-    planted = w.engaged & (times >= tl.settle_s) & (times <= tl.release_s)
-    polygon = support_from_soles(soles, low | planted[:, None])
-    margin = -signed_distance_to_support(ground(c), polygon)
-    margin = jnp.where(jnp.isfinite(margin), margin, -1.0)  # no foot on the ground: 1 m outside
-
-    metrics = measure(character, clip, final, times, tl, a, w, planted, margin, out, soles, clip_soles,
-                      (q_f, p_f), (q_c, p_c))
-    return Response(window_motion, threat, params, tl, a, support, shift, i0, times, w, c, polygon, margin, planted,
-                    hand_targets, out, metrics)
-
-
-_respond_program = eqx.filter_jit(respond_window)
+    return _assemble(motion, response)

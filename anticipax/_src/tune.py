@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .body import REGIONS
-from .dataset import load_clip, read_clip_table
+from .io.clips import load_clip, read_clip_table
 from .io.archive import write_bytes
 from .io.bvh import load_bvh
 from .io.config import ConfigError, Table, read_config
@@ -36,7 +36,7 @@ from .io.params import load_params, params_from_dict, params_to_dict, save_param
 from .motion import Motion
 from .objectives import REGION_WEIGHTS, TERMS, Objective
 from .params import RuleParams
-from .respond import respond_inline
+from .respond import respond
 from .sampler import Sampler, draw
 from .threat import Threat, threat_from_spec
 from .timeline import response_window_s
@@ -94,7 +94,7 @@ def batch_loss(theta, base, scale, character, clip, threats, examples, objective
         params = _params(base + scale * th)
 
         def one(threat, example):
-            r = respond_inline(character, clip, threat, params, startle=startle, window_s=window_s)
+            r = respond(character, clip, threat, params, startle=startle, window_s=window_s)
             return objective.terms(character, clip, r, example)
 
         terms = jax.vmap(one)(threats, examples)
