@@ -78,24 +78,31 @@ def damped_least_squares(fn, x0, aux0, tol, max_steps, m, J0=None):
     return x, jnp.maximum(k - 1, 0), aux
 
 
-@eqx.filter_custom_jvp
 def solve(args, x0, *, fn, context, aux0, tol, max_steps, jacobian0=None):
     """``(x, steps, aux)`` with ``fn(context, args, x) = (residuals (m,), aux)`` driven to zero from
     ``x0 (n,)`` (see the module docstring). ``args`` is differentiated (implicitly), ``x0`` and the
     keyword arguments are not: ``context`` (a pytree the residuals read), ``aux0`` (returned where no
     candidate was finite), the tolerance ``tol`` on ``|r|``, ``max_steps``, and ``jacobian0 (m,
     n)``: Broyden's secant steps from it, or None for Gauss-Newton. ``steps`` is a float (so
-    that every output has a tangent)."""
+    that every output has a tangent). The keyword arguments carry no derivative: a tangent on them
+    (an ``aux0`` computed from differentiated inputs) is dropped."""
+    nograd = lambda t: jax.tree_util.tree_map(lambda v: jax.lax.stop_gradient(v) if eqx.is_array(v) else v, t)
+    return _solve(args, x0, fn=fn, context=nograd(context), aux0=nograd(aux0), tol=nograd(tol), max_steps=max_steps,
+                  jacobian0=nograd(jacobian0))
+
+
+@eqx.filter_custom_jvp
+def _solve(args, x0, *, fn, context, aux0, tol, max_steps, jacobian0=None):
     m = jax.eval_shape(lambda: fn(context, args, x0))[0].shape[-1]
     x, k, aux = damped_least_squares(lambda x: fn(context, args, x), x0, aux0, tol, max_steps, m, jacobian0)
     return x, k.astype(x.dtype), aux
 
 
-@solve.def_jvp
+@_solve.def_jvp
 def _solve_jvp(primals, tangents, *, fn, context, aux0, tol, max_steps, jacobian0=None):
     args, x0 = primals
     t_args, _ = tangents
-    x, k, aux = solve(args, x0, fn=fn, context=context, aux0=aux0, tol=tol, max_steps=max_steps, jacobian0=jacobian0)
+    x, k, aux = _solve(args, x0, fn=fn, context=context, aux0=aux0, tol=tol, max_steps=max_steps, jacobian0=jacobian0)
     if t_args is None:
         t_args = jax.tree_util.tree_map(jnp.zeros_like, args)
     else:  # symbolic zeros (None) become zeros, flattened along the primal's structure
