@@ -46,9 +46,11 @@ from ._src.dynamics.mjcf import to_mjcf  # noqa: E402
 
 # datasets and tuning
 from ._src.sampler import Sampler  # noqa: E402
-from ._src.dataset import Dataset, DatasetError, generate, load_dataset, read_generate_config  # noqa: E402
+from ._src.dataset import Dataset, DatasetError, generate, load_dataset  # noqa: E402
+from ._src.io.generate_config import read_generate_config  # noqa: E402
+from ._src.io.tune_config import read_tune_config  # noqa: E402
 from ._src.objectives import Objective  # noqa: E402
-from ._src.tune import TuneResult, read_tune_config, tune  # noqa: E402
+from ._src.tune import TuneResult, tune  # noqa: E402
 from ._src.io.params import load_params, save_params  # noqa: E402
 from ._src.io.archive import ArchiveError  # noqa: E402
 from ._src.io.config import ConfigError  # noqa: E402

@@ -77,13 +77,13 @@ def _programs(names):
         out["simulate"] = (lambda c, m, t, mdl: dyn.simulate(c, m, ax.respond(c, m, t), model=mdl),
                            (character, clip, th, model))
     if "dataset" in names:
-        from anticipax._src.dataset import _record
+        from anticipax._src.dataset.program import record
         from anticipax._src.respond import pad_clip, window_frames
         from anticipax._src.sampler import Sampler
 
         sampler = Sampler(seed=0)
         W = window_frames(clip, None, sampler.window_s())
-        out["dataset"] = (lambda c, m, n, i: jax.vmap(lambda k: _record(c, m, n, sampler, True, W, k))(i),
+        out["dataset"] = (lambda c, m, n, i: jax.vmap(lambda k: record(c, m, n, sampler, True, W, k))(i),
                           (character, pad_clip(clip), jnp.asarray(clip.num_frames, jnp.int32),
                            jnp.arange(64, dtype=jnp.int32)))
     if "gradient" in names:

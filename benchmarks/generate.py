@@ -48,7 +48,7 @@ def main():
     import anticipax as ax
     import hashlib
 
-    from anticipax._src import dataset as D
+    from anticipax._src.dataset import layout as L, program as P
     from anticipax._src.sampler import draw as draw_one
     from common import header, table
 
@@ -63,7 +63,7 @@ def main():
     folder = tempfile.mkdtemp(prefix="anticipax-bench-")
     try:
         out = os.path.join(folder, "data")
-        rep = D.generate(character, motion, sampler, args.n, out, shard_size=args.shard_size, lanes=args.lanes,
+        rep = ax.generate(character, motion, sampler, args.n, out, shard_size=args.shard_size, lanes=args.lanes,
                          progress=False)
         run = rep.seconds - rep.compile_s
         size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out))
@@ -73,21 +73,21 @@ def main():
 
         # the same program, the same samples, nothing written
         ds = ax.load_dataset(out)
-        with open(os.path.join(out, D.CONTEXT), "rb") as f:
+        with open(os.path.join(out, L.CONTEXT), "rb") as f:
             context = f.read()
-        program, arrays = D._program(*D._decode_context(context), sampler, True, ds.header["window_s"], args.lanes)
+        program, arrays = P.build_program(*L.decode_context(context), sampler, True, ds.header["window_s"], args.lanes)
         compiled = program.bind(arrays, devices)
-        plan = D._Plan(args.n, args.shard_size, args.lanes)
+        plan = L.Plan(args.n, args.shard_size, args.lanes)
         t0 = time.perf_counter()
         for k in range(plan.num_shards):
-            D._compute_shard(compiled, devices, plan, k, 4 * args.lanes * len(devices), None)
+            P.compute_shard(compiled, devices, plan, k, 4 * args.lanes * len(devices), None)
         compute = time.perf_counter() - t0
         rows.append({"what": "compute only", "compile s": "(same)", "run s": f"{compute:.2f}",
                      "responses/s": f"{args.n / compute:,.0f}", "writing s": "-", "waited s": "-", "written MB": "0",
                      "vs loop": ""})
 
         # a plain loop: one jitted respond per threat, np.savez each
-        clip = D._cast(motion, jax.numpy.result_type(float))
+        clip = P.cast_floats(motion, jax.numpy.result_type(float))
         draw = jax.jit(jax.vmap(lambda i: draw_one(sampler, character, clip, i)))
         threats, params, _ = draw(np.arange(args.loop, dtype=np.int32))
         one = jax.jit(lambda th, p: ax.respond(character, clip, th, p, window_s=ds.header["window_s"]))

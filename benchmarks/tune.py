@@ -32,7 +32,7 @@ def main() -> None:
     import numpy as np
 
     import anticipax as ax
-    from anticipax._src.dataset import load_clip
+    from anticipax._src.io.clips import load_clip
     from anticipax._src.sampler import Sampler, draw
     from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss
     from common import header, table, time_compiled
@@ -58,7 +58,7 @@ def main() -> None:
                                        window_s, repeats=5, min_time=0.5)
 
         def loss(th, base, scale, character, clip, threats, examples, objective):
-            from anticipax._src.tune import _params
+            from anticipax._src.tune.program import params_from_vector as _params
 
             params = _params(base + scale * th)
             terms = jax.vmap(lambda t, e: objective.terms(character, clip, ax.respond(character, clip, t, params,

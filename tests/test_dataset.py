@@ -23,7 +23,7 @@ import pytest
 import scipy.stats
 
 import anticipax as ax
-from anticipax._src.dataset import DatasetError, generate, load_dataset, read_generate_config
+from anticipax import DatasetError, generate, load_dataset, read_generate_config
 from anticipax._src.io.config import ConfigError
 from anticipax._src.motion import sample
 from anticipax._src.sampler import Sampler, draw

@@ -21,7 +21,9 @@ import anticipax as ax
 from anticipax._src import objectives
 from anticipax._src.io.config import ConfigError
 from anticipax._src.objectives import TERMS, Objective
-from anticipax._src.tune import PARAM_NAMES, _tiled, as_program_input, batch_loss, default_bounds, read_tune_config
+from anticipax import read_tune_config
+from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss, default_bounds
+from anticipax._src.tune.program import tiled
 
 N = 4  # threats per batch: training, held-out and the examples alike
 TUNE_TOML = """
@@ -71,7 +73,7 @@ def _program(s, theta, objective, threats=None, examples=None):
     base = jnp.asarray(p0)
     scale = jnp.asarray(np.where(p0 != 0, np.abs(p0), 1.0))
     threats = as_program_input(s.aimed if threats is None else threats)
-    examples = as_program_input(_tiled(s.clip, N) if examples is None else examples)
+    examples = as_program_input(tiled(s.clip, N) if examples is None else examples)
     return batch_loss(jnp.asarray(theta), base, scale, s.character, as_program_input(s.clip), threats, examples,
                       objective, s.window_s, True)
 
@@ -339,7 +341,7 @@ def test_bad_tuning_input_is_named(setup, tmp_path):
     with pytest.raises(ValueError, match="needs examples"):
         tune(objective=Objective.match_example())
     with pytest.raises(ValueError, match="rotations have shape"):
-        tune(objective=Objective.match_example(), examples=_tiled(s.clip, 3))
+        tune(objective=Objective.match_example(), examples=tiled(s.clip, 3))
     with pytest.raises(ValueError, match="outside its bounds"):
         tune(bounds={"lean_max_deg": (30.0, 40.0)})
     with pytest.raises(ValueError, match="steps must be a positive integer"):

@@ -12,7 +12,8 @@ import sys
 import time
 
 from .data import load_default
-from .dataset import generate, load_dataset, read_generate_config
+from .dataset import generate, load_dataset
+from .io.generate_config import read_generate_config
 from .dynamics.physics import SimParams
 from .dynamics.transition import simulate
 from .io.bvh import load_bvh, save_bvh
@@ -23,7 +24,7 @@ from .motion import cycle
 from .respond import load_response, respond
 from .threat import threat_from_spec
 from .timeline import response_window_s
-from .tune import read_tune_config
+from .io.tune_config import read_tune_config
 from .tune import tune as tune_params
 from .viz.files import response_files, scenes_from_files
 from .viz.html import write_viewer

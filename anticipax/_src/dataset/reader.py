@@ -1,0 +1,170 @@
+"""Reading a finished dataset: its header and manifest, samples selected by column, shards read
+when asked for."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from ..io.archive import sha256_file
+from ..motion import Motion
+from .layout import CONTEXT, FORMAT, HEADER, MANIFEST, DatasetError, decode_context, shard_name
+
+
+class Dataset:
+    """A finished dataset (see :func:`load_dataset`): ``header`` (dict), ``indices`` (the samples
+    selected), ``rows`` (their manifest lines as dicts), ``columns`` (name to numpy array over the
+    selected samples: ``threat/radius_m``, ``drawn/azimuth_deg``, ``metrics/min_margin_m``,
+    ``timeline/active``, ``params/<sampled>``, ``solver/max_steps`` ...), and the per-sample
+    arrays of the shards through :meth:`arrays`, :meth:`sample` and :meth:`motion`."""
+
+    def __init__(self, path, header, rows, shards):
+        self.path, self.header, self.rows, self._shards = path, header, rows, shards
+        self.indices = np.asarray([r["index"] for r in rows], np.int64)
+        self.columns = _columns(rows)
+        self._context = None
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __repr__(self) -> str:
+        return f"Dataset({self.path!r}: {len(self)} of {self.header['n']} samples, {self.header['num_shards']} shards)"
+
+    @property
+    def character(self):
+        return self._load_context()[0]
+
+    @property
+    def clip(self):
+        """The clip the responses were made on (in the dataset's dtype)."""
+        return self._load_context()[1]
+
+    def _load_context(self):
+        if self._context is None:
+            with open(os.path.join(self.path, CONTEXT), "rb") as f:
+                self._context = decode_context(f.read())
+        return self._context
+
+    def arrays(self, name: str) -> np.ndarray:
+        """The shards' array ``name`` for the selected samples, stacked (read shard by shard)."""
+        spec = self.header["arrays"].get(name)
+        if spec is None:
+            raise KeyError(f"{self.path}: no array {name!r}; the shards hold {', '.join(self.header['arrays'])}")
+        out = np.empty((len(self),) + tuple(spec["shape"]), spec["dtype"])
+        shard_of = np.asarray([r["shard"] for r in self.rows], np.int64)
+        for k in np.unique(shard_of):
+            sel = np.flatnonzero(shard_of == k)
+            start = self._shards[int(k)]["samples"][0]
+            with np.load(os.path.join(self.path, shard_name(int(k))), allow_pickle=False) as z:
+                out[sel] = z[name][self.indices[sel] - start]
+        return out
+
+    def sample(self, i: int) -> dict:
+        """Every array of sample ``i`` (its index in the dataset, selected or not)."""
+        i = int(i)
+        if not 0 <= i < self.header["n"]:
+            raise IndexError(f"{self.path}: sample {i} is outside 0..{self.header['n'] - 1}")
+        k = i // self.header["shard_size"]
+        with np.load(os.path.join(self.path, shard_name(k)), allow_pickle=False) as z:
+            j = i - k * self.header["shard_size"]
+            return {name: z[name][j] for name in z.files}
+
+    def motion(self, i: int):
+        """Sample ``i``'s whole motion: the clip before the window, the response in it, and the
+        clip moved by the response's ground shift after it (as :func:`respond` returns it)."""
+        s = self.sample(i)
+        clip = self.clip
+        root = np.asarray(clip.root_positions).copy()
+        rot = np.asarray(clip.rotations).copy()
+        a, W = int(s["window_start"]), s["rotations"].shape[0]
+        root[a + W:] += s["root_shift_m"]
+        root[a:a + W], rot[a:a + W] = s["root_positions"], s["rotations"]
+        return Motion(root, rot, clip.frame_time_s, clip.translations, None)
+
+
+def _columns(rows) -> dict:
+    cols: dict = {}
+    if not rows:
+        return cols
+    for g, v in rows[0].items():
+        if isinstance(v, dict):
+            for f, x in v.items():
+                if not isinstance(x, list):
+                    cols[f"{g}/{f}"] = np.asarray([r[g][f] for r in rows])
+        elif g != "shard":
+            cols[g] = np.asarray([r[g] for r in rows])
+    return cols
+
+
+def _matches(rows, where) -> list:
+    if where is None:
+        return rows
+    if callable(where):
+        cols = _columns(rows)
+        keep = np.asarray(where(cols), bool)
+        if keep.shape != (len(rows),):
+            raise ValueError(f"load_dataset: where(columns) must give one bool per sample ({len(rows)}); "
+                             f"got shape {keep.shape}")
+        return [r for r, k in zip(rows, keep) if k]
+    if not isinstance(where, dict):
+        raise TypeError("load_dataset: where is a dict of column to value or (lo, hi), or a function of the columns")
+    cols = _columns(rows)
+    keep = np.ones(len(rows), bool)
+    for name, cond in where.items():
+        if name not in cols:
+            raise KeyError(f"load_dataset: no column {name!r}; columns: {', '.join(sorted(cols))}")
+        c = cols[name]
+        if isinstance(cond, (tuple, list)) and len(cond) == 2:
+            lo, hi = cond
+            keep &= (c >= lo if lo is not None else True) & (c <= hi if hi is not None else True)
+        else:
+            keep &= c == cond
+    return [r for r, k in zip(rows, keep) if k]
+
+
+def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
+    """Read a finished dataset (its header and manifest; shards are read when asked for).
+
+    ``where`` selects samples: a dict of column to a value (``{"timeline/active": True}``) or an
+    inclusive range ``(lo, hi)`` (None for open: ``{"metrics/min_margin_m": (0.0, None)}``), or a
+    function of the columns (dict of numpy arrays) returning one bool per sample. ``verify``
+    checks every shard against its checksum first."""
+    path = os.fspath(path)
+    hpath = os.path.join(path, HEADER)
+    if not os.path.isdir(path):
+        raise DatasetError(f"{path}: no such folder")
+    try:
+        with open(hpath) as f:
+            header = json.load(f)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: not a dataset (no {HEADER})") from None
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{hpath}: not valid JSON ({e})") from None
+    if header.get("format") != FORMAT:
+        raise DatasetError(f"{hpath}: format {header.get('format')!r}, expected {FORMAT!r}")
+    mpath = os.path.join(path, MANIFEST)
+    if not os.path.exists(mpath):
+        done = sum(os.path.exists(os.path.join(path, f"shard-{k:05d}.sha256")) for k in range(header["num_shards"]))
+        raise DatasetError(f"{path}: not finished ({done} of {header['num_shards']} shards, no {MANIFEST}); run the "
+                           f"same generate command again to finish it")
+    shards, rows = {}, []
+    with open(mpath) as f:
+        for lineno, line in enumerate(f, 1):
+            try:
+                doc = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise DatasetError(f"{mpath}: line {lineno} is not JSON ({e.msg})") from None
+            if "file" in doc:
+                shards[doc["shard"]] = doc
+            else:
+                rows.append(doc)
+    if len(rows) != header["n"] or len(shards) != header["num_shards"]:
+        raise DatasetError(f"{mpath}: {len(rows)} samples and {len(shards)} shards listed; the header says "
+                           f"{header['n']} and {header['num_shards']}")
+    if verify:
+        for k, doc in sorted(shards.items()):
+            if sha256_file(os.path.join(path, doc["file"])) != doc["sha256"]:
+                raise DatasetError(f"{os.path.join(path, doc['file'])}: checksum mismatch (corrupt)")
+    return Dataset(path, header, _matches(rows, where), shards)

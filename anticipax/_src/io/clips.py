@@ -1,0 +1,56 @@
+"""The ``[clip]`` table of a configuration file (generation, tuning): an embedded clip or a BVH
+file with its rig, read and checked, and loaded."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from ..data import load_default
+from ..motion import cycle
+from .bvh import load_bvh
+from .config import ConfigError, Table
+
+
+def read_clip_table(top: Table, path: str) -> dict:
+    """A configuration's ``[clip]`` table (``name`` of an embedded clip or ``bvh``, with ``rig``,
+    ``body_mass_kg``, ``duration_s``; paths relative to the file), checked; see :func:`load_clip`."""
+    c = top.table("clip")
+    name, bvh = c.string("name"), c.string("bvh")
+    if name and bvh:
+        raise ConfigError(f"{c.where}: give name (an embedded clip) or bvh (a file), not both")
+    base = os.path.dirname(os.path.abspath(path))
+    rel = lambda p: p if p is None or os.path.isabs(p) else os.path.join(base, p)
+    clip = {"name": name or "walk", "bvh": rel(bvh), "rig": rel(c.string("rig")),
+            "body_mass_kg": c.number("body_mass_kg", 70.0, above=0.0),
+            "duration_s": c.number("duration_s", None, above=0.0) if c.has("duration_s") else None}
+    if clip["bvh"] and not os.path.exists(clip["bvh"]):
+        raise ConfigError(f"{c.where} bvh: no such file {clip['bvh']}")
+    c.finish()
+    return clip
+
+
+def load_clip(clip: dict, path: str, need_s: float):
+    """``(character, motion)`` of a ``[clip]`` table (:func:`read_clip_table`): the BVH file, or the
+    embedded clip repeated to ``need_s`` seconds (or to ``duration_s``)."""
+    c = clip
+    if c.get("bvh"):
+        rig = None
+        if c.get("rig"):
+            try:
+                with open(c["rig"]) as f:
+                    rig = json.load(f)
+            except (OSError, json.JSONDecodeError) as e:
+                raise ConfigError(f"{path} [clip] rig: cannot read {c['rig']}: {e}") from None
+        character, motion = load_bvh(c["bvh"], rig=rig, body_mass_kg=c["body_mass_kg"])
+    else:
+        try:
+            character, motion = load_default(c["name"])
+        except ValueError as e:
+            raise ConfigError(f"{path} [clip] name: {e}") from None
+        c_need = c.get("duration_s") or need_s
+        if motion.duration_s < c_need:
+            motion = cycle(motion, c_need)
+    if c.get("duration_s") and c.get("bvh"):
+        motion = cycle(motion, c["duration_s"])
+    return character, motion

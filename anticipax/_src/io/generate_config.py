@@ -1,0 +1,54 @@
+"""Generation configuration files (TOML or JSON): the sampler, the clip and the run."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+from .clips import load_clip, read_clip_table
+from .config import ConfigError, Table, read_config
+from ..sampler import Sampler
+from ..dataset.program import DEFAULT_LANES
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+    """A generation configuration file: the sampler, the clip (``[clip]``: ``name`` of an
+    embedded humanoid3d clip or ``bvh`` path relative to the file, with ``rig``, ``body_mass_kg``,
+    ``duration_s``) and the run (``n``, ``shard_size``, ``chunk_size``, ``lanes``, ``startle``,
+    ``window_s``)."""
+
+    path: str
+    sampler: Sampler
+    clip: dict
+    n: int | None
+    shard_size: int
+    chunk_size: int | None
+    lanes: int
+    startle: bool
+    window_s: float | None
+
+    def load_clip(self):
+        """``(character, clip)``: the embedded clip repeated to cover the latest appearance and
+        the window (or to ``duration_s``), or the BVH file."""
+        return load_clip(self.clip, self.path, self.sampler.appear_s[1] + (self.window_s or self.sampler.window_s()) + 0.5)
+
+
+def read_generate_config(path) -> GenerateConfig:
+    """Read a generation configuration (TOML or JSON; see :class:`GenerateConfig` and
+    :mod:`anticipax.sampler`). Every error names the file, the table and the key."""
+    path = os.fspath(path)
+    doc = read_config(path)
+    sampler = Sampler.from_dict(doc, path)
+    top = Table(doc, path, allowed=("seed", "threat", "params"))
+    n = top.number("n", None, minimum=1, integer=True) if top.has("n") else None
+    shard_size = top.number("shard_size", 1024, minimum=1, integer=True)
+    lanes = top.number("lanes", DEFAULT_LANES, minimum=1, integer=True)
+    chunk = top.number("chunk_size", None, minimum=1, integer=True) if top.has("chunk_size") else None
+    startle = top.boolean("startle", True)
+    window_s = top.number("window_s", None, above=0.0) if top.has("window_s") else None
+    clip = read_clip_table(top, path)
+    top.finish()
+    if shard_size % lanes:
+        raise ConfigError(f"{path} shard_size: expected a multiple of lanes ({lanes}); got {shard_size}")
+    return GenerateConfig(path, sampler, clip, n, shard_size, chunk, lanes, startle, window_s)
