@@ -35,7 +35,14 @@ def _default_character() -> Character:
 
 
 def load_default(clip: str = "walk") -> tuple[Character, Motion]:
-    """The DeepMimic humanoid3d character (45 kg) and one of its clips (default ``walk``)."""
+    """The DeepMimic humanoid3d character (45 kg) and one of its clips (default ``walk``).
+
+    Arguments:
+        clip: the name of an embedded humanoid3d clip (:func:`~anticipax.default_clips` lists them).
+
+    Returns:
+        ``(character, motion)``: the DeepMimic humanoid3d character and the clip.
+    """
     clips = default_clips()
     if clip not in clips:
         raise ValueError(f"no humanoid3d clip named {clip!r}; pybullet_data has {', '.join(clips)}")

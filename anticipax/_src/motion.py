@@ -115,6 +115,13 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
     evenly over the cycle, so repeats join without a jump. Each repeat starts where the last one
     ended on the ground (the root's horizontal displacement over a cycle accumulates; the height
     and the heading do not drift). Numpy, at the edge; the result has no Euler reference.
+
+    Arguments:
+        motion: the clip to repeat.
+        duration_s: the length wanted, in seconds.
+
+    Returns:
+        A :class:`Motion` of at least ``duration_s`` seconds.
     """
     duration_s = float(duration_s)
     if not (np.isfinite(duration_s) and duration_s >= 0):

@@ -101,7 +101,15 @@ class Response(eqx.Module):
 
 def load_response(path, *, with_context: bool = False):
     """Read a response written by :meth:`Response.save`. With ``with_context``, return
-    ``(response, character, clip)``, each of the last two None where the archive has none."""
+    ``(response, character, clip)``, each of the last two None where the archive has none.
+
+    Arguments:
+        path: the ``.npz`` archive.
+        with_context: also return the character and the clip stored with it.
+
+    Returns:
+        The :class:`Response`, or ``(response, character, clip)`` with ``with_context``.
+    """
     response = load_tree(path, kind="response")
     if not with_context:
         return response
@@ -445,6 +453,20 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     response)``), which returns a :class:`~anticipax.dynamics.SimulatedResponse`.
 
     Inside another traced program (a loss, a ``vmap``) the call is traced inline with the rest.
+
+    Arguments:
+        character: the :class:`~anticipax.Character` (skeleton, rig, body, limits).
+        motion: the clip it plays, a :class:`~anticipax.Motion` of ``T`` frames.
+        threat: one :class:`~anticipax.Threat` (``jax.vmap`` for a batch).
+        params: the rules' settings, :class:`~anticipax.RuleParams` (default ``RuleParams()``).
+        startle: include the startle pose (when there is time for it).
+        window_s: the response window in seconds (static); needed when ``params`` are traced.
+        solver: the per-frame balance search: ``"broyden"``, ``"gauss-newton"`` or ``"bfgs"``.
+        max_steps: the most steps of each frame's balance search.
+
+    Returns:
+        A :class:`Response`: ``motion`` (the whole clip with the response in it), the timeline, the
+        key poses, the planted feet, per-frame COM, support and margin, and the metrics.
     """
     W = window_frames(motion, params, window_s)
     if solver not in ("gauss-newton", "broyden", "bfgs"):

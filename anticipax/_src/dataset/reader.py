@@ -130,7 +130,16 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
     ``where`` selects samples: a dict of column to a value (``{"timeline/active": True}``) or an
     inclusive range ``(lo, hi)`` (None for open: ``{"metrics/min_margin_m": (0.0, None)}``), or a
     function of the columns (dict of numpy arrays) returning one bool per sample. ``verify``
-    checks every shard against its checksum first."""
+    checks every shard against its checksum first.
+
+    Arguments:
+        path: the dataset's folder.
+        where: a dict of column to value or ``(lo, hi)``, or a function of the columns.
+        verify: check every shard against its checksum first.
+
+    Returns:
+        A :class:`Dataset` of the selected samples.
+    """
     path = os.fspath(path)
     hpath = os.path.join(path, HEADER)
     if not os.path.isdir(path):

@@ -106,7 +106,23 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
     over to the clip ``window_s`` after it, over ``blend_s``. ``model`` defaults to
     :func:`~anticipax.dynamics.make_model` of the character (built from concrete numbers, before
     the compiled program). Compiled on its own: the character, clip, response, parameters and
-    model are arguments."""
+    model are arguments.
+
+    Arguments:
+        character: the character the response was made for.
+        clip: the clip the response was made on.
+        response: the kinematic :class:`~anticipax.Response` (:func:`~anticipax.respond`).
+        sim_params: the integrator's settings, :class:`~anticipax.dynamics.SimParams`.
+        model: the articulated-body model (default: built from the character).
+        lead_s: seconds simulated before contact.
+        window_s: seconds simulated after contact before the hand-over to the clip.
+        blend_s: seconds of the blend back to the clip.
+
+    Returns:
+        A :class:`~anticipax.dynamics.SimulatedResponse`: ``motion`` (the whole motion: clip,
+        anticipation, impact, recovery, blend, clip), ``kinematic`` (the response it started from),
+        the impact's time, impulse and the ball's path.
+    """
     for name, v in (("lead_s", lead_s), ("window_s", window_s), ("blend_s", blend_s)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"simulate: {name} must be a positive number of seconds; got {v!r}")

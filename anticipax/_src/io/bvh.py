@@ -387,6 +387,22 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
     bvhio read them), ``"add"`` (added to it, as some exporters write root motion), or ``"auto"``:
     for a root with a non-zero OFFSET, whichever reading puts the feet on the ground.
     See the module docstring for ``scale`` and ``up``.
+
+    Arguments:
+        path: the BVH file.
+        scale: metres per file unit, or ``"auto"`` (decided by the rest pose's extent).
+        up: the file's up axis (``"y"``, ``"z"``, ...) or ``"auto"``.
+        rig: a role mapping (``{"pelvis": "Hips", ...}``) over the detected rig, or None.
+        body_mass_kg: the body's mass, spread over the segments by de Leva's table.
+        reference_frame: the frame (or ``"rest"``) whose pose defines the body's segments.
+        position_channels: how non-root position channels combine with the offsets (``"auto"``).
+        max_joints: refuse files with more joints.
+        max_depth: refuse hierarchies nested deeper.
+        max_frames: refuse files with more frames.
+
+    Returns:
+        ``(character, motion)``: the :class:`~anticipax.Character` (metres, Y up) and its
+        :class:`~anticipax.Motion`.
     """
     path = os.fspath(path)
     data = read_bvh_data(path, max_joints, max_depth, max_frames)
@@ -549,6 +565,17 @@ def save_bvh(path: str | os.PathLike, character: Character, motion: Motion, prec
     By default in the units and up axis of the file the character came from (``scale_m`` metres
     per unit and ``up`` override), with ``precision`` decimals. The file is written to a temporary
     name and renamed, so a failed write never leaves half a file.
+
+    Arguments:
+        path: the file to write (replaced atomically).
+        character: the character the motion belongs to (its skeleton, channels and file units).
+        motion: the :class:`~anticipax.Motion` to write.
+        precision: decimals of every number.
+        scale_m: metres per file unit (default: the unit the character was read in).
+        up: the file's up axis (default: the axis it was read with).
+
+    Returns:
+        None.
     """
     path = os.fspath(path)
     text = bvh_text(character, motion, precision, scale_m, up)
