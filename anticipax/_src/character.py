@@ -6,7 +6,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
-from .body import Body, body_from_de_leva
+from .body import Body, Reference, body_from_de_leva
 from .limits import JointLimits, anatomical_limits
 from .rig import Rig, detect_rig
 from .skeleton import Skeleton
@@ -100,7 +100,9 @@ def make_character(skeleton: Skeleton, rig: Rig | dict | None = None, body: Body
     (measured in ``reference``, a :class:`~anticipax.body.Reference` pose) and anatomical limits
     where the caller gives none."""
     if not isinstance(rig, Rig):
-        rig = detect_rig(skeleton.names, skeleton.parents, mapping=rig)
+        pose = reference if reference is not None else Reference(skeleton)
+        rig = detect_rig(skeleton.names, skeleton.parents, mapping=rig, positions=pose.p,
+                         end_site_parents=skeleton.end_site_parents, end_positions=pose.e)
     if body is None:
         body = body_from_de_leva(skeleton, rig, body_mass_kg, reference)
     if limits is None:

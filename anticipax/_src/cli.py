@@ -7,18 +7,22 @@ with status 2; nothing prints a traceback unless ``ANTICIPAX_DEBUG=1``.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
+
+import numpy as np
 
 from .data import load_default
 from .dataset import generate, load_dataset
 from .io.generate_config import read_generate_config
 from .dynamics.physics import SimParams
 from .dynamics.transition import simulate
+from .io.archive import write_bytes
 from .io.bvh import load_bvh, save_bvh
 from .io.params import load_params
-from .kinematics import com, com_ground, signed_distance_to_support, support_polygon
+from .kinematics import com, com_ground, fk, signed_distance_to_support, support_polygon
 from .metrics import summary
 from .motion import cycle
 from .respond import load_response, respond
@@ -28,7 +32,7 @@ from .io.tune_config import read_tune_config
 from .tune import tune as tune_params
 from .viz.files import response_files, scenes_from_files
 from .viz.html import write_viewer
-from .viz.plots import metrics_plot, plot_response, tuning_plot
+from .viz.plots import metrics_plot, plot_response, rig_plot, tuning_plot
 
 
 def _enable_compilation_cache() -> None:
@@ -48,21 +52,11 @@ def _enable_compilation_cache() -> None:
 
 
 def _load(motion: str | None, clip: str, rig_json: str | None, mass: float):
-    import json
-
-
     if motion is None:
         return load_default(clip)
     if not os.path.exists(motion):
         raise FileNotFoundError(f"{motion}: no such file")
-    rig = None
-    if rig_json:
-        try:
-            with open(rig_json) as f:
-                rig = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"{rig_json}: cannot read the rig mapping: {e}") from None
-    return load_bvh(motion, rig=rig, body_mass_kg=mass)
+    return load_bvh(motion, rig=rig_json, body_mass_kg=mass)
 
 
 def _summary(character, motion) -> str:
@@ -434,6 +428,31 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_rig(args) -> int:
+    character, motion = _load(args.motion, "walk", args.rig, args.mass)
+    names, rig = character.skeleton.names, character.rig
+    how = {"structure": "from the skeleton's structure (no naming family matched)",
+           "custom": "from the rig file"}.get(rig.family, f"from the names ({rig.family} naming)")
+    print(f"{args.motion}: {character.num_joints} joints; roles {how}")
+    roles = rig.as_dict(names)
+    width = max(len(r) for r in roles)
+    for role, v in roles.items():
+        shown = " > ".join(v) if isinstance(v, tuple) else ("-" if v is None else v)
+        print(f"  {role:<{width}}  {shown}")
+    used = {j for v in rig.as_index_dict().values() for j in (v if isinstance(v, tuple) else (v,)) if j >= 0}
+    print(f"  ({character.num_joints - len(used)} joints have no role: helpers, twist bones, fingers, face)")
+    png = args.png or os.path.splitext(os.path.basename(args.motion))[0] + "_rig.png"
+    frame = min(max(int(args.frame), 0), motion.num_frames - 1)
+    positions = np.asarray(fk(character, motion))[frame]
+    written = [rig_plot(character, positions, png, title=f"{os.path.basename(args.motion)}, frame {frame}: roles "
+                        f"{how}")]
+    if args.write:
+        write_bytes(args.write, (json.dumps(rig.as_mapping(names), indent=1) + "\n").encode())
+        written.append(args.write)
+    print("wrote " + ", ".join(written))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="anticipax", description="Motion-captured characters that anticipate impacts.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -498,6 +517,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, help="at most this many steps (default: steps in the file)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_tune)
+
+    rg = sub.add_parser("rig", help="the roles resolved for a BVH file's joints, with a picture; --write a rig file "
+                                     "to edit")
+    rg.add_argument("motion", help="a BVH file")
+    rg.add_argument("--rig", help="a rig file (JSON of role to joint name) to apply instead of resolving")
+    rg.add_argument("--write", help="write the roles as a rig file (JSON) to edit and pass back with --rig")
+    rg.add_argument("--png", help="the picture (default: FILE_rig.png in the current folder)")
+    rg.add_argument("--frame", type=int, default=0, help="the frame to draw (default 0)")
+    rg.add_argument("--mass", type=float, default=70.0, help="body mass in kg (default 70)")
+    rg.set_defaults(func=cmd_rig)
 
     i = sub.add_parser("info", help="summarise a BVH file: rig roles, masses, COM and balance")
     i.add_argument("motion", help="a BVH file")

@@ -22,6 +22,7 @@ Bad input raises :class:`BVHError` naming the file and line; size limits (``max_
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass, field
 
@@ -34,7 +35,7 @@ from ..rig import RigError, detect_rig
 from ..motion import Motion
 from ..skeleton import POSITION_CHANNELS, ROTATION_CHANNELS, make_skeleton
 
-__all__ = ["BVHError", "BVHData", "read_bvh_data", "load_bvh", "save_bvh", "bvh_text"]
+__all__ = ["read_rig_mapping", "BVHError", "BVHData", "read_bvh_data", "load_bvh", "save_bvh", "bvh_text"]
 
 KNOWN_CHANNELS = POSITION_CHANNELS + ROTATION_CHANNELS
 
@@ -97,6 +98,17 @@ class _Lines:
             self.pending = [(t, self.lineno) for t in toks]
         return self.pending.pop(0)
 
+    def name(self, expected: str) -> tuple[str, int]:
+        """A joint name: the rest of its line up to a ``{`` (names may hold spaces, as 3ds Max
+        writes them; runs of blanks read as one space)."""
+        tok, ln = self.token(expected)
+        if tok in ("{", "}"):
+            return tok, ln
+        parts = [tok]
+        while self.pending and self.pending[0][1] == ln and self.pending[0][0] not in ("{", "}"):
+            parts.append(self.pending.pop(0)[0])
+        return " ".join(parts), ln
+
     def number(self, what: str) -> float:
         tok, ln = self.token(what)
         try:
@@ -143,7 +155,7 @@ def _parse(f, path, max_joints, max_depth, max_frames) -> BVHData:
         return ln
 
     def start_joint(kind: str, ln: int):
-        name, nln = L.token(f"a name after {kind}")
+        name, nln = L.name(f"a name after {kind}")
         if name in ("{", "}"):
             raise BVHError(path, nln, f"{kind} without a name")
         if name in first_line:
@@ -374,7 +386,30 @@ def _ground_error(skeleton, rig, root, trans, rot) -> float:
     return float(abs(np.median(lows)))
 
 
-def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "auto", rig: dict | None = None,
+def read_rig_mapping(path: str | os.PathLike) -> dict:
+    """A rig file: JSON of role to joint name (``spine`` a list), as ``anticipax rig --write``
+    writes it. Errors name the file and what is wrong."""
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the rig file: {e.strerror or e}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise ValueError(f"{path}: not a JSON rig file ({e})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: a rig file is a JSON object of role to joint name; got {type(doc).__name__}")
+    for role, v in doc.items():
+        ok = isinstance(v, str) or v is None or (role == "spine" and isinstance(v, list)
+                                                 and all(isinstance(x, str) for x in v))
+        if not ok:
+            raise ValueError(f"{path}: role {role!r} must name a joint (a string{', or a list for spine' if role == 'spine' else ''}); "
+                             f"got {v!r}")
+    return doc
+
+
+def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "auto",
+             rig: dict | str | os.PathLike | None = None,
              body_mass_kg: float = 70.0, reference_frame: int | str = 0, position_channels: str = "auto",
              max_joints: int = 4096, max_depth: int = 256, max_frames: int = 2_000_000) -> tuple[Character, Motion]:
     """Read a BVH file as ``(Character, Motion)`` in metres, Y up.
@@ -392,7 +427,8 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
         path: the BVH file.
         scale: metres per file unit, or ``"auto"`` (decided by the rest pose's extent).
         up: the file's up axis (``"y"``, ``"z"``, ...) or ``"auto"``.
-        rig: a role mapping (``{"pelvis": "Hips", ...}``) over the detected rig, or None.
+        rig: a role mapping (``{"pelvis": "Hips", ...}``) or the path of a rig file
+            (:func:`read_rig_mapping`), or None to resolve the roles from the names or the structure.
         body_mass_kg: the body's mass, spread over the segments by de Leva's table.
         reference_frame: the frame (or ``"rest"``) whose pose defines the body's segments.
         position_channels: how non-root position channels combine with the offsets (``"auto"``).
@@ -405,6 +441,8 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
         :class:`~anticipax.Motion`.
     """
     path = os.fspath(path)
+    if isinstance(rig, (str, os.PathLike)):
+        rig = read_rig_mapping(rig)
     data = read_bvh_data(path, max_joints, max_depth, max_frames)
     if isinstance(scale, str):
         if scale != "auto":
@@ -424,13 +462,21 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
         data.names, data.parents, np.asarray(data.offsets, np.float64).reshape(J, 3) * scale, data.channels,
         joint_types, data.end_site_parents, np.asarray(data.end_offsets, np.float64).reshape(-1, 3) * scale,
     )
-    try:
-        rig_ = detect_rig(skel.names, skel.parents, mapping=rig)
-    except RigError as e:
-        raise BVHError(path, None, str(e)) from None
     if position_channels not in ("auto", "replace", "add"):
         raise ValueError(f"position_channels must be 'auto', 'replace' or 'add', got {position_channels!r}")
     root, trans, rot, ref = _channel_arrays(data, scale, add=position_channels == "add")
+    # the pose the roles are read from when no naming family fits: the reference frame (rest
+    # poses of many exports are not standing poses), in the file's axes
+    if reference_frame == "rest" or T == 0:
+        _, pose_p, pose_e = skel.world_np()
+    else:
+        i = int(reference_frame)
+        _, pose_p, pose_e = skel.world_np(rot[i], root[i], None if trans is None else trans[i])
+    try:
+        rig_ = detect_rig(skel.names, skel.parents, mapping=rig, positions=pose_p,
+                          end_site_parents=skel.end_site_parents, end_positions=pose_e)
+    except RigError as e:
+        raise BVHError(path, None, str(e)) from None
     if position_channels == "auto" and np.linalg.norm(np.asarray(data.offsets[0])) * scale > 0.05 and T:
         # Some exporters write root motion relative to the OFFSET. Take the reading that puts the
         # feet on the ground (nearest to the lowest point of the reference frame's sole).

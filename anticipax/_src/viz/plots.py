@@ -254,3 +254,61 @@ def tuning_plot(result, path, title: str | None = None) -> str:
     for a in (ax1, ax2):
         a.grid(alpha=0.3)
     return _save(fig, path)
+
+
+#: Role groups of the rig picture and their colours: left limbs, right limbs, the trunk and head.
+ROLE_COLOURS = {"left": "#2f6fd0", "right": "#d62728", "trunk": "#2ca02c"}
+
+
+def rig_plot(character, positions, path, title: str = "") -> str:
+    """The skeleton in one pose (``positions (J, 3)``, metres, Y up) from the front and from the
+    side, every joint of a role marked in its side's colour and labelled with its role, the joints
+    of no role (helpers, twist bones, fingers) in grey: how a rig was resolved, to check by eye."""
+    p = np.asarray(positions, np.float64)
+    rig, skel = character.rig, character.skeleton
+    roles = rig.as_index_dict()
+    colour = {}
+    for role, j in roles.items():
+        for k in (j if isinstance(j, tuple) else (j,)):
+            if k >= 0:
+                colour[k] = ROLE_COLOURS["left" if role.startswith("left_") else "right" if role.startswith("right_")
+                                         else "trunk"]
+    label = {}
+    for role, j in roles.items():
+        if isinstance(j, tuple):
+            for n, k in enumerate(j):
+                label.setdefault(k, f"spine {n}")
+        elif j >= 0:
+            label[j] = f"{label[j]}, {role}" if j in label else role
+    # the character's own axes: left from its right hip to its left hip, forward = left x up
+    lr = p[rig.thighs[0]] - p[rig.thighs[1]]
+    lr[1] = 0.0
+    lr = lr / (np.linalg.norm(lr) or 1.0)
+    fwd = np.cross(lr, np.array([0.0, 1.0, 0.0]))
+    fig = _figure(8.0, 5.2)
+    # joints above the pelvis in the tree (a root at the floor) are helpers: not drawn
+    above, j = set(), skel.parents[rig.pelvis]
+    while j >= 0:
+        above.add(j)
+        j = skel.parents[j]
+    floor = float(np.delete(p, sorted(above), axis=0)[:, 1].min())
+    for n, (h_axis, name) in enumerate(((lr, "front (the character's left on the right)"), (fwd, "side (facing right)"))):
+        ax = fig.add_subplot(1, 2, n + 1)
+        for j in range(1, skel.num_joints):
+            if skel.parents[j] in above:
+                continue
+            a, b = p[skel.parents[j]], p[j]
+            ax.plot([a @ h_axis, b @ h_axis], [a[1] - floor, b[1] - floor], color=colour.get(j, "#bbbbbb"),
+                    lw=2.0 if j in colour else 0.8, solid_capstyle="round")
+        for j in sorted(set(range(skel.num_joints)) - above):
+            ax.plot(p[j] @ h_axis, p[j, 1] - floor, "o", ms=3.5 if j in colour else 1.5, color=colour.get(j, "#bbbbbb"))
+        if n == 0:
+            for j, text in label.items():
+                ax.annotate(text, (p[j] @ h_axis, p[j, 1] - floor), xytext=(4, 2), textcoords="offset points",
+                            fontsize=6, color=colour.get(j, "#333"))
+        ax.axhline(0.0, color="#999", lw=0.8)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        ax.set_title(name, fontsize=8)
+    fig.suptitle(title or f"{character.summary().splitlines()[0]}: roles ({rig.family})", fontsize=9)
+    return _save(fig, path)
