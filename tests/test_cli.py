@@ -2,6 +2,7 @@
 process through ``main``, one of them in a subprocess too)."""
 
 import json
+import time
 
 import numpy as np
 
@@ -102,3 +103,24 @@ def test_errors_are_one_line_and_exit_2(tmp_path, cli):
         assert rc == 2, (args, out, err)
         assert "Traceback" not in err and words in err, err
         assert len(err.strip().splitlines()) == 1
+
+
+def test_outputs_are_checked_before_the_work(tmp_path):
+    """An --out that is a file, or cannot be created, stops the command at once (no computing)."""
+    (tmp_path / "afile").write_text("x")
+    for args, words in ((("respond", "--out", tmp_path / "afile"), "exists and is not a folder"),
+                        (("demo", "--out", tmp_path / "afile" / "sub"), "cannot create the folder"),
+                        (("generate", "--n", "4", "--out", tmp_path / "afile"), "exists and is not a folder"),
+                        (("view", str(tmp_path / "afile"), "--html", tmp_path), "is a folder")):
+        t0 = time.perf_counter()
+        r = run(*args, cwd=tmp_path)
+        assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert time.perf_counter() - t0 < 60  # the import, not a compile
+
+
+def test_generate_without_a_config_uses_the_embedded_default(tmp_path):
+    r = run("generate", "--n", "16", "--seed", "5", "--out", tmp_path / "d", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "no --config: using the embedded default" in r.stderr
+    ds = ax.load_dataset(tmp_path / "d", verify=True)
+    assert len(ds) == 16 and ds.header["sampler"]["seed"] == 5 and abs(ds.header["clip"]["fps"] - 30.0) < 0.01

@@ -16,7 +16,7 @@ import numpy as np
 
 from .data import load_default
 from .dataset import generate, load_dataset
-from .io.generate_config import read_generate_config
+from .io.generate_config import DEFAULT_CONFIG_DOC, read_generate_config
 from .dynamics.physics import SimParams
 from .dynamics.transition import simulate
 from .io.archive import write_bytes
@@ -253,8 +253,34 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
     return [bvh, js]
 
 
-def cmd_demo(args) -> int:
+def _output_dir(path: str, flag: str) -> str:
+    """An output folder checked before any work: not a file, created if missing, writable."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{flag} {path}: exists and is not a folder; give a folder for the outputs")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: cannot create the folder ({e.strerror or e})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: the folder is not writable")
+    return path
 
+
+def _output_file(path: str, flag: str) -> str:
+    """An output file checked before any work: not a folder, in a folder that exists and is
+    writable (the file itself is written atomically, replacing any old one)."""
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path}: is a folder; give a file name")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise ValueError(f"{flag} {path}: no folder {parent}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: the folder {parent} is not writable")
+    return path
+
+
+def cmd_demo(args) -> int:
+    _output_dir(args.out, "--out")
     t0 = time.perf_counter()
     character, motion = _load(args.motion, args.clip, None, 70.0)
     print(_summary(character, motion))
@@ -298,6 +324,8 @@ def cmd_view(args) -> int:
         raise ValueError(f"--first must be >= 0 and --limit >= 1 (got {args.first} and {args.limit})")
     if not (math.isfinite(args.time) and args.time >= 0):
         raise ValueError(f"--time must be a finite number of seconds >= 0 (got {args.time})")
+    if args.html:
+        _output_file(args.html, "--html")
     files = response_files(args.responses)
     chosen = files[args.first:args.first + args.limit]
     if not chosen:
@@ -320,7 +348,8 @@ def cmd_view(args) -> int:
 
 
 def cmd_plot(args) -> int:
-
+    if args.out:
+        _output_dir(args.out, "--out")
     target = args.responses
     if os.path.isdir(target):
 
@@ -342,9 +371,7 @@ def cmd_plot(args) -> int:
 
 
 def cmd_respond(args) -> int:
-    import json
-
-
+    _output_dir(args.out, "--out")
     character, motion = _load(args.motion, args.clip, args.rig, args.body_mass)
     params = None
     if args.params:
@@ -382,10 +409,13 @@ def cmd_respond(args) -> int:
 
 def cmd_generate(args) -> int:
 
-    cfg = read_generate_config(args.config)
+    _output_dir(args.out, "--out")  # a dataset is a folder (an unfinished one is resumed)
+    cfg = read_generate_config(args.config, seed=args.seed)
+    if args.config is None:
+        print(f"anticipax generate: no --config: using {DEFAULT_CONFIG_DOC}", file=sys.stderr)
     n = args.n if args.n is not None else cfg.n
     if n is None:
-        raise ValueError(f"{args.config}: no n: give --n or n = ... in the file")
+        raise ValueError(f"{args.config or 'the default configuration'}: no n: give --n or n = ... in the file")
     if n < 1:
         raise ValueError(f"--n must be at least 1 (got {n})")
     character, motion = cfg.load_clip()
@@ -399,7 +429,7 @@ def cmd_generate(args) -> int:
 
 
 def cmd_tune(args) -> int:
-
+    _output_dir(args.out, "--out")
     cfg = read_tune_config(args.config)
     character, clip, threats, examples, holdout, holdout_examples = cfg.load()
     options = dict(cfg.options)
@@ -429,6 +459,10 @@ def cmd_info(args) -> int:
 
 
 def cmd_rig(args) -> int:
+    png = args.png or os.path.splitext(os.path.basename(args.motion))[0] + "_rig.png"
+    _output_file(png, "--png")
+    if args.write:
+        _output_file(args.write, "--write")
     character, motion = _load(args.motion, "walk", args.rig, args.mass)
     names, rig = character.skeleton.names, character.rig
     how = {"structure": "from the skeleton's structure (no naming family matched)",
@@ -441,7 +475,6 @@ def cmd_rig(args) -> int:
         print(f"  {role:<{width}}  {shown}")
     used = {j for v in rig.as_index_dict().values() for j in (v if isinstance(v, tuple) else (v,)) if j >= 0}
     print(f"  ({character.num_joints - len(used)} joints have no role: helpers, twist bones, fingers, face)")
-    png = args.png or os.path.splitext(os.path.basename(args.motion))[0] + "_rig.png"
     frame = min(max(int(args.frame), 0), motion.num_frames - 1)
     positions = np.asarray(fk(character, motion))[frame]
     written = [rig_plot(character, positions, png, title=f"{os.path.basename(args.motion)}, frame {frame}: roles "
@@ -484,9 +517,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
     r.set_defaults(func=cmd_respond)
     g = sub.add_parser("generate", help="a dataset of responses to sampled threats (sharded, resumable)")
-    g.add_argument("--config", required=True, help="TOML or JSON file: seed, [threat], [params], [clip], n, shard_size, "
-                                                   "lanes, chunk_size, startle (see the README)")
+    g.add_argument("--config", help="TOML or JSON file: seed, [threat], [params], [clip], n, shard_size, lanes, "
+                                    "chunk_size, startle (default: the embedded humanoid3d walk and default sampler; "
+                                    "see docs/guide/datasets.md)")
     g.add_argument("--n", type=int, help="number of responses (default: n in the file)")
+    g.add_argument("--seed", type=int, help="the sampler's seed (default: seed in the file, else 0)")
     g.add_argument("--out", required=True, help="dataset folder (created; an unfinished one is resumed)")
     g.add_argument("--shards", help="i:j: only shards i to j-1 (split a run over a scheduler's array job)")
     g.add_argument("--backend", choices=("local", "ray"), default="local", help="local devices (default) or Ray tasks")

@@ -5,8 +5,12 @@ package (every stage reads it; it reads nothing).
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = ["RuleParams"]
@@ -71,3 +75,34 @@ class RuleParams(eqx.Module):
     return_s: Float[Array, ""] = eqx.field(default=0.6, converter=_as_float)
     startle_min_gap_s: Float[Array, ""] = eqx.field(default=0.1, converter=_as_float)
     step_height_m: Float[Array, ""] = eqx.field(default=0.06, converter=_as_float)
+
+    @classmethod
+    def stack(cls, params) -> "RuleParams":
+        """One batch ``(B,)`` of a list of parameter sets, for ``jax.vmap`` (then pass
+        ``window_s`` to :func:`~anticipax.respond`, as the parameters are traced)."""
+        params = list(params)
+        if not params or not all(isinstance(p, RuleParams) for p in params):
+            raise ValueError("RuleParams.stack: expected a non-empty list of RuleParams")
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *params)
+
+    @classmethod
+    def batch(cls, base: "RuleParams | None" = None, **fields) -> "RuleParams":
+        """A batch that varies some fields: ``RuleParams.batch(hold_s=[0.1, 0.2, 0.3])`` gives
+        three parameter sets, the other fields ``base``'s (default the defaults) shared. Every
+        varied field is a 1-D array of the same length; a misfit is named in a ``ValueError``."""
+        base = cls() if base is None else base
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(fields) - names)
+        if unknown:
+            raise ValueError(f"RuleParams.batch: unknown fields {unknown}")
+        if not fields:
+            raise ValueError("RuleParams.batch: name at least one field to vary")
+        sizes = {k: np.shape(v) for k, v in fields.items()}
+        n = next(iter(sizes.values()))
+        for k, sh in sizes.items():
+            if len(sh) != 1 or sh != n:
+                raise ValueError(f"RuleParams.batch: {k} must be a 1-D array of {n[0] if len(n) == 1 else 'B'} "
+                                 f"values like the others; got shape {sh}")
+        out = {f: jnp.broadcast_to(getattr(base, f), n) for f in names}
+        out.update({k: jnp.asarray(v, jnp.result_type(float)) for k, v in fields.items()})
+        return cls(**out)

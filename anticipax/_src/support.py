@@ -18,7 +18,7 @@ from . import quaternion as quat
 from .character import compiled
 from .ik import aim_rotation
 from .kinematics import SupportPolygon, fk_transforms, ground, sole_points, support_from_soles
-from .maths import safe_normalize, take_rows
+from .maths import safe_normalize
 from .motion import Motion, Pose, sample
 from .params import RuleParams
 from .threat import ThreatFeatures

@@ -51,7 +51,7 @@ class Threat(eqx.Module):
     gravity: Float[Array, "*b"]
 
     def __init__(self, position, velocity, radius, mass, appear_time, gravity=False):
-        values = (position, velocity, radius, mass, appear_time, gravity)
+        values = _broadcast((position, velocity, radius, mass, appear_time, gravity))
         concrete = all(_concrete(v) for v in values)
         if concrete:
             for name, v in zip(("position", "velocity", "radius", "mass", "appear_time", "gravity"), values):
@@ -64,6 +64,66 @@ class Threat(eqx.Module):
         self.position_m, self.velocity_mps, self.radius_m, self.mass_kg, self.appear_time_s, self.gravity = map(conv, values)
         if concrete:
             _validate(self)
+
+
+    @classmethod
+    def stack(cls, threats) -> "Threat":
+        """One batch ``(B,)`` of ``threats`` (a list of single threats, or of batches of the same
+        shape, which gain a leading axis), for ``jax.vmap``."""
+        threats = list(threats)
+        if not threats or not all(isinstance(t, Threat) for t in threats):
+            raise ValueError("Threat.stack: expected a non-empty list of Threats")
+        shapes = {np.shape(t.radius_m) for t in threats}
+        if len(shapes) != 1:
+            raise ValueError(f"Threat.stack: the threats have different batch shapes {sorted(shapes)}")
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *threats)
+
+    @classmethod
+    def batch(cls, *, position, velocity, radius=0.1, mass=0.5, appear_time=0.3, gravity=False) -> "Threat":
+        """A batch from arrays: each field an array over the batch, or one value shared by all
+        (a scalar for radius, mass, appear_time, gravity; three numbers for position or velocity).
+        A field whose shape does not fit the others is named in a ``ValueError``."""
+        return cls(position, velocity, radius, mass, appear_time, gravity)
+
+
+_FIELDS = ("position", "velocity", "radius", "mass", "appear_time", "gravity")
+_VECTOR = (True, True, False, False, False, False)
+
+
+def _broadcast(values):
+    """The six fields broadcast to their common batch shape (vectors keep their last axis of 3),
+    so scalars are shared across a batch; a field that does not fit is named."""
+    shapes = []
+    for name, v, vec in zip(_FIELDS, values, _VECTOR):
+        shape = tuple(np.shape(v))
+        if vec:
+            if shape[-1:] != (3,):
+                raise ValueError(f"Threat {name} must have 3 numbers in its last axis (x, y, z); got shape {shape}")
+            shape = shape[:-1]
+        shapes.append(shape)
+    try:
+        batch = np.broadcast_shapes(*shapes)
+    except ValueError:
+        widest = max(shapes, key=len)
+        bad = next(n for n, sh in zip(_FIELDS, shapes) if _misfits(sh, widest))
+        raise ValueError(f"Threat {bad}: batch shape {shapes[_FIELDS.index(bad)]} does not fit the others' "
+                         f"{widest} (give one value per threat, or one shared value)") from None
+    out = []
+    for v, vec in zip(values, _VECTOR):
+        if np.shape(v) == batch + ((3,) if vec else ()):
+            out.append(v)
+        else:
+            xp = np if _concrete(v) and not isinstance(v, jax.Array) else jnp
+            out.append(xp.broadcast_to(xp.asarray(v), batch + ((3,) if vec else ())))
+    return tuple(out)
+
+
+def _misfits(shape, widest) -> bool:
+    try:
+        np.broadcast_shapes(shape, widest)
+        return False
+    except ValueError:
+        return True
 
 
 def _concrete(x) -> bool:

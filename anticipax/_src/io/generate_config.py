@@ -34,11 +34,22 @@ class GenerateConfig:
         return load_clip(self.clip, self.path, self.sampler.appear_s[1] + (self.window_s or self.sampler.window_s()) + 0.5)
 
 
-def read_generate_config(path) -> GenerateConfig:
+#: Where the embedded default configuration is documented (``anticipax generate`` without --config).
+DEFAULT_CONFIG_DOC = "the embedded default: humanoid3d walk, the default sampler (docs/guide/datasets.md)"
+
+
+def read_generate_config(path=None, *, seed: int | None = None) -> GenerateConfig:
     """Read a generation configuration (TOML or JSON; see :class:`GenerateConfig` and
-    :mod:`anticipax.sampler`). Every error names the file, the table and the key."""
-    path = os.fspath(path)
-    doc = read_config(path)
+    :mod:`anticipax.sampler`); with no ``path``, the embedded default (every key at its
+    documented default: the humanoid3d walk, threats from the default sampler). ``seed``
+    overrides the file's. Every error names the file, the table and the key."""
+    if path is None:
+        doc, path = {}, DEFAULT_CONFIG_DOC
+    else:
+        path = os.fspath(path)
+        doc = read_config(path)
+    if seed is not None:
+        doc = dict(doc, seed=seed)
     sampler = Sampler.from_dict(doc, path)
     top = Table(doc, path, allowed=("seed", "threat", "params"))
     n = top.number("n", None, minimum=1, integer=True) if top.has("n") else None
