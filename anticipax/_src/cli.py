@@ -388,6 +388,8 @@ def cmd_respond(args) -> int:
             raise FileNotFoundError(f"{args.threat}: no such file") from None
         except json.JSONDecodeError as e:
             raise ValueError(f"{args.threat}: not valid JSON: line {e.lineno}: {e.msg}") from None
+        except RecursionError:
+            raise ValueError(f"{args.threat}: nested too deeply to be a threat") from None
         where = args.threat
     else:
         spec, where = shorthand, "options"
@@ -576,6 +578,13 @@ def main(argv: list[str] | None = None) -> int:
     _enable_compilation_cache()
     try:
         return args.func(args)
+    except KeyboardInterrupt:
+        print(f"anticipax {args.command}: interrupted" + (" (run the same command again to resume: finished shards "
+              "are kept)" if args.command == "generate" else ""), file=sys.stderr)
+        return 130
+    except RecursionError:
+        print(f"anticipax {args.command}: error: an input is nested too deeply to be read", file=sys.stderr)
+        return 2
     except (OSError, ValueError, KeyError, ImportError) as e:
         if os.environ.get("ANTICIPAX_DEBUG") == "1":
             raise

@@ -107,6 +107,10 @@ def sample(motion: Motion, t_s) -> Pose:
     return Pose(r, q, tr)
 
 
+#: The most frames :func:`cycle` makes (a day at 24 fps); more is a mistake, not a clip.
+MAX_CYCLE_FRAMES = 2_000_000
+
+
 def cycle(motion: Motion, duration_s: float) -> Motion:
     """A cyclic clip (a walk, a run: its last frame is meant to be its first, one cycle on)
     repeated until it lasts at least ``duration_s``.
@@ -128,6 +132,9 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
         raise ValueError(f"cycle: duration_s must be a non-negative number of seconds; got {duration_s!r}")
     if motion.num_frames < 3:
         raise ValueError(f"cycle: a cycle needs at least 3 frames; the clip has {motion.num_frames}")
+    if duration_s / motion.frame_time_s > MAX_CYCLE_FRAMES:
+        raise ValueError(f"cycle: duration_s {duration_s:g} s is {duration_s / motion.frame_time_s:.3g} frames, more "
+                         f"than {MAX_CYCLE_FRAMES:,} (a response needs seconds of clip)")
     root = np.asarray(motion.root_positions, np.float64)
     rot = np.asarray(motion.rotations, np.float64)
     T = motion.num_frames

@@ -126,6 +126,13 @@ def _misfits(shape, widest) -> bool:
         return True
 
 
+def _finite(threat: Threat):
+    """Every field of one threat finite (traced)."""
+    leaves = (threat.position_m, threat.velocity_mps, threat.radius_m, threat.mass_kg, threat.appear_time_s,
+              threat.gravity)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
 def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
@@ -271,7 +278,8 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         region=jnp.asarray(region_of, jnp.int32)[cap],
         threat_dir_world=v_dir,
         path_dir_world=safe_normalize(threat_velocity(threat, t_c)),
-        will_hit=jnp.min(d_k) <= params.miss_margin_m,
+        # a threat with a non-finite field (possible under jit, where Threat cannot check) is a miss
+        will_hit=(jnp.min(d_k) <= params.miss_margin_m) & _finite(threat),
     )
 
 
@@ -352,6 +360,15 @@ _PHYSICAL = ("position", "velocity", "radius", "mass", "appear_time", "gravity")
 _SHORTHAND = ("direction", "target", "speed", "size", "mass", "appear_time", "flight", "elevation", "thrown")
 
 
+def _flag(v) -> bool:
+    """A JSON/TOML boolean (or 0/1); anything else (the string "no") is refused."""
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, (int, float)) and v in (0, 1):
+        return bool(v)
+    raise ValueError(v)
+
+
 def threat_from_spec(spec: dict, where: str, character, motion) -> Threat:
     """A threat from a JSON or TOML object: the physical description (``position``, ``velocity``,
     ``radius``, ``mass``, ``appear_time``, ``gravity``) or the shorthand of :func:`aimed_threat`
@@ -381,7 +398,7 @@ def threat_from_spec(spec: dict, where: str, character, motion) -> Threat:
     for key, arg, conv in (("direction", "direction", None), ("target", "target", None), ("speed", "speed_mps", float),
                            ("size", "radius_m", float), ("mass", "mass_kg", float),
                            ("appear_time", "appear_time_s", float), ("flight", "flight_s", float),
-                           ("elevation", "elevation_deg", float), ("thrown", "thrown", bool)):
+                           ("elevation", "elevation_deg", float), ("thrown", "thrown", _flag)):
         if key in spec:
             v = spec[key]
             if key in ("direction", "target") and not isinstance(v, str):
@@ -389,7 +406,8 @@ def threat_from_spec(spec: dict, where: str, character, motion) -> Threat:
             try:
                 kw[arg] = conv(v) if conv else v
             except (TypeError, ValueError):
-                raise ValueError(f"{where}: {key} must be a number; got {v!r}") from None
+                what = "true or false" if conv is _flag else "a number"
+                raise ValueError(f"{where}: {key} must be {what}; got {v!r}") from None
     try:
         return aimed_threat(character, motion, **kw)
     except ValueError as e:

@@ -149,10 +149,18 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
             header = json.load(f)
     except FileNotFoundError:
         raise DatasetError(f"{path}: not a dataset (no {HEADER})") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{hpath}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise DatasetError(f"{hpath}: nested too deeply to be a dataset header") from None
+    if not isinstance(header, dict):
+        raise DatasetError(f"{hpath}: not a dataset header (a JSON object)")
     if header.get("format") != FORMAT:
         raise DatasetError(f"{hpath}: format {header.get('format')!r}, expected {FORMAT!r}")
+    for key, kind in (("n", int), ("num_shards", int), ("shard_size", int), ("arrays", dict)):
+        if not isinstance(header.get(key), kind) or isinstance(header.get(key), bool):
+            raise DatasetError(f"{hpath}: {key} must be {'a whole number' if kind is int else 'an object'}; "
+                               f"got {header.get(key)!r}")
     mpath = os.path.join(path, MANIFEST)
     if not os.path.exists(mpath):
         done = sum(os.path.exists(os.path.join(path, f"shard-{k:05d}.sha256")) for k in range(header["num_shards"]))
@@ -165,15 +173,26 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
                 doc = json.loads(line)
             except json.JSONDecodeError as e:
                 raise DatasetError(f"{mpath}: line {lineno} is not JSON ({e.msg})") from None
+            except RecursionError:
+                raise DatasetError(f"{mpath}: line {lineno} is nested too deeply to be a manifest line") from None
+            if not isinstance(doc, dict) or ("file" in doc and "shard" not in doc) or \
+                    ("file" not in doc and "index" not in doc):
+                raise DatasetError(f"{mpath}: line {lineno} is not a shard or a sample line")
             if "file" in doc:
+                if not isinstance(doc["shard"], int) or isinstance(doc["shard"], bool):
+                    raise DatasetError(f"{mpath}: line {lineno}: shard must be a whole number; got {doc['shard']!r}")
                 shards[doc["shard"]] = doc
             else:
                 rows.append(doc)
     if len(rows) != header["n"] or len(shards) != header["num_shards"]:
         raise DatasetError(f"{mpath}: {len(rows)} samples and {len(shards)} shards listed; the header says "
                            f"{header['n']} and {header['num_shards']}")
+    for k, doc in shards.items():  # a manifest names the dataset's own shards, nothing else
+        if not (isinstance(k, int) and 0 <= k < header["num_shards"]) or doc.get("file") != shard_name(k):
+            raise DatasetError(f"{mpath}: shard line {doc!r} does not name shard {k!r} as {FORMAT} lays it out "
+                               f"(shard-NNNNN.npz in the dataset's folder)")
     if verify:
         for k, doc in sorted(shards.items()):
-            if sha256_file(os.path.join(path, doc["file"])) != doc["sha256"]:
+            if sha256_file(os.path.join(path, shard_name(k))) != doc["sha256"]:
                 raise DatasetError(f"{os.path.join(path, doc['file'])}: checksum mismatch (corrupt)")
     return Dataset(path, header, _matches(rows, where), shards)

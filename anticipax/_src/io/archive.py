@@ -25,7 +25,10 @@ import json
 import os
 import secrets
 import zipfile
+import zlib
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["CLASSES", "save_tree", "load_tree", "encode_tree", "npz_bytes", "write_bytes", "write_npz", "sha256_file", "ArchiveError", "FORMAT"]
@@ -195,6 +198,23 @@ def _decode(path, node, data):
     return obj
 
 
+#: The largest member an archive may expand to (a crafted one could claim terabytes).
+MAX_MEMBER_BYTES = 4 * 2 ** 30
+
+
+class _Members:
+    """An open ``.npz``'s members by name, read when asked for."""
+
+    def __init__(self, data):
+        self.data, self.names = data, {n for n in data.files if n != "__tree__"}
+
+    def __contains__(self, key):
+        return key in self.names
+
+    def __getitem__(self, key):
+        return self.data[key]
+
+
 def load_tree(path, kind: str, extra: str | None = None):
     """Read an archive written by :func:`save_tree` (``kind`` must match), from a path or a file
     object: its main tree, or the extra called ``extra`` (None where the archive has none of that
@@ -208,26 +228,37 @@ def load_tree(path, kind: str, extra: str | None = None):
         data = np.load(source, allow_pickle=False)
     except FileNotFoundError:
         raise ArchiveError(path, "no such file") from None
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ArchiveError(path, f"not a numpy archive ({e})") from None
-    with data:
-        if "__tree__" not in data:
-            raise ArchiveError(path, "not an anticipax archive (no __tree__ entry)")
-        try:
-            meta = json.loads(str(data["__tree__"]))
-        except json.JSONDecodeError as e:
-            raise ArchiveError(path, f"its __tree__ entry is not JSON ({e})") from None
-        if meta.get("format") != FORMAT:
-            raise ArchiveError(path, f"format {meta.get('format')!r}, expected {FORMAT!r}")
-        if meta.get("kind") != kind:
-            raise ArchiveError(path, f"holds a {meta.get('kind')!r}, expected a {kind!r}")
-        node = meta["tree"] if extra is None else meta.get("extras", {}).get(extra)
-        if node is None:
-            return None
-        arrays = {k: data[k] for k in data.files if k != "__tree__"}
-    import jax.numpy as jnp
-
-    tree = _decode(path, node, arrays)
-    import jax
-
+    try:
+        with data:
+            members = {info.filename: info.file_size for info in data.zip.infolist()} if hasattr(data, "zip") else {}
+            big = [n for n, size in members.items() if size > MAX_MEMBER_BYTES]
+            if big:
+                raise ArchiveError(path, f"member {big[0]!r} expands to {members[big[0]] / 2 ** 30:.1f} GiB, more "
+                                         f"than an archive of responses holds ({MAX_MEMBER_BYTES / 2 ** 30:.0f} GiB)")
+            if "__tree__" not in data:
+                raise ArchiveError(path, "not an anticipax archive (no __tree__ entry)")
+            try:
+                meta = json.loads(str(data["__tree__"]))
+            except json.JSONDecodeError as e:
+                raise ArchiveError(path, f"its __tree__ entry is not JSON ({e})") from None
+            if not isinstance(meta, dict):
+                raise ArchiveError(path, "its __tree__ entry is not a JSON object")
+            if meta.get("format") != FORMAT:
+                raise ArchiveError(path, f"format {meta.get('format')!r}, expected {FORMAT!r}")
+            if meta.get("kind") != kind:
+                raise ArchiveError(path, f"holds a {meta.get('kind')!r}, expected a {kind!r}")
+            extras = meta.get("extras", {})
+            node = meta.get("tree") if extra is None else (extras.get(extra) if isinstance(extras, dict) else None)
+            if node is None:
+                if extra is None:
+                    raise ArchiveError(path, "its __tree__ entry has no tree")
+                return None
+            tree = _decode(path, node, _Members(data))  # reads only the members the tree names
+    except ArchiveError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError, TypeError, AttributeError,
+            IndexError, RecursionError, MemoryError) as e:
+        raise ArchiveError(path, f"damaged or not written by anticipax ({type(e).__name__}: {e})") from None
     return jax.tree_util.tree_map(jnp.asarray, tree)

@@ -3,12 +3,11 @@ file with its rig, read and checked, and loaded."""
 
 from __future__ import annotations
 
-import json
 import os
 
 from ..data import load_default
 from ..motion import cycle
-from .bvh import load_bvh
+from .bvh import load_bvh, read_rig_mapping
 from .config import ConfigError, Table
 
 
@@ -38,10 +37,9 @@ def load_clip(clip: dict, path: str, need_s: float):
         rig = None
         if c.get("rig"):
             try:
-                with open(c["rig"]) as f:
-                    rig = json.load(f)
-            except (OSError, json.JSONDecodeError) as e:
-                raise ConfigError(f"{path} [clip] rig: cannot read {c['rig']}: {e}") from None
+                rig = read_rig_mapping(c["rig"])
+            except ValueError as e:
+                raise ConfigError(f"{path} [clip] rig: {e}") from None
         character, motion = load_bvh(c["bvh"], rig=rig, body_mass_kg=c["body_mass_kg"])
     else:
         try:

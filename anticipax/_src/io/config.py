@@ -41,11 +41,15 @@ def read_config(path) -> dict:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML: {e}") from None
+        except RecursionError:
+            raise ConfigError(f"{path}: nested too deeply to be a configuration") from None
     else:
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as e:
             raise ConfigError(f"{path}: not valid JSON: line {e.lineno}: {e.msg}") from None
+        except RecursionError:
+            raise ConfigError(f"{path}: nested too deeply to be a configuration") from None
         if not isinstance(doc, dict):
             raise ConfigError(f"{path}: the JSON must be an object of keys, not a {type(doc).__name__}")
     return doc

@@ -76,6 +76,8 @@ def load_params(path):
         raise ValueError(f"{path}: cannot read it ({e})") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON: line {e.lineno}: {e.msg}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: nested too deeply to be a parameter file") from None
     if isinstance(doc, dict) and "format" in doc:
         if doc["format"] != PARAMS_FORMAT:
             raise ValueError(f"{path}: format {doc['format']!r}, expected {PARAMS_FORMAT!r}")

@@ -1,0 +1,83 @@
+"""Careless and hostile input: damaged archives, crafted dataset folders, deeply nested JSON, a
+string where a boolean belongs, absurd durations, a NaN threat under jit. Each is refused with a
+message naming the file and what is wrong (one line and exit status 2 on the command line), and
+nothing outside the dataset's folder is read."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import anticipax as ax
+from anticipax._src.io.archive import FORMAT as ARCHIVE
+from anticipax._src.threat import threat_from_spec
+
+from conftest import run_cli as run
+
+
+def test_damaged_archives_are_named(tmp_path):
+    (tmp_path / "empty.npz").write_bytes(b"")
+    (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04 the rest is missing")
+    np.savez(tmp_path / "list.npz", __tree__=np.array("[1, 2]"))
+    np.savez(tmp_path / "class.npz", __tree__=np.array(json.dumps(
+        {"format": ARCHIVE, "kind": "response", "tree": {"class": "os:system", "fields": {}, "static": {}}})))
+    np.savez(tmp_path / "key.npz", __tree__=np.array(json.dumps({"format": ARCHIVE, "kind": "response",
+                                                                 "tree": {"array": "nothing"}})))
+    for name, words in (("empty", "not a numpy archive"), ("cut", "not a numpy archive"),
+                        ("list", "not a JSON object"), ("class", "refusing to rebuild class"),
+                        ("key", "array 'nothing' is missing")):
+        with pytest.raises(ValueError, match=words) as e:
+            ax.load_response(tmp_path / f"{name}.npz")
+        assert f"{name}.npz" in str(e.value)
+        r = run("plot", tmp_path / f"{name}.npz", cwd=tmp_path)
+        assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _fake_dataset(folder, shard_line):
+    folder.mkdir()
+    header = {"format": "anticipax-dataset/1", "n": 1, "num_shards": 1, "shard_size": 1, "arrays": {}}
+    (folder / "dataset.json").write_text(json.dumps(header))
+    sample = {"index": 0, "shard": 0}
+    (folder / "manifest.jsonl").write_text(json.dumps(shard_line) + "\n" + json.dumps(sample) + "\n")
+
+
+def test_a_manifest_cannot_send_the_reader_outside_its_folder(tmp_path):
+    for k, line in enumerate(({"shard": 0, "file": "../../../../etc/passwd", "sha256": "0" * 64},
+                              {"shard": 0, "file": "/dev/zero", "sha256": "0" * 64},
+                              {"shard": [0], "file": "shard-00000.npz", "sha256": "0" * 64})):
+        _fake_dataset(tmp_path / f"d{k}", line)
+        with pytest.raises(ax.DatasetError, match="manifest.jsonl"):
+            ax.load_dataset(tmp_path / f"d{k}", verify=True)
+
+
+def test_deeply_nested_json_is_one_line(tmp_path):
+    deep = "[" * 100_000 + "]" * 100_000
+    (tmp_path / "threat.json").write_text(deep)
+    (tmp_path / "gen.json").write_text('{"threat": ' + deep + "}")
+    for args in (("respond", "--threat", tmp_path / "threat.json", "--out", tmp_path / "o"),
+                 ("generate", "--config", tmp_path / "gen.json", "--n", "4", "--out", tmp_path / "d")):
+        r = run(*args, cwd=tmp_path)
+        assert r.returncode == 2 and "nested too deeply" in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_string_is_not_a_boolean_and_durations_have_limits(default_character):
+    character, clip = default_character
+    with pytest.raises(ValueError, match="t.json: thrown must be true or false; got 'no'"):
+        threat_from_spec({"direction": "front", "thrown": "no"}, "t.json", character, ax.cycle(clip, 3.0))
+    with pytest.raises(ValueError, match="cycle: duration_s 1e\\+07 s"):
+        ax.cycle(clip, 1e7)
+
+
+def test_a_nan_threat_under_jit_is_a_miss_and_leaves_the_clip(default_character):
+    character, clip = default_character
+    clip = ax.cycle(clip, 3.0)
+    th = ax.aimed_threat(character, clip, "front", "head")
+    bad = eqx.tree_at(lambda t: t.position_m, th, jnp.asarray([jnp.nan, 1.0, 2.0], th.position_m.dtype))
+    r = jax.jit(lambda t: ax.respond(character, clip, t))(bad)
+    assert not bool(r.timeline.active)
+    np.testing.assert_array_equal(np.asarray(r.motion.rotations), np.asarray(clip.rotations))
+    assert np.all(np.isfinite(np.asarray(r.motion.root_positions)))
