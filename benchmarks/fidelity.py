@@ -86,6 +86,7 @@ def main():
 
     import anticipax as ax
     from anticipax._src.fidelity import fidelity
+    from anticipax._src.respond import pad_clip
 
     print(header(f"fidelity: {args.n} threats per clip, seed {args.seed}"))
     cols = ("clip", "joints", "engaged", "spikes %", "spike joints", "peak x clip (med/max)", "limit excess rad",
@@ -97,6 +98,9 @@ def main():
     run = eqx.filter_jit(jax.vmap(ax.respond, in_axes=(None, None, 0)))
     for name, character, clip in library([c for c in args.clips.split(",") if c]):
         threats, aimed_head = sweep(character, clip, args.n, args.seed)
+        # padded to its length bucket (its last frame held, after the latest response): the clips
+        # of a rig share one program
+        clip = pad_clip(clip)
         t0 = time.perf_counter()
         compiled = run.lower(character, clip, threats).compile()
         c_s = time.perf_counter() - t0

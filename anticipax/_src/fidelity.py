@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from .kinematics import fk, foot_contact_points
+from .limits import max_limit_excess
 from .motion import halt
 from .threat import threat_position
 
@@ -64,14 +65,16 @@ def spikes(speeds: np.ndarray) -> np.ndarray:
 def _programs():
     soles = jax.jit(foot_contact_points)
     joints = jax.jit(fk)
-    return soles, joints
+    excess = jax.jit(jax.vmap(max_limit_excess, in_axes=(None, 0, 0)))
+    return soles, joints, excess
 
 
 def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     """The measures of one response (not a batch) of ``character`` playing ``clip``: a dict of
     ``spikes`` (count outside the startle and the clip's own), ``spike_joints`` (their names),
     ``peak_speed_ratio`` (the response's fastest joint over the clip's fastest, in the window),
-    ``limit_excess_rad``, ``skate_cm``, ``flat_fraction`` (of the hold's frames with both feet
+    ``limit_excess_rad`` (the final motion's largest excursion past the limits widened by the clip's
+    own pose at that frame), ``skate_cm``, ``flat_fraction`` (of the hold's frames with both feet
     flat), ``flat`` (every hold frame flat), ``head_off_line_m`` (at contact, the response's
     distance from the threat's line less the clip's), ``block_error_m`` (the blocking hands'
     largest), ``converged`` and ``active``."""
@@ -90,7 +93,7 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     win = slice(i0, i0 + W - 1)
     peak = float(w[win].max()) / max(float(w_clip[win].max()), 1e-9)
     # the feet through the hold: from the sustained pose to the release
-    soles_fn, fk_fn = _programs()
+    soles_fn, fk_fn, excess_fn = _programs()
     soles = np.asarray(soles_fn(character, response.motion))
     clip_soles = np.asarray(soles_fn(character, clip))
     floor = float(clip_soles[..., 1].min())
@@ -112,8 +115,10 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     off = lambda x: float(np.linalg.norm((x - c0) - d * ((x - c0) @ d)))
     blocking = np.asarray(m.block_weight) >= 0.5
     names = character.skeleton.names
+    # the final motion against the limits widened by the clip's own pose at each frame
+    excess = float(np.max(np.asarray(excess_fn(character, response.motion.rotations, clip.rotations))[i0:i0 + W]))
     return {"active": active, "spikes": int(s.sum()), "spike_joints": sorted({names[j] for j in np.nonzero(s)[1]}),
-            "peak_speed_ratio": peak, "limit_excess_rad": float(m.limit_excess_rad),
+            "peak_speed_ratio": peak, "limit_excess_rad": excess,
             "skate_cm": float(m.foot_skate_cm), "flat_fraction": flat_fraction, "flat": flat_fraction >= 1.0,
             "head_off_line_m": off(p_r) - off(p_c),
             "block_error_m": float(np.max(np.where(blocking, np.asarray(m.block_error_m), 0.0))),

@@ -359,11 +359,12 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
 
 
 def balance_frames(character, frames: Frames, feet: FeetPlan, params: RuleParams, *, solver: str,
-                   max_steps: int) -> BalanceResult:
+                   max_steps: int, com_tol_m: float = 1e-4) -> BalanceResult:
     """Every frame re-balanced (:func:`~anticipax.balance`, ``vmap`` over the frames): the feet on
     their paths, the hands on theirs, the COM on its target."""
     solve = lambda p, s, d, h, hw, x: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
-                                              hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps)
+                                              hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps,
+                                              com_tol_m=com_tol_m)
     return jax.vmap(solve)(frames.pose, feet.frames, frames.com_targets, frames.hand_targets, frames.hand_weights,
                            frames.initial_xz)
 
@@ -413,7 +414,7 @@ def measure_response(character, win: ClipWindow, feet: FeetPlan, final: Pose, so
 
 
 def respond_window(character, motion: Motion, n_frames, threat: Threat, params: RuleParams, *, startle: bool, W: int,
-                   solver: str, max_steps: int) -> Response:
+                   solver: str, max_steps: int, com_tol_m: float = 1e-4) -> Response:
     """The response program, stage by stage (``motion`` may be padded past its ``n_frames`` real
     frames, by repeating the last). The Response it returns holds the window's motion only
     (``W`` frames from ``window_start``); :func:`respond` puts it into the whole clip."""
@@ -425,7 +426,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     w = weights(tl, win.times_s)
     feet = plan_feet(character, halted, win, tl, w, params)
     frames = blend_frames(character, a, tl, w, feet, params)
-    solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps)
+    solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps, com_tol_m=com_tol_m)
     final, solved = finish(character, frames, solved, feet, w)
     m = measure_response(character, win, feet, final, solved, a, tl, w, params)
     window = Motion(final.root_position, final.rotations, motion.frame_time_s, final.translations, None)
@@ -437,7 +438,8 @@ _respond_program = eqx.filter_jit(respond_window)
 
 
 def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
-            window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12) -> Response:
+            window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12,
+            com_tol_m: float = 1e-4) -> Response:
     """The response of ``character`` playing ``motion`` to ``threat`` (see the module docstring
     and :mod:`anticipax.timeline` for the phases).
 
@@ -463,6 +465,7 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
         window_s: the response window in seconds (static); needed when ``params`` are traced.
         solver: the per-frame balance search: ``"broyden"``, ``"gauss-newton"`` or ``"bfgs"``.
         max_steps: the most steps of each frame's balance search.
+        com_tol_m: the balance search's tolerance on the projected COM, metres (static).
 
     Returns:
         A :class:`Response`: ``motion`` (the whole clip with the response in it), the timeline, the
@@ -473,5 +476,6 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
         raise ValueError(f"respond: solver must be gauss-newton, broyden or bfgs; got {solver!r}")
     params = RuleParams() if params is None else params
     response = _respond_program(strip_metadata(character), pad_clip(motion), jnp.asarray(motion.num_frames, jnp.int32),
-                                threat, params, startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps))
+                                threat, params, startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps),
+                                com_tol_m=float(com_tol_m))
     return _assemble(motion, response)

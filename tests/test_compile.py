@@ -1,0 +1,84 @@
+"""Compile time as users meet it: another clip of the same rig runs the compiled response
+without compiling again, and the gradient of a response with respect to its parameters (forward
+mode through the whole pipeline, the balance solves' implicit derivatives included) agrees with
+central differences in float64."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import anticipax as ax
+from anticipax._src.respond import bucket_frames
+
+
+class _Compiles:
+    """Counts XLA backend compilations while active (jax.monitoring's compile-duration events)."""
+
+    def __init__(self):
+        self.n, self.seconds = 0, 0.0
+        self.on = False
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+
+    def _listen(self, event, duration, **kwargs):
+        if self.on and event == "/jax/core/compile/backend_compile_duration":
+            self.n += 1
+            self.seconds += duration
+
+
+_COUNTER = _Compiles()
+
+
+def test_another_clip_of_the_rig_does_not_recompile(default_character):
+    character, walk = default_character
+    _, run = ax.load_default("run")
+    a, b = ax.cycle(walk, 3.0), ax.cycle(run, 3.0)
+    assert a.num_frames != b.num_frames  # other lengths, one length bucket
+    assert bucket_frames(a.num_frames) == bucket_frames(b.num_frames)
+    ta = ax.aimed_threat(character, a, "front-left", "head")
+    tb = ax.aimed_threat(character, b, "right", "chest", speed_mps=10.0)
+    ax.respond(character, a, ta)  # compiles (or loads) the program
+    _COUNTER.n, _COUNTER.seconds, _COUNTER.on = 0, 0.0, True
+    try:
+        r = ax.respond(character, b, tb)
+    finally:
+        _COUNTER.on = False
+    assert bool(r.timeline.active)
+    # the response program (seconds to compile) is not compiled again; what may compile is a copy
+    # of the new clip's arrays onto the device (milliseconds each)
+    assert _COUNTER.seconds < 0.5, f"{_COUNTER.n} compilations, {_COUNTER.seconds:.2f} s, for another clip"
+
+
+def test_response_gradient_matches_central_differences(default_character):
+    """d(the pelvis path and the left shoulder's rotation over the window) / d(brace_shift_m,
+    lean_max_deg, turn_max_deg): forward mode against central differences (h = 1e-6), float64, every
+    frame's balance solved to 1e-12 m, to 1e-4 relative to the largest derivative."""
+    character, clip = default_character
+    clip = ax.cycle(clip, 3.0)
+    threat = ax.aimed_threat(character, clip, "front-left", "head", speed_mps=6.0, radius_m=0.15, appear_time_s=0.4)
+    names = ("brace_shift_m", "lean_max_deg", "turn_max_deg")
+    base = ax.RuleParams()
+    window = 1.7
+    rig = character.rig
+
+    def out(theta):
+        p = eqx.tree_at(lambda q: tuple(getattr(q, n) for n in names), base,
+                        tuple(getattr(base, n) + theta[k] for k, n in enumerate(names)))
+        r = ax.respond(character, clip, threat, p, window_s=window, solver="gauss-newton", max_steps=40,
+                       com_tol_m=1e-12)
+        return jnp.concatenate([r.motion.root_positions.ravel(), r.motion.rotations[:, rig.upper_arms[0]].ravel()])
+
+    theta = jnp.zeros(len(names))
+    f = jax.jit(out)
+    jvp = jax.jit(lambda t, v: jax.jvp(out, (t,), (v,))[1])
+    J = np.stack([np.asarray(jvp(theta, jnp.eye(len(names))[k])) for k in range(len(names))], -1)
+    h = 1e-6
+    fd = np.stack([(np.asarray(f(theta.at[k].add(h))) - np.asarray(f(theta.at[k].add(-h)))) / (2 * h)
+                   for k in range(len(names))], -1)
+    for k, n in enumerate(names):
+        scale = np.abs(fd[:, k]).max()
+        assert scale > 1e-4, f"{n}: the outputs do not move"
+        err = np.abs(J[:, k] - fd[:, k]).max()
+        assert err <= 1e-4 * scale, f"{n}: forward mode {err:.3g} from central differences (scale {scale:.3g})"
+        # a wrong sign or a zero derivative fails: the derivatives agree in direction too
+        assert np.dot(J[:, k], fd[:, k]) > 0.99 * np.linalg.norm(J[:, k]) * np.linalg.norm(fd[:, k])
