@@ -45,3 +45,24 @@ def test_site_builds_strictly_with_every_public_function(tmp_path):
     assert not absent, absent
     for page in ("design", "guide/response", "benchmarks"):
         assert (site / page / "index.html").exists(), page
+
+
+def test_every_public_function_says_its_arguments_and_returns():
+    import inspect
+
+    import anticipax.dynamics
+    import anticipax.io
+    import anticipax.quaternion
+    import anticipax.testing
+    import anticipax.viz
+
+    missing = []
+    for mod in (ax, anticipax.dynamics, anticipax.io, anticipax.viz, anticipax.testing, anticipax.quaternion):
+        for name in mod.__all__:
+            obj = getattr(mod, name)
+            if callable(obj) and not isinstance(obj, type):
+                doc = inspect.getdoc(obj) or inspect.getdoc(getattr(obj, "__wrapped__", obj)) or ""
+                params = [p for p in inspect.signature(getattr(obj, "__wrapped__", obj)).parameters]
+                if "Returns:" not in doc or (params and "Arguments:" not in doc):
+                    missing.append(f"{mod.__name__}.{name}")
+    assert not missing, missing

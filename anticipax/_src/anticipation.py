@@ -47,7 +47,18 @@ class Anticipation(eqx.Module):
 def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> Anticipation:
     """Startle pose (clip at ``appear_time + startle_latency`` plus the startle rule) and sustained
     pose (clip at contact plus lean, turn, recoil and block, in that order), limits enforced.
-    A threat that misses (``features.will_hit`` False) gets the clip's own poses."""
+    A threat that misses (``features.will_hit`` False) gets the clip's own poses.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays (halted, as the response halts it).
+        threat: one :class:`~anticipax.Threat`.
+        params: :class:`~anticipax.RuleParams` (default ``RuleParams()``).
+
+    Returns:
+        An :class:`Anticipation`: the startle and sustained key poses with the clip's poses at their
+        times, the threat's features and the block's diagnostics.
+    """
     params = RuleParams() if params is None else params
     feats = threat_features(character, motion, threat, params)
     t_s = threat.appear_time_s + params.startle_latency_s
@@ -73,7 +84,17 @@ def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | N
 
 
 def anticipation_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> tuple[Pose, Pose]:
-    """``(startle, sustained)`` target poses (unbalanced); see :func:`anticipate`."""
+    """``(startle, sustained)`` target poses (unbalanced); see :func:`anticipate`.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        threat: one :class:`~anticipax.Threat`.
+        params: :class:`~anticipax.RuleParams` (default ``RuleParams()``).
+
+    Returns:
+        ``(startle, sustained)``, two :class:`~anticipax.Pose`.
+    """
     a = anticipate(character, motion, threat, params)
     return a.startle, a.sustained
 
@@ -96,7 +117,19 @@ def balance_anticipation(character, motion: Motion, anticipation: Anticipation, 
     """Balance the startle and sustained poses: each stands on the feet planted at its own time
     (:func:`plant_feet`), its COM aimed at :func:`desired_com`, its head following
     ``params.head_follow`` of the pelvis. ``options`` go to :func:`balance` (solver, tolerances).
-    The two solves run as one batch of two."""
+    The two solves run as one batch of two.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        anticipation: the key poses (:func:`anticipate`).
+        params: :class:`~anticipax.RuleParams`.
+        **options: keyword arguments of :func:`~anticipax.balance`.
+
+    Returns:
+        A :class:`BalancedAnticipation`: the balanced startle and sustained poses with their
+        supports, COM targets and solver outcomes.
+    """
     params = RuleParams() if params is None else params
     a = anticipation
     poses = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), a.startle, a.sustained)
@@ -114,6 +147,17 @@ def balance_anticipation(character, motion: Motion, anticipation: Anticipation, 
 def balanced_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None,
                    **options) -> tuple[Pose, Pose]:
     """``(startle, sustained)`` poses, balanced: :func:`~anticipax.rules.anticipate` then
-    :func:`balance_anticipation`."""
+    :func:`balance_anticipation`.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        threat: one :class:`~anticipax.Threat`.
+        params: :class:`~anticipax.RuleParams` (default ``RuleParams()``).
+        **options: keyword arguments of :func:`~anticipax.balance`.
+
+    Returns:
+        ``(startle, sustained)``, two balanced :class:`~anticipax.Pose`.
+    """
     b = balance_anticipation(character, motion, anticipate(character, motion, threat, params), params, **options)
     return b.startle.pose, b.sustained.pose

@@ -261,6 +261,28 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     ``converged``. Gradients with respect to every array input (the pose, the support, the targets,
     hence the rule parameters and the threat) come by implicit differentiation at the solution.
     One pose: batch with ``jax.vmap``.
+
+    Arguments:
+        character: the character.
+        pose: one :class:`~anticipax.Pose` to balance.
+        support: the planted feet, a :class:`~anticipax.Support`.
+        desired_com: the COM's target on the ground ``(x, z)``.
+        head_target: the head's world target ``(3,)``, or None to follow the pelvis.
+        head_follow: how much of the pelvis's displacement the head follows (1: all, 0: none).
+        hand_targets: the hands' world targets ``(2, 3)`` (left, right), or None.
+        hand_weights: how far each hand goes toward its target ``(2,)``.
+        initial_xz: the search's start, the pelvis's ground position ``(2,)``.
+        solver: one of :data:`SOLVERS`.
+        max_steps: the most steps of the search.
+        com_tol_m: the tolerance on the projected COM, metres.
+        foot_tol_m: the tolerance on the feet, metres.
+        head_tol_m: the tolerance on the head, metres.
+        hand_tol_m: the tolerance on the hands, metres.
+        stand: stand the pose on the support first (:func:`ground_pose`).
+
+    Returns:
+        A :class:`BalanceResult`: the balanced pose, whether it converged, the steps, the COM and
+        foot errors and the limit excess.
     """
     if solver not in SOLVERS:
         raise ValueError(f"balance: solver must be one of {', '.join(SOLVERS)}; got {solver!r}")

@@ -98,7 +98,23 @@ def make_character(skeleton: Skeleton, rig: Rig | dict | None = None, body: Body
                    file_positions_add: bool = False) -> Character:
     """Assemble a Character, detecting the rig from joint names and filling in de Leva masses
     (measured in ``reference``, a :class:`~anticipax.body.Reference` pose) and anatomical limits
-    where the caller gives none."""
+    where the caller gives none.
+
+    Arguments:
+        skeleton: the :class:`~anticipax.Skeleton`.
+        rig: a :class:`~anticipax.Rig`, a role mapping, or None to resolve the roles.
+        body: the segment masses and shapes, or None for de Leva's.
+        limits: the joint limits, or None for the anatomical ones.
+        body_mass_kg: the body's mass for de Leva's segments.
+        name: the character's name.
+        file_scale_m: metres per unit of the file it came from (for writing back).
+        file_up: the file's up axis (for writing back).
+        reference: the pose the body is measured in (default: the rest pose).
+        file_positions_add: the file's root positions add to its OFFSET (for writing back).
+
+    Returns:
+        The :class:`Character`.
+    """
     if not isinstance(rig, Rig):
         pose = reference if reference is not None else Reference(skeleton)
         rig = detect_rig(skeleton.names, skeleton.parents, mapping=rig, positions=pose.p,

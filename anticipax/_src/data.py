@@ -23,7 +23,11 @@ def pybullet_data_path() -> str:
 
 
 def default_clips() -> tuple[str, ...]:
-    """Names of the humanoid3d clips shipped in pybullet_data (``walk``, ``run``, ``punch`` ...)."""
+    """Names of the humanoid3d clips shipped in pybullet_data (``walk``, ``run``, ``punch`` ...).
+
+    Returns:
+        The clip names, a tuple of strings.
+    """
     folder = os.path.join(pybullet_data_path(), "data", "motions")
     return tuple(sorted(f[len("humanoid3d_"):-4] for f in os.listdir(folder)
                         if f.startswith("humanoid3d_") and f.endswith(".txt")))

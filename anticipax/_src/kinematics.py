@@ -63,7 +63,15 @@ def fk_transforms(character, poses) -> tuple[Float[Array, "... J 4"], Float[Arra
     Level by level: each step composes one level's joints, all at once, with their parents'
     world transforms. A tree up to :data:`UNROLL_LEVELS` deep (every humanoid) is written out
     level by level, which XLA fuses with what surrounds it; a deeper one is a ``fori_loop`` over
-    its levels, whose program is the same size for any depth."""
+    its levels, whose program is the same size for any depth.
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+
+    Returns:
+        ``(q, p)``: the joints' world rotations ``(..., J, 4)`` and positions ``(..., J, 3)``.
+    """
     skel = _skeleton(character)
     root, rot, trans = _as_pose_arrays(poses)
     dtype = jnp.result_type(rot, root)
@@ -117,13 +125,29 @@ def _fk_loop(lv, q_loc, t_loc):
 
 @eqx.filter_jit
 def fk(character, poses) -> Float[Array, "... J 3"]:
-    """World positions of every joint, ``(..., J, 3)`` metres."""
+    """World positions of every joint, ``(..., J, 3)`` metres.
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+
+    Returns:
+        The joints' world positions ``(..., J, 3)``, metres.
+    """
     return fk_transforms(character, poses)[1]
 
 
 @eqx.filter_jit
 def end_site_positions(character, poses) -> Float[Array, "... E 3"]:
-    """World positions of the BVH End Sites, ``(..., E, 3)``."""
+    """World positions of the BVH End Sites, ``(..., E, 3)``.
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+
+    Returns:
+        The End Sites' world positions ``(..., E, 3)``.
+    """
     skel = _skeleton(character)
     q, p = fk_transforms(character, poses)
     idx = jnp.asarray(skel.end_site_parents, jnp.int32)
@@ -133,7 +157,15 @@ def end_site_positions(character, poses) -> Float[Array, "... E 3"]:
 
 @eqx.filter_jit
 def segment_coms(character, poses) -> Float[Array, "... J 3"]:
-    """World centre of mass of each joint's segment, ``(..., J, 3)``."""
+    """World centre of mass of each joint's segment, ``(..., J, 3)``.
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+
+    Returns:
+        Each joint's segment centre of mass ``(..., J, 3)`` in the world.
+    """
     return segment_coms_at(character, *fk_transforms(character, poses))
 
 
@@ -145,7 +177,15 @@ def segment_coms_at(character, q_world, p_world) -> Float[Array, "... J 3"]:
 
 @eqx.filter_jit
 def com(character, poses) -> Float[Array, "... 3"]:
-    """Whole-body centre of mass, ``(..., 3)`` metres: the mass-weighted mean of segment COMs."""
+    """Whole-body centre of mass, ``(..., 3)`` metres: the mass-weighted mean of segment COMs.
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+
+    Returns:
+        The centre of mass ``(..., 3)``, metres.
+    """
     return com_at(character, *fk_transforms(character, poses))
 
 
@@ -158,7 +198,15 @@ def com_at(character, q_world, p_world) -> Float[Array, "... 3"]:
 
 @eqx.filter_jit
 def com_ground(character, poses) -> Float[Array, "... 2"]:
-    """Whole-body COM projected on the ground plane, ``(..., 2)`` as ``(x, z)``."""
+    """Whole-body COM projected on the ground plane, ``(..., 2)`` as ``(x, z)``.
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+
+    Returns:
+        The centre of mass projected on the ground, ``(..., 2)`` as ``(x, z)``.
+    """
     return ground(com(character, poses))
 
 
@@ -172,7 +220,15 @@ def sole_points(character, foot_rotations: Float[Array, "... 2 4"], foot_positio
 
 @eqx.filter_jit
 def foot_contact_points(character, poses) -> Float[Array, "... 2 P 3"]:
-    """World positions of each foot's sole contact points, ``(..., 2, P, 3)``, feet (left, right)."""
+    """World positions of each foot's sole contact points, ``(..., 2, P, 3)``, feet (left, right).
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+
+    Returns:
+        Each foot's sole points ``(..., 2, P, 3)`` in the world (left, right).
+    """
     q, p = fk_transforms(character, poses)
     feet = jnp.asarray(character.rig.feet, jnp.int32)
     return sole_points(character, q[..., feet, :], p[..., feet, :])
@@ -197,7 +253,16 @@ class SupportPolygon(eqx.Module):
 
 @eqx.filter_jit
 def support_polygon(character, poses, planted: Bool[Array, "... 2"] | None = None) -> SupportPolygon:
-    """Support polygon of a pose: the sole points of the ``planted`` feet (default both)."""
+    """Support polygon of a pose: the sole points of the ``planted`` feet (default both).
+
+    Arguments:
+        character: the character.
+        poses: a :class:`~anticipax.Pose` or :class:`~anticipax.Motion` (any leading batch axes).
+        planted: which feet bear weight ``(..., 2)`` (default both).
+
+    Returns:
+        The :class:`SupportPolygon` of their sole points.
+    """
     return support_from_soles(foot_contact_points(character, poses), planted)
 
 
@@ -223,6 +288,13 @@ def signed_distance_to_support(point: Float[Array, "... 2"], support: SupportPol
     Hull edges are the ordered pairs of bearing points with every other bearing point on their left,
     so the polygon needs no explicit hull; the result is differentiable wherever the nearest edge is
     unique. With one bearing point it is the distance to that point; with none, ``+inf``.
+
+    Arguments:
+        point: ground points ``(..., 2)`` as ``(x, z)``.
+        support: a :class:`SupportPolygon`.
+
+    Returns:
+        The signed distance ``(...)`` to the polygon's boundary, metres: negative inside.
     """
     return jnp.vectorize(_sdf_one, signature="(2),(n,2),(n)->()")(point, support.points, support.mask)
 

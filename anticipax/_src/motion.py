@@ -90,7 +90,15 @@ class Motion(eqx.Module):
 def sample(motion: Motion, t_s) -> Pose:
     """The clip's pose at time ``t_s`` (seconds, any float, traced or not): root position lerped,
     rotations slerped between the two nearest frames; times outside the clip hold its first or
-    last frame. Pure JAX; ``t_s`` may carry batch axes."""
+    last frame. Pure JAX; ``t_s`` may carry batch axes.
+
+    Arguments:
+        motion: the clip.
+        t_s: the time(s), seconds; may carry batch axes.
+
+    Returns:
+        The :class:`Pose` (with the batch axes of ``t_s``).
+    """
     T = motion.num_frames
     f = jnp.clip(jnp.asarray(t_s, jnp.result_type(motion.rotations)) / motion.frame_time_s, 0.0, T - 1.0)
     i0 = jnp.clip(jnp.floor(f).astype(jnp.int32), 0, max(T - 2, 0))
@@ -165,7 +173,16 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
 def halt(motion: Motion, t_s, over_s) -> Motion:
     """The clip with its travel stopped: from ``t_s`` the root's horizontal motion fades out over
     ``over_s`` seconds (a minimum-jerk ramp) and stays stopped; the joints keep playing and the
-    root keeps its height. A character that stops to face a threat. Pure JAX (``t_s`` traced)."""
+    root keeps its height. A character that stops to face a threat. Pure JAX (``t_s`` traced).
+
+    Arguments:
+        motion: the clip.
+        t_s: when the travel starts to stop, seconds (may be traced).
+        over_s: how long it takes to stop, seconds.
+
+    Returns:
+        A :class:`Motion` of the same frames.
+    """
     root = jnp.asarray(motion.root_positions)
     dtype = root.dtype
     t = jnp.arange(motion.num_frames, dtype=dtype) * motion.frame_time_s

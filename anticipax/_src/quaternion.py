@@ -48,7 +48,15 @@ def _eps(x):
 
 
 def identity(shape=(), dtype=jnp.float32):
-    """Identity rotations of the given batch shape, ``(*shape, 4)``."""
+    """Identity rotations of the given batch shape, ``(*shape, 4)``.
+
+    Arguments:
+        shape: the batch shape.
+        dtype: the float type.
+
+    Returns:
+        Quaternions ``(*shape, 4)`` (1, 0, 0, 0).
+    """
     q = jnp.zeros((*shape, 4), dtype)
     return q.at[..., 0].set(1)
 
@@ -68,17 +76,40 @@ def _hamilton(a, b, stack):
 
 
 def multiply(a, b):
-    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``), ``(..., 4)``."""
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``), ``(..., 4)``.
+
+    Arguments:
+        a: quaternions ``(..., 4)``, wxyz.
+        b: quaternions ``(..., 4)``; broadcasts against ``a``.
+
+    Returns:
+        The products ``(..., 4)``.
+    """
     return _hamilton(a, b, jnp.stack)
 
 
 def conjugate(q):
-    """Inverse of a unit quaternion."""
+    """Inverse of a unit quaternion.
+
+    Arguments:
+        q: quaternions ``(..., 4)``.
+
+    Returns:
+        The conjugates ``(..., 4)``.
+    """
     return jnp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
 def rotate(q, v):
-    """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)``."""
+    """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)``.
+
+    Arguments:
+        q: unit quaternions ``(..., 4)``.
+        v: vectors ``(..., 3)``.
+
+    Returns:
+        The rotated vectors ``(..., 3)``.
+    """
     w = q[..., :1]
     u = q[..., 1:]
     t = 2.0 * jnp.cross(u, v)
@@ -93,20 +124,42 @@ def safe_norm(x, axis=-1, keepdims=False):
 
 
 def normalize(q):
-    """Project onto unit norm (identity where ``q`` is zero)."""
+    """Project onto unit norm (identity where ``q`` is zero).
+
+    Arguments:
+        q: quaternions ``(..., 4)``.
+
+    Returns:
+        Unit quaternions ``(..., 4)``.
+    """
     n = safe_norm(q, keepdims=True)
     ok = n > 0
     return jnp.where(ok, q / jnp.where(ok, n, 1.0), identity(q.shape[:-1], q.dtype))
 
 
 def from_axis_angle(axis, angle_rad):
-    """Rotation of ``angle_rad (...)`` about unit ``axis (..., 3)``."""
+    """Rotation of ``angle_rad (...)`` about unit ``axis (..., 3)``.
+
+    Arguments:
+        axis: unit axes ``(..., 3)``.
+        angle_rad: angles ``(...)``, radians.
+
+    Returns:
+        Unit quaternions ``(..., 4)``.
+    """
     half = 0.5 * angle_rad
     return jnp.concatenate([jnp.cos(half)[..., None], jnp.sin(half)[..., None] * axis], axis=-1)
 
 
 def from_rotvec(rotvec):
-    """Exponential map: rotation vector ``(..., 3)`` (radians) to quaternion ``(..., 4)``."""
+    """Exponential map: rotation vector ``(..., 3)`` (radians) to quaternion ``(..., 4)``.
+
+    Arguments:
+        rotvec: rotation vectors ``(..., 3)``, radians.
+
+    Returns:
+        Unit quaternions ``(..., 4)``.
+    """
     sq = jnp.sum(rotvec * rotvec, axis=-1)
     small = sq < 1e-8
     sq_safe = jnp.where(small, 1.0, sq)
@@ -118,7 +171,14 @@ def from_rotvec(rotvec):
 
 
 def to_rotvec(q):
-    """Log map: quaternion to rotation vector with angle in ``[0, pi]`` (shortest form)."""
+    """Log map: quaternion to rotation vector with angle in ``[0, pi]`` (shortest form).
+
+    Arguments:
+        q: unit quaternions ``(..., 4)``.
+
+    Returns:
+        Rotation vectors ``(..., 3)``, radians, angle in ``[0, pi]``.
+    """
     q = jnp.where(q[..., :1] < 0, -q, q)
     w = q[..., 0]
     v = q[..., 1:]
@@ -133,7 +193,15 @@ def to_rotvec(q):
 def to_rotvec_near(q, reference):
     """Rotation vector of ``q`` on the branch nearest ``reference (..., 3)``: ``v`` or the same
     rotation one turn back, ``v - 2 pi v/|v|`` (continuous through half turns, where the shortest
-    form flips)."""
+    form flips).
+
+    Arguments:
+        q: unit quaternions ``(..., 4)``.
+        reference: rotation vectors ``(..., 3)`` to be near.
+
+    Returns:
+        Rotation vectors ``(..., 3)``.
+    """
     v = to_rotvec(q)
     n = safe_norm(v)
     alt = v - (2.0 * jnp.pi) * v / jnp.maximum(n, 1e-12)[..., None]
@@ -143,7 +211,14 @@ def to_rotvec_near(q, reference):
 
 
 def to_matrix(q):
-    """Rotation matrices ``(..., 3, 3)``."""
+    """Rotation matrices ``(..., 3, 3)``.
+
+    Arguments:
+        q: unit quaternions ``(..., 4)``.
+
+    Returns:
+        Rotation matrices ``(..., 3, 3)``.
+    """
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return jnp.stack(
         [
@@ -156,7 +231,16 @@ def to_matrix(q):
 
 
 def slerp(a, b, t):
-    """Shortest-path spherical interpolation from ``a`` (t=0) to ``b`` (t=1); ``t`` broadcasts."""
+    """Shortest-path spherical interpolation from ``a`` (t=0) to ``b`` (t=1); ``t`` broadcasts.
+
+    Arguments:
+        a: unit quaternions ``(..., 4)`` at ``t = 0``.
+        b: unit quaternions ``(..., 4)`` at ``t = 1``.
+        t: the fraction(s) of the way.
+
+    Returns:
+        Unit quaternions ``(..., 4)``.
+    """
     t = jnp.asarray(t, a.dtype)[..., None] if jnp.ndim(t) > 0 else jnp.asarray(t, a.dtype)
     d = jnp.sum(a * b, axis=-1, keepdims=True)
     b = jnp.where(d < 0, -b, b)
@@ -172,7 +256,15 @@ def slerp(a, b, t):
 
 
 def angle_between(a, b):
-    """Angle in radians (``[0, pi]``) of the rotation taking ``a`` to ``b``."""
+    """Angle in radians (``[0, pi]``) of the rotation taking ``a`` to ``b``.
+
+    Arguments:
+        a: unit quaternions ``(..., 4)``.
+        b: unit quaternions ``(..., 4)``.
+
+    Returns:
+        Angles ``(...)``, radians.
+    """
     return safe_norm(to_rotvec(multiply(conjugate(a), b)))
 
 
@@ -198,6 +290,13 @@ def euler_to_quat_np(euler_deg: np.ndarray, order: str) -> np.ndarray:
     """Intrinsic Euler angles in degrees (``(..., len(order))``) to wxyz quaternions, float64.
 
     ``order`` lists the axes as the BVH channels do; it may hold 0 to 3 distinct axes.
+
+    Arguments:
+        euler_deg: angles ``(..., len(order))``, degrees.
+        order: the axes, e.g. ``"ZXY"`` (intrinsic, as BVH channels list them).
+
+    Returns:
+        Quaternions ``(..., 4)``, float64 numpy.
     """
     euler = np.asarray(euler_deg, np.float64)
     q = np.zeros(euler.shape[:-1] + (4,))
@@ -208,6 +307,14 @@ def euler_to_quat_np(euler_deg: np.ndarray, order: str) -> np.ndarray:
 
 
 def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices of wxyz quaternions, float64 numpy.
+
+    Arguments:
+        q: quaternions ``(..., 4)``.
+
+    Returns:
+        Rotation matrices ``(..., 3, 3)``.
+    """
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
@@ -222,7 +329,16 @@ def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
 
 
 def slerp_np(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Shortest-path slerp of wxyz quaternions ``a, b (..., J, 4)`` at ``t (...)``, float64 numpy."""
+    """Shortest-path slerp of wxyz quaternions ``a, b (..., J, 4)`` at ``t (...)``, float64 numpy.
+
+    Arguments:
+        a: quaternions ``(..., J, 4)``.
+        b: quaternions ``(..., J, 4)``.
+        t: fractions ``(...)``.
+
+    Returns:
+        Quaternions ``(..., J, 4)``, float64 numpy.
+    """
     d = np.sum(a * b, -1, keepdims=True)
     b = np.where(d < 0, -b, b)
     theta = np.arccos(np.clip(np.abs(d), 0.0, 1.0))
@@ -248,6 +364,14 @@ def quat_to_euler_np(q: np.ndarray, order: str, reference_deg: np.ndarray | None
     returned, which makes read -> write -> read of a BVH file reproduce its channels; without it,
     the principal solution (middle angle in [-90, 90], others in (-180, 180]).
     For fewer than three axes the missing ones are taken last and dropped.
+
+    Arguments:
+        q: quaternions ``(..., 4)``.
+        order: the axes, e.g. ``"ZXY"``.
+        reference_deg: angles to stay near (no wraps), or None.
+
+    Returns:
+        Angles ``(..., len(order))``, degrees, float64 numpy.
     """
     full = _complete_order(order)
     i, j, k = (_AXIS[a] for a in full)

@@ -494,7 +494,18 @@ def rig_from_structure(names, parents, positions, end_site_parents=(), end_posit
     longest consecutive bones are the upper arm and forearm (thigh and shin). Left and right come
     from the pose (names break a tie). Helper joints (a root below the pelvis, twist bones, fingers,
     facial joints) are left without a role. Raises :class:`RigError` for a tree with no humanoid
-    shape."""
+    shape.
+
+    Arguments:
+        names: the joint names (hints for left and right only).
+        parents: every joint's parent (``-1`` for the root), parents first.
+        positions: the joints' positions ``(J, 3)`` in a pose where the character stands.
+        end_site_parents: the joint of every End Site.
+        end_positions: the End Sites' positions ``(E, 3)`` in the same pose.
+
+    Returns:
+        The :class:`Rig` (``family="structure"``).
+    """
     parents = tuple(int(x) for x in parents)
     p = np.asarray(positions, np.float64).reshape(len(parents), 3)
     e = np.zeros((0, 3)) if end_positions is None else np.asarray(end_positions, np.float64).reshape(-1, 3)

@@ -159,6 +159,20 @@ def make_skeleton(names, parents, offsets_m, channels=None, joint_types=None, en
     """Build a Skeleton from plain Python/numpy data (the edge constructor).
 
     Arrays are stored as float64 numpy; JAX converts them to its default float type when traced.
+
+    Arguments:
+        names: the joint names.
+        parents: every joint's parent index (``-1`` for the root), parents first.
+        offsets_m: each joint's offset from its parent ``(J, 3)``, metres.
+        channels: each joint's BVH channels (for writing back), or None.
+        joint_types: ``"free"``, ``"ball"``, ``"hinge"`` or ``"fixed"`` per joint (default: free root,
+            ball joints).
+        end_site_parents: the joint of every End Site.
+        end_offsets_m: the End Sites' offsets ``(E, 3)``, metres.
+        hinge_axes: each hinge's axis in its parent's frame ``(J, 3)``.
+
+    Returns:
+        The :class:`Skeleton`.
     """
     J = len(names)
     if channels is None:

@@ -65,6 +65,15 @@ def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None)
     in that window, at its lowest position in the window. Every foot is then levelled (its sole
     flat, turned about its lowest sole point: a lifted heel comes down as part of the brace) and
     stood on the floor.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        t_s: the clip time at which the feet are planted (the threat's appearance), seconds.
+        params: :class:`~anticipax.RuleParams` (``plant_lookahead_s``, ``free_foot_height_m``).
+
+    Returns:
+        The :class:`Support`: both feet's positions and world rotations, and which were put down.
     """
     params = RuleParams() if params is None else params
     dtype = jnp.result_type(motion.rotations)
@@ -104,7 +113,17 @@ def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None)
 def desired_com(character, support: Support, features: ThreatFeatures, params: RuleParams | None = None):
     """The balance target on the ground ``(x, z)``: the centre of support (mean of the planted
     soles' contact points), shifted ``params.brace_shift_m`` horizontally toward where the threat
-    comes from (bracing; no shift for a threat that misses)."""
+    comes from (bracing; no shift for a threat that misses).
+
+    Arguments:
+        character: the character.
+        support: the planted feet (:func:`plant_feet`).
+        features: the threat's features (:func:`~anticipax.threat_features`).
+        params: :class:`~anticipax.RuleParams` (``brace_shift_m``).
+
+    Returns:
+        The target ``(x, z)`` on the ground, metres.
+    """
     params = RuleParams() if params is None else params
     centre = support.polygon(character).centre
     toward = -ground(features.threat_dir_world)

@@ -90,7 +90,17 @@ def assert_balanced(character, motion_or_response, frames=None, min_margin_m: fl
     """The projected COM lies inside the support polygon (of the feet on the ground, within
     :data:`~anticipax.metrics.CONTACT_HEIGHT_M`) by at least ``min_margin_m`` in ``frames``
     (indices or a mask; default: every frame of a motion, and the frames where a response holds
-    both feet). Frames where no foot is on the ground fail."""
+    both feet). Frames where no foot is on the ground fail.
+
+    Arguments:
+        character: the character.
+        motion_or_response: a :class:`~anticipax.Motion` or one :class:`~anticipax.Response`.
+        frames: the frames to check (default: all, or the frames a response holds both feet).
+        min_margin_m: the smallest margin allowed, metres.
+
+    Returns:
+        None; raises ``AssertionError`` naming the frame and the margin.
+    """
     motion, response = _motion(motion_or_response)
     T = motion.num_frames
     soles = np.asarray(foot_contact_points(character, motion))  # (T, 2, P, 3)
@@ -131,7 +141,18 @@ def assert_feet_planted(character, motion_or_response, tol_cm: float = 1.0, fram
     floor in two consecutive frames) moves horizontally by at most ``tol_cm`` between them (a foot
     rolling onto its toes keeps its toes still). ``frames`` default: every frame of a motion, the
     frames a response changes; ``height_m`` default
-    :data:`~anticipax.metrics.CONTACT_HEIGHT_M`."""
+    :data:`~anticipax.metrics.CONTACT_HEIGHT_M`.
+
+    Arguments:
+        character: the character.
+        motion_or_response: a :class:`~anticipax.Motion` or one :class:`~anticipax.Response`.
+        tol_cm: the most a foot on the ground may slide between frames, centimetres.
+        frames: the frames to check.
+        height_m: the height under which a sole point is on the ground.
+
+    Returns:
+        None; raises ``AssertionError`` naming the frame, the foot and the slide.
+    """
     motion, response = _motion(motion_or_response)
     T = motion.num_frames
     if frames is None and response is not None:
@@ -154,7 +175,18 @@ def assert_within_limits(character, motion_or_response, tol_rad: float = 1e-6, r
     """Every limited joint's rotation lies inside the character's limits (widened to include
     ``reference``, a motion of the same frames such as the clip a response was made from: its own
     poses never count as past a limit; without one, widened only to include the rest pose), to
-    ``tol_rad``."""
+    ``tol_rad``.
+
+    Arguments:
+        character: the character.
+        motion_or_response: a :class:`~anticipax.Motion` or one :class:`~anticipax.Response`.
+        tol_rad: the excess allowed, radians.
+        reference: the rotations the limits are widened to include (default the clip's).
+        frames: the frames to check.
+
+    Returns:
+        None; raises ``AssertionError`` naming the frame, the joint and the excess.
+    """
     import jax.numpy as jnp
 
     motion, _ = _motion(motion_or_response)
@@ -183,7 +215,17 @@ def assert_within_limits(character, motion_or_response, tol_rad: float = 1e-6, r
 def assert_smooth(character, motion_or_response, max_speed_rps: float = 30.0, frames=None) -> None:
     """No joint turns faster than ``max_speed_rps`` (local rotation, between consecutive frames):
     a jump of a frame or two shows up as a speed no body reaches. ``frames`` default: every frame
-    of a motion, the frames a response changes."""
+    of a motion, the frames a response changes.
+
+    Arguments:
+        character: the character.
+        motion_or_response: a :class:`~anticipax.Motion` or one :class:`~anticipax.Response`.
+        max_speed_rps: the fastest a joint may turn, rad/s.
+        frames: the frames to check.
+
+    Returns:
+        None; raises ``AssertionError`` naming the frame, the joint and the speed.
+    """
     motion, response = _motion(motion_or_response)
     rot = motion.rotations
     speed = np.asarray(angle_between(rot[:-1], rot[1:])) / motion.frame_time_s  # (T-1, J)
@@ -201,7 +243,16 @@ def assert_smooth(character, motion_or_response, max_speed_rps: float = 30.0, fr
 def assert_finite_gradients(fn, *args, argnums=0) -> None:
     """``jax.grad(fn)`` (``fn`` returning a scalar) is finite for every leaf of the arguments in
     ``argnums``; a failure names the leaf (``args[0].hold_s``) and how many entries are NaN or
-    infinite."""
+    infinite.
+
+    Arguments:
+        fn: a function returning a scalar.
+        *args: its arguments.
+        argnums: which arguments to differentiate.
+
+    Returns:
+        None; raises ``AssertionError`` naming the leaf that is not finite.
+    """
     import jax
 
     nums = (argnums,) if isinstance(argnums, int) else tuple(argnums)

@@ -163,19 +163,44 @@ def _kinematics(threat: Threat, t_s):
 
 
 def threat_position(threat: Threat, t_s) -> Float[Array, "... 3"]:
-    """Centre of the threat at clip time ``t_s`` (its path extends before it appears too)."""
+    """Centre of the threat at clip time ``t_s`` (its path extends before it appears too).
+
+    Arguments:
+        threat: a :class:`Threat` (or a batch).
+        t_s: clip time(s), seconds; broadcasts against the threat's batch.
+
+    Returns:
+        The centre ``(..., 3)``, metres.
+    """
     dt, p, v, g = _kinematics(threat, t_s)
     return p + v * dt + 0.5 * g * dt * dt
 
 
 def threat_velocity(threat: Threat, t_s) -> Float[Array, "... 3"]:
-    """Velocity of the threat at clip time ``t_s``."""
+    """Velocity of the threat at clip time ``t_s``.
+
+    Arguments:
+        threat: a :class:`Threat` (or a batch).
+        t_s: clip time(s), seconds.
+
+    Returns:
+        The velocity ``(..., 3)``, m/s.
+    """
     dt, _, v, g = _kinematics(threat, t_s)
     return v + g * dt
 
 
 def body_frame(character, q_world, p_world) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
-    """Origin (pelvis) and axes of the body frame: rows ``forward, up, right`` in world coordinates."""
+    """Origin (pelvis) and axes of the body frame: rows ``forward, up, right`` in world coordinates.
+
+    Arguments:
+        character: the character.
+        q_world: the joints' world rotations ``(J, 4)``.
+        p_world: the joints' world positions ``(J, 3)``.
+
+    Returns:
+        ``(origin (3,), axes (3, 3))``.
+    """
     rig = character.rig
     up = jnp.asarray([0.0, 1.0, 0.0], p_world.dtype)
     right = p_world[..., rig.thighs[1], :] - p_world[..., rig.thighs[0], :]
@@ -218,6 +243,16 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
 
     Jittable and vmappable over threats. ``params`` (``RuleParams``) sets the look-ahead window
     and the miss margin.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        threat: one :class:`Threat` (``jax.vmap`` for a batch).
+        params: :class:`~anticipax.RuleParams` (default ``RuleParams()``).
+
+    Returns:
+        The :class:`ThreatFeatures`: direction in the body frame, sizes, speed, time to contact,
+        the region it reaches, whether it will hit.
     """
     params = RuleParams() if params is None else params
     dtype = jnp.result_type(motion.rotations)
@@ -301,7 +336,26 @@ def aimed_threat(character, motion: Motion, direction="front", target="chest", s
     ``speed_mps`` (``thrown``: on a ballistic arc through the same two points). ``halted`` aims at
     a character that stops travelling when the threat appears (as :func:`anticipax.respond`
     has it); otherwise at one that goes on with the clip. Concrete numbers, validated here;
-    :func:`aim` is the same threat from traced numbers."""
+    :func:`aim` is the same threat from traced numbers.
+
+    Arguments:
+        character: the character the threat is aimed at.
+        motion: the clip it plays (the aim follows where its pelvis will be).
+        direction: a name in :data:`DIRECTIONS` or an azimuth in degrees (body frame, forward 0,
+            right +90).
+        target: a name in :data:`TARGETS` or a height in metres.
+        speed_mps: the speed at arrival along a straight path, m/s.
+        radius_m: the object's radius, metres.
+        mass_kg: its mass, kilograms.
+        appear_time_s: when it appears, seconds on the clip's clock.
+        flight_s: seconds from the appearance to the arrival.
+        elevation_deg: degrees above the horizontal it comes from.
+        thrown: a ballistic arc through the same two points instead of a straight line.
+        halted: aim at the character that stops travelling when it appears (as the response does).
+
+    Returns:
+        A :class:`Threat`.
+    """
     if isinstance(direction, str):
         if direction not in DIRECTIONS:
             raise ValueError(f"threat direction must be one of {', '.join(DIRECTIONS)} or an azimuth in degrees; "
@@ -335,7 +389,25 @@ def aim(character, motion: Motion, azimuth_deg, elevation_deg, height_m, speed_m
     ``elevation_deg`` in the body frame when it appears, aimed at height ``height_m`` over where the
     pelvis will be ``flight_s`` after ``appear_time_s``, at ``speed_mps``; ``thrown`` (bool or 0/1):
     on a ballistic arc through the same two points. With ``halt_over_s`` the character stops
-    travelling when the threat appears, over that many seconds (:func:`anticipax.halt`)."""
+    travelling when the threat appears, over that many seconds (:func:`anticipax.halt`).
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        azimuth_deg: where it comes from, degrees in the body frame (forward 0, right +90).
+        elevation_deg: degrees above the horizontal.
+        height_m: the height it is aimed at, metres.
+        speed_mps: its speed, m/s.
+        flight_s: seconds from the appearance to the arrival.
+        appear_time_s: when it appears, seconds.
+        thrown: a ballistic arc (1) or a straight line (0).
+        radius_m: its radius, metres.
+        mass_kg: its mass, kilograms.
+        halt_over_s: aim at the character that stops travelling over this many seconds, or None.
+
+    Returns:
+        A :class:`Threat` (traced values welcome).
+    """
     dtype = jnp.result_type(motion.rotations)
     f = lambda x: jnp.asarray(x, dtype)
     t_a, flight, speed = f(appear_time_s), f(flight_s), f(speed_mps)

@@ -222,7 +222,14 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
 
 def response_window_s(params: RuleParams | None = None) -> float:
     """The longest response the parameters allow, in seconds: ``lookahead_s + startle_latency_s +
-    hold_s + return_s`` (contact comes within the look-ahead). Needs concrete parameters."""
+    hold_s + return_s`` (contact comes within the look-ahead). Needs concrete parameters.
+
+    Arguments:
+        params: concrete :class:`~anticipax.RuleParams` (default the defaults).
+
+    Returns:
+        Seconds.
+    """
     names = ("lookahead_s", "startle_latency_s", "hold_s", "return_s")
     try:
         if params is None:  # the defaults, as Python numbers (RuleParams() inside jit is traced)

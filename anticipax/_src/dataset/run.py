@@ -79,6 +79,28 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     (``window_s`` defaults to :meth:`Sampler.window_s`, what the sampled threats need). ``fsync``: flush every
     file to the disk before renaming it (survives power loss, not only a killed process).
     Returns a :class:`Report`; prints progress (tqdm) and the summary with ``progress``.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        sampler: the :class:`~anticipax.Sampler` the threats (and parameters) are drawn from.
+        n: the number of responses.
+        out_dir: the dataset's folder (created; an unfinished one is resumed).
+        shard_size: samples per shard file.
+        chunk_size: samples computed between transfers to the host.
+        lanes: responses per device per call.
+        startle: include the startle.
+        window_s: the response window, seconds.
+        devices: the devices to run on.
+        shards: ``"i:j"`` or ``(i, j)``: only those shards.
+        backend: ``"local"`` or ``"ray"``.
+        ray_address: the Ray cluster to join.
+        repair: set corrupt shards aside and redo them.
+        progress: show a progress bar and the summary.
+        fsync: flush every file to the disk before renaming it.
+
+    Returns:
+        A :class:`Report` of what the call did.
     """
     t_start = time.perf_counter()
     if not isinstance(sampler, Sampler):

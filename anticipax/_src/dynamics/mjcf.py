@@ -34,7 +34,21 @@ def to_mjcf(character, *, dt_s: float = DEFAULT_DT_S, gravity_mps2: float = 9.81
             model: Model | None = None) -> str:
     """A MuJoCo MJCF model of ``character`` (or of ``model``, a :class:`~anticipax.dynamics.Model`,
     when given) as an XML string. ``ball=(radius_m, mass_kg)`` adds the threat as a free sphere
-    named ``ball``; ``ground`` a plane at Y = 0."""
+    named ``ball``; ``ground`` a plane at Y = 0.
+
+    Arguments:
+        character: the character.
+        dt_s: the model's time step, seconds.
+        gravity_mps2: gravity, m/s^2.
+        ground: add a ground plane.
+        ball: ``(radius_m, mass_kg)`` of a free ball, or None.
+        friction: the contact friction.
+        limits: write the joint limits as MuJoCo ranges.
+        model: an articulated-body model to write instead of the character's.
+
+    Returns:
+        The MJCF XML text.
+    """
     m = make_model(character) if model is None else model
     if not (np.isfinite(dt_s) and dt_s > 0):
         raise ValueError(f"to_mjcf: dt_s must be a positive number of seconds; got {dt_s!r}")
@@ -118,7 +132,15 @@ def to_mjcf(character, *, dt_s: float = DEFAULT_DT_S, gravity_mps2: float = 9.81
 
 def mujoco_indices(model: Model, mj_model) -> tuple[np.ndarray, np.ndarray]:
     """Index arrays ``(qpos_index (nq,), qvel_index (nv,))`` with ``qpos[qpos_index] = q`` and
-    ``qvel[qvel_index] = qd`` for the MuJoCo model ``to_mjcf`` wrote (joints matched by name)."""
+    ``qvel[qvel_index] = qd`` for the MuJoCo model ``to_mjcf`` wrote (joints matched by name).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        mj_model: the MuJoCo model :func:`to_mjcf` wrote, loaded.
+
+    Returns:
+        ``(qpos_index (nq,), qvel_index (nv,))``.
+    """
     import mujoco
 
     qi, vi = np.zeros(model.nq, int), np.zeros(model.nv, int)
@@ -136,13 +158,33 @@ def mujoco_indices(model: Model, mj_model) -> tuple[np.ndarray, np.ndarray]:
 
 
 def to_mujoco_state(model: Model, mj_model, mj_data, q, qd) -> None:
-    """Write ``q``, ``qd`` into ``mj_data.qpos``/``qvel`` (the ball's entries are left alone)."""
+    """Write ``q``, ``qd`` into ``mj_data.qpos``/``qvel`` (the ball's entries are left alone).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        mj_model: the MuJoCo model.
+        mj_data: its data, written in place.
+        q: generalized coordinates ``(nq,)``.
+        qd: generalized velocities ``(nv,)``.
+
+    Returns:
+        None.
+    """
     qi, vi = mujoco_indices(model, mj_model)
     mj_data.qpos[qi] = np.asarray(q, float)
     mj_data.qvel[vi] = np.asarray(qd, float)
 
 
 def from_mujoco_state(model: Model, mj_model, mj_data) -> tuple[np.ndarray, np.ndarray]:
-    """``(q, qd)`` of ``mj_data`` in anticipax's order."""
+    """``(q, qd)`` of ``mj_data`` in anticipax's order.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        mj_model: the MuJoCo model.
+        mj_data: its data.
+
+    Returns:
+        ``(q (nq,), qd (nv,))`` in anticipax's order.
+    """
     qi, vi = mujoco_indices(model, mj_model)
     return np.array(mj_data.qpos[qi]), np.array(mj_data.qvel[vi])

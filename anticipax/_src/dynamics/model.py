@@ -155,7 +155,14 @@ def _tables(parents, joint_types, dof_joint) -> Tables:
 def collision_shapes(character) -> Shapes:
     """The character file's collision shapes (``character.body.shapes``), or, for a character
     without any, capsules along its segments (the radii of :func:`anticipax.threat.body_capsules`)
-    and a box under each sole (its four sole points, 2 cm thick)."""
+    and a box under each sole (its four sole points, 2 cm thick).
+
+    Arguments:
+        character: the character.
+
+    Returns:
+        The :class:`Shapes`: spheres and capsules per joint.
+    """
     if character.body.shapes is not None:
         return character.body.shapes
     skel, body = character.skeleton, character.body
@@ -217,7 +224,19 @@ def make_model(character, *, shapes: Shapes | None = None, armature_kgm2: float 
     ``shapes`` (default :func:`collision_shapes`). ``armature_kgm2`` is added to every joint's
     diagonal; ``damping_per_s`` times a joint's :attr:`Model.gain_inertia` is its viscous damping.
     ``fixed_base`` welds the root to the world (a hanging chain); ``rigid`` welds every other joint
-    (the character as one rigid body)."""
+    (the character as one rigid body).
+
+    Arguments:
+        character: the character.
+        shapes: the collision shapes (default :func:`collision_shapes`).
+        armature_kgm2: rotor inertia added to every joint's DOFs.
+        damping_per_s: joint damping.
+        fixed_base: weld the root to the world.
+        rigid: weld every joint.
+
+    Returns:
+        The :class:`Model`.
+    """
     skel = character.skeleton
     body = character.body
     J = skel.num_joints

@@ -157,7 +157,16 @@ def hinge_angles(model: Model, rotations):
 def local_pose(model: Model, q, welded_rotations=None) -> Pose:
     """The pose (root position, local rotations ``(J, 4)``) of coordinates ``q``. Welded joints
     take ``welded_rotations (J, 4)`` where given (they are massless: any rotation is free), else
-    the identity."""
+    the identity.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        welded_rotations: local rotations of welded joints ``(J, 4)``, or None.
+
+    Returns:
+        The :class:`~anticipax.Pose`.
+    """
     ball, hinge, qs, _, welded = joint_index_tables(model)
     dtype = q.dtype
     J = model.num_joints
@@ -177,7 +186,16 @@ def local_pose(model: Model, q, welded_rotations=None) -> Pose:
 
 
 def joint_frames(model: Model, q, welded_rotations=None):
-    """World rotations ``(J, 4)`` and positions ``(J, 3)`` of the joints at ``q``."""
+    """World rotations ``(J, 4)`` and positions ``(J, 3)`` of the joints at ``q``.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        welded_rotations: local rotations of welded joints ``(J, 4)``, or None.
+
+    Returns:
+        ``(rotations (J, 4), positions (J, 3))`` in the world.
+    """
     return fk_transforms(model, local_pose(model, q, welded_rotations))
 
 
@@ -285,7 +303,16 @@ def tree_solve(model: Model, M, b):
     (2008, sec. 6.5): ``sum over DOFs of depth^2`` operations instead of the dense ``n^3 / 3``,
     unrolled over the static tree (on humanoid3d, 1.5 us per system at batch 1024 against 6.6 us
     for ``cho_factor`` + ``cho_solve``, for about 4.6 s more compile time). Its derivative is
-    the solve's own (``db = M^{-1} dx``, ``dM = -db x^T``), not the unrolled steps'."""
+    the solve's own (``db = M^{-1} dx``, ``dM = -db x^T``), not the unrolled steps'.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        M: the mass matrix ``(nv, nv)``.
+        b: the right-hand side ``(nv,)``.
+
+    Returns:
+        ``M^{-1} b``.
+    """
     return _tree_solve(model.tables.dof_ancestors, M, b)
 
 
@@ -335,24 +362,61 @@ _tree_solve.defvjp(_tree_solve_fwd, _tree_solve_bwd)
 
 
 def mass_matrix(model: Model, q):
-    """The joint-space mass matrix ``(nv, nv)`` at ``q`` (armature included)."""
+    """The joint-space mass matrix ``(nv, nv)`` at ``q`` (armature included).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+
+    Returns:
+        ``M (nv, nv)``.
+    """
     return _mass_matrix(model, _kinematics(model, q, jnp.zeros(model.nv, q.dtype)))
 
 
 def bias_forces(model: Model, q, qd, gravity_mps2=9.81):
-    """Coriolis, centrifugal and gravity forces ``C(q, qd) (nv,)``: ``M qdd + C = tau``."""
+    """Coriolis, centrifugal and gravity forces ``C(q, qd) (nv,)``: ``M qdd + C = tau``.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        qd: velocities ``(nv,)``.
+        gravity_mps2: gravity, m/s^2.
+
+    Returns:
+        ``C (nv,)``.
+    """
     return _bias(model, _kinematics(model, q, qd), qd, jnp.asarray(gravity_mps2, q.dtype))
 
 
 def momentum(model: Model, q, qd):
-    """Whole-body spatial momentum about the world origin: ``(angular (3,), linear (3,))``."""
+    """Whole-body spatial momentum about the world origin: ``(angular (3,), linear (3,))``.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        qd: velocities ``(nv,)``.
+
+    Returns:
+        ``(angular (3,), linear (3,))``.
+    """
     k = _kinematics(model, q, qd)
     h = jnp.sum(jnp.einsum("jab,jb->ja", k.I, k.V), axis=0)
     return h[:3], h[3:]
 
 
 def energy(model: Model, q, qd, gravity_mps2=9.81):
-    """Kinetic and potential energy (J): ``0.5 qd^T M qd`` (without armature) and ``sum m g y``."""
+    """Kinetic and potential energy (J): ``0.5 qd^T M qd`` (without armature) and ``sum m g y``.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        qd: velocities ``(nv,)``.
+        gravity_mps2: gravity, m/s^2.
+
+    Returns:
+        ``(kinetic, potential)``, joules.
+    """
     k = _kinematics(model, q, qd)
     ke = 0.5 * jnp.sum(k.V * jnp.einsum("jab,jb->ja", k.I, k.V))
     pe = jnp.sum(jnp.asarray(model.masses_kg, q.dtype) * gravity_mps2 * k.com[:, 1])
@@ -360,7 +424,17 @@ def energy(model: Model, q, qd, gravity_mps2=9.81):
 
 
 def integrate_positions(model: Model, q, qd, dt):
-    """``q`` advanced by velocities ``qd`` over ``dt`` (quaternions by the exponential map)."""
+    """``q`` advanced by velocities ``qd`` over ``dt`` (quaternions by the exponential map).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        qd: velocities ``(nv,)``.
+        dt: seconds.
+
+    Returns:
+        The advanced coordinates ``(nq,)``.
+    """
     ball, hinge, qs, vs, _ = joint_index_tables(model)
     out = q
     if model.joint_types[0] == "free":
@@ -408,7 +482,15 @@ def _contact_centres(model: Model, qw, pw):
 
 
 def lowest_points(model: Model, q):
-    """Heights ``(P,)`` of the contact spheres' lowest points at ``q`` (below 0: in the ground)."""
+    """Heights ``(P,)`` of the contact spheres' lowest points at ``q`` (below 0: in the ground).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+
+    Returns:
+        Heights ``(P,)``, metres.
+    """
     qw, pw = joint_frames(model, q)
     return _contact_centres(model, qw, pw)[:, 1] - jnp.asarray(model.point_radius_m, q.dtype)
 
@@ -562,7 +644,19 @@ def _cast(tree, dtype):
 
 def initial_state(model: Model, q, qd=None, ball_pos=None, ball_vel=None, t_s=0.0) -> SimState:
     """A state at ``q`` (velocities ``qd``, default zero) with friction anchors under the contact
-    points and the ball at ``ball_pos``/``ball_vel`` (default far above, at rest)."""
+    points and the ball at ``ball_pos``/``ball_vel`` (default far above, at rest).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        qd: velocities ``(nv,)`` (default zero).
+        ball_pos: the ball's position ``(3,)``.
+        ball_vel: its velocity ``(3,)``.
+        t_s: the state's time, seconds.
+
+    Returns:
+        The :class:`SimState`.
+    """
     q = jnp.asarray(q)
     dtype = q.dtype
     qd = jnp.zeros(model.nv, dtype) if qd is None else jnp.asarray(qd, dtype)
@@ -575,7 +669,14 @@ def initial_state(model: Model, q, qd=None, ball_pos=None, ball_vel=None, t_s=0.
 
 
 def no_ball(dtype=jnp.float32) -> Ball:
-    """A ball that never arrives (for rollouts without a threat)."""
+    """A ball that never arrives (for rollouts without a threat).
+
+    Arguments:
+        dtype: the float type.
+
+    Returns:
+        A :class:`Ball` far away and at rest.
+    """
     return Ball(jnp.asarray(0.0, dtype), jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype))
 
 
@@ -583,7 +684,20 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
          contact: bool = True) -> tuple[SimState, Forces]:
     """One time step of ``params.dt_s``: PD torques toward ``target_q (J, 4)`` (local rotations;
     welded joints take them as they are) at rates ``target_w (J, 3)``, ground and ball contact
-    (``contact=False``: neither, for free flight), gravity, joint damping and limits."""
+    (``contact=False``: neither, for free flight), gravity, joint damping and limits.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        params: the :class:`SimParams`.
+        state: the :class:`SimState`.
+        target_q: the servos' target local rotations ``(J, 4)``.
+        target_w: their target rates ``(J, 3)``.
+        ball: the :class:`Ball`.
+        contact: include ground contact.
+
+    Returns:
+        ``(state, forces)``: the next :class:`SimState` and the step's :class:`Forces`.
+    """
     dt = params.dt_s
     dtype = state.q.dtype
     params, ball = _cast(params, dtype), _cast(ball, dtype)
@@ -626,7 +740,21 @@ def rollout(model: Model, params: SimParams, state: SimState, target_q, target_w
     """``N`` steps under ``lax.scan``, with per-step targets ``target_q (N, J, 4)`` and rates
     ``target_w (N, J, 3)`` (default: the targets' own finite-difference rates). Returns the final
     state and the trajectory as a :class:`SimState` with a leading ``N`` axis (the state after each
-    step)."""
+    step).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        params: the :class:`SimParams`.
+        state: the start :class:`SimState`.
+        target_q: per-step targets ``(N, J, 4)``.
+        target_w: per-step rates ``(N, J, 3)`` (default the targets' own).
+        ball: the :class:`Ball` (default none).
+        contact: include ground contact.
+
+    Returns:
+        ``(final state, trajectory)``: the :class:`SimState` after the last step, and the states
+        after each step with a leading ``N`` axis.
+    """
     dtype = state.q.dtype
     target_q = jnp.asarray(target_q, dtype)
     if target_w is None:

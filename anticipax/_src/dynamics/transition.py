@@ -58,7 +58,15 @@ class SimulatedResponse(eqx.Module):
 
 
 def pose_to_q(model: Model, pose: Pose):
-    """Generalized coordinates ``(nq,)`` of a pose (hinges take their rotation's angle about the axis)."""
+    """Generalized coordinates ``(nq,)`` of a pose (hinges take their rotation's angle about the axis).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        pose: a :class:`~anticipax.Pose`.
+
+    Returns:
+        Generalized coordinates ``(nq,)``.
+    """
     ball, hinge, qs, _, _ = joint_index_tables(model)
     dtype = pose.rotations.dtype
     q = jnp.zeros(model.nq, dtype)
@@ -72,7 +80,17 @@ def pose_to_q(model: Model, pose: Pose):
 
 
 def pose_velocity(model: Model, pose0: Pose, pose1: Pose, dt):
-    """Generalized velocities ``(nv,)`` that take ``pose0`` to ``pose1`` in ``dt`` seconds."""
+    """Generalized velocities ``(nv,)`` that take ``pose0`` to ``pose1`` in ``dt`` seconds.
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        pose0: the pose at the start.
+        pose1: the pose ``dt`` later.
+        dt: seconds.
+
+    Returns:
+        Generalized velocities ``(nv,)``.
+    """
     ball, hinge, _, vs, _ = joint_index_tables(model)
     dtype = pose0.rotations.dtype
     qd = jnp.zeros(model.nv, dtype)

@@ -92,7 +92,17 @@ def encode_tree(tree, kind: str, extras: dict | None = None) -> dict:
 
 def save_tree(path, tree, kind: str, extras: dict | None = None) -> str:
     """Write ``tree`` (a dataclass of the library, arrays at its leaves) to ``path``, with any
-    ``extras`` (name to tree; None values are left out). Returns the file's SHA-256."""
+    ``extras`` (name to tree; None values are left out). Returns the file's SHA-256.
+
+    Arguments:
+        path: the ``.npz`` file to write (atomically).
+        tree: a dataclass of the library with arrays at its leaves.
+        kind: the kind of archive.
+        extras: other trees to store beside it, by name.
+
+    Returns:
+        The path written.
+    """
     return write_npz(path, encode_tree(tree, kind, extras))
 
 
@@ -218,7 +228,16 @@ class _Members:
 def load_tree(path, kind: str, extra: str | None = None):
     """Read an archive written by :func:`save_tree` (``kind`` must match), from a path or a file
     object: its main tree, or the extra called ``extra`` (None where the archive has none of that
-    name)."""
+    name).
+
+    Arguments:
+        path: the ``.npz`` file, or a file object of its bytes.
+        kind: the kind of archive expected (``"response"``, ...).
+        extra: the name of an extra to read instead of the main tree.
+
+    Returns:
+        The tree (JAX arrays at its leaves), or None where there is no such extra.
+    """
     if hasattr(path, "read"):  # a file object (the bytes of an archive)
         path.seek(0)
         source, path = path, "<archive bytes>"

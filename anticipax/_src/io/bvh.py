@@ -122,7 +122,17 @@ class _Lines:
 
 def read_bvh_data(path: str | os.PathLike, max_joints: int = 4096, max_depth: int = 256,
                   max_frames: int = 2_000_000) -> BVHData:
-    """Parse a BVH file into :class:`BVHData` (file units, raw channel values)."""
+    """Parse a BVH file into :class:`BVHData` (file units, raw channel values).
+
+    Arguments:
+        path: the BVH file.
+        max_joints: refuse files with more joints.
+        max_depth: refuse hierarchies nested deeper.
+        max_frames: refuse files with more frames.
+
+    Returns:
+        The :class:`BVHData`: names, parents, offsets, channels, End Sites and the frames' values.
+    """
     path = os.fspath(path)
     try:
         f = open(path, "r", encoding="utf-8-sig", errors="replace", newline=None)
@@ -515,7 +525,18 @@ def _fmt(v: float, precision: int) -> str:
 
 def bvh_text(character: Character, motion: Motion, precision: int = 6, scale_m: float | None = None,
              up: str | None = None) -> str:
-    """The BVH file text for ``motion`` on ``character`` (see :func:`save_bvh`)."""
+    """The BVH file text for ``motion`` on ``character`` (see :func:`save_bvh`).
+
+    Arguments:
+        character: the character (its skeleton, channels and file units).
+        motion: the :class:`~anticipax.Motion`.
+        precision: decimals of every number.
+        scale_m: metres per file unit (default the character's).
+        up: the file's up axis (default the character's).
+
+    Returns:
+        The file's text.
+    """
     skel = character.skeleton
     scale = character.file_scale_m if scale_m is None else float(scale_m)
     up = character.file_up if up is None else up.lower()

@@ -20,7 +20,14 @@ class ConfigError(ValueError):
 
 
 def read_config(path) -> dict:
-    """The contents of a ``.toml`` or ``.json`` file as a dict (errors name the file and line)."""
+    """The contents of a ``.toml`` or ``.json`` file as a dict (errors name the file and line).
+
+    Arguments:
+        path: the ``.toml`` or ``.json`` file.
+
+    Returns:
+        The document, a dict.
+    """
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in (".toml", ".json"):

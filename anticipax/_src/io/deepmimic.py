@@ -145,7 +145,14 @@ def _read_json(path: str):
 
 def load_deepmimic_character(path: str | os.PathLike) -> Character:
     """A DeepMimic character file (JSON with ``Skeleton.Joints`` and ``BodyDefs``), e.g.
-    ``humanoid3d.txt``: offsets, joint types, limits, torque limits, masses and shapes."""
+    ``humanoid3d.txt``: offsets, joint types, limits, torque limits, masses and shapes.
+
+    Arguments:
+        path: the character file.
+
+    Returns:
+        The :class:`~anticipax.Character`.
+    """
     path = os.fspath(path)
     doc = _read_json(path)
     try:
@@ -201,6 +208,13 @@ def load_humanoid_urdf(path: str | os.PathLike, scale: float = URDF_SCALE) -> Ch
     Masses and COM offsets come from ``<inertial>``; inertias from the ``<collision>`` shapes as
     uniform solids (the file's own ``ixx = 0.1`` entries are placeholders, 0.1 kg m^2 for every
     link whatever its size); limits from :data:`HUMANOID3D_LIMITS`.
+
+    Arguments:
+        path: the URDF file.
+        scale: the factor its lengths are multiplied by.
+
+    Returns:
+        The :class:`~anticipax.Character`.
     """
     path = os.fspath(path)
     try:
@@ -283,7 +297,15 @@ def load_humanoid_urdf(path: str | os.PathLike, scale: float = URDF_SCALE) -> Ch
 def load_deepmimic_motion(path: str | os.PathLike, character: Character) -> Motion:
     """A DeepMimic clip (``{"Loop": ..., "Frames": [[duration, root pos, root rot, joints...]]}``)
     for ``character``'s joint layout. The frame time is the median duration (the last frame's,
-    often 0, does not count); clips with uneven keys are resampled to it."""
+    often 0, does not count); clips with uneven keys are resampled to it.
+
+    Arguments:
+        path: the clip file.
+        character: the character whose joint layout the clip uses.
+
+    Returns:
+        The :class:`~anticipax.Motion`.
+    """
     path = os.fspath(path)
     doc = _read_json(path)
     frames = doc.get("Frames") if isinstance(doc, dict) else None

@@ -42,7 +42,15 @@ def read_generate_config(path=None, *, seed: int | None = None) -> GenerateConfi
     """Read a generation configuration (TOML or JSON; see :class:`GenerateConfig` and
     :mod:`anticipax.sampler`); with no ``path``, the embedded default (every key at its
     documented default: the humanoid3d walk, threats from the default sampler). ``seed``
-    overrides the file's. Every error names the file, the table and the key."""
+    overrides the file's. Every error names the file, the table and the key.
+
+    Arguments:
+        path: the ``.toml`` or ``.json`` file, or None for the embedded default.
+        seed: the sampler's seed, over the file's.
+
+    Returns:
+        A :class:`GenerateConfig`.
+    """
     if path is None:
         doc, path = {}, DEFAULT_CONFIG_DOC
     else:

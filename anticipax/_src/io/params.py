@@ -57,7 +57,16 @@ def params_from_dict(doc, where: str = "params"):
 
 def save_params(path, params, **tuning) -> None:
     """Write ``params`` (a RuleParams) as JSON, with ``tuning`` (JSON-able facts: objective, loss,
-    steps) beside them. The file is written whole or not at all."""
+    steps) beside them. The file is written whole or not at all.
+
+    Arguments:
+        path: the JSON file to write.
+        params: the :class:`~anticipax.RuleParams`.
+        **tuning: facts to store beside them.
+
+    Returns:
+        None.
+    """
     doc = {"format": PARAMS_FORMAT, "params": params_to_dict(params)}
     if tuning:
         doc["tuning"] = tuning
@@ -65,7 +74,14 @@ def save_params(path, params, **tuning) -> None:
 
 
 def load_params(path):
-    """The RuleParams in a file written by :func:`save_params` (or a bare object of fields)."""
+    """The RuleParams in a file written by :func:`save_params` (or a bare object of fields).
+
+    Arguments:
+        path: the JSON file.
+
+    Returns:
+        The :class:`~anticipax.RuleParams`.
+    """
     path = os.fspath(path)
     try:
         with open(path, "rb") as f:

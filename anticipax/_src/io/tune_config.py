@@ -106,6 +106,12 @@ def read_tune_config(path) -> TuneConfig:
         bvh = "dodge.bvh"
         threat = { direction = "front", target = "head", speed = 8 }
         holdout = false
+
+    Arguments:
+        path: the ``.toml`` or ``.json`` file.
+
+    Returns:
+        A :class:`TuneConfig` (its :meth:`TuneConfig.load` gives the character, clip and threats).
     """
     path = os.fspath(path)
     doc = read_config(path)

@@ -165,6 +165,35 @@ def tune(character, motion, threats, objective: Objective, params0: RuleParams |
     - ``window_s``: the response window (default: ``params0``'s plus ``window_margin_s``).
     - ``progress``: a progress bar on stderr; ``save``: write the best parameters there (JSON) at
       the end.
+
+    Arguments:
+        character: the character.
+        motion: the clip it plays.
+        threats: a batched :class:`~anticipax.Threat` to tune over.
+        objective: the :class:`~anticipax.Objective`.
+        params0: the parameters to start from.
+        examples: with a match objective, one example motion per threat.
+        holdout: threats to judge by (early stopping and the best step watch them).
+        holdout_examples: their examples.
+        free: the fields to move, or ``"all"``.
+        bounds: ``{field: (lo, hi)}`` over :func:`default_bounds`.
+        optimizer: an optax optimiser (default Adam with a cosine decay).
+        learning_rate: Adam's rate (relative steps).
+        steps: the most steps.
+        patience: steps without improvement before stopping.
+        min_delta: the relative improvement that counts.
+        grad_tol: stop below this gradient norm.
+        batch_size: a random subset of the threats per step, or None for all.
+        seed: the subsets' seed.
+        window_s: the response window, seconds.
+        window_margin_s: added to params0's window when ``window_s`` is None.
+        startle: include the startle.
+        progress: show a progress bar.
+        callback: called every step with a dict; True stops.
+        save: write the best parameters here (JSON).
+
+    Returns:
+        A :class:`TuneResult`: the best parameters, the history, why it stopped.
     """
     params0, free = _checked_settings(objective, motion, params0, free, steps, patience, learning_rate, min_delta,
                                       batch_size)

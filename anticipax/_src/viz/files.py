@@ -11,7 +11,14 @@ from .scene import Scene, make_scene
 
 def response_files(paths) -> list[Path]:
     """The response archives named by ``paths``: files as given, folders for every ``*.npz`` in
-    them (sorted by name)."""
+    them (sorted by name).
+
+    Arguments:
+        paths: archive files and folders of them.
+
+    Returns:
+        The archives' paths, a list.
+    """
     out = []
     for p in map(Path, paths):
         if p.is_dir():
@@ -29,7 +36,14 @@ def response_files(paths) -> list[Path]:
 def scenes_from_files(paths) -> list[Scene]:
     """One scene per response archive (see :func:`response_files`); each archive must carry the
     character it was made with (``Response.save(path, character, clip)``, as the command line
-    writes them)."""
+    writes them).
+
+    Arguments:
+        paths: archive files and folders of them.
+
+    Returns:
+        One :class:`Scene` per archive.
+    """
     scenes = []
     for p in response_files(paths):
         response, character, clip = load_response(p, with_context=True)

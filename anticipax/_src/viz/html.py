@@ -41,7 +41,14 @@ def _summary(scene: Scene) -> str:
 
 
 def scene_json(scene: Scene) -> dict:
-    """What the page needs of one scene, as JSON-ready Python values (flat arrays, row-major)."""
+    """What the page needs of one scene, as JSON-ready Python values (flat arrays, row-major).
+
+    Arguments:
+        scene: a :class:`Scene`.
+
+    Returns:
+        A dict of JSON-ready values.
+    """
     T = scene.num_frames
     after = np.flatnonzero(scene.after_contact)
     ball = [[round(float(x), 4) for x in b] if np.all(np.isfinite(b)) else None for b in scene.ball]
@@ -69,7 +76,17 @@ def _asset(name: str) -> str:
 
 def viewer_html(scenes: list[Scene], title: str = "anticipax", per_page: int = 3, start_s: float = 0.0) -> str:
     """The standalone page for ``scenes``, ``per_page`` side by side (a pager steps through the
-    rest), starting at clip time ``start_s``."""
+    rest), starting at clip time ``start_s``.
+
+    Arguments:
+        scenes: the scenes to show.
+        title: the page's title.
+        per_page: scenes side by side.
+        start_s: the clip time to start at, seconds.
+
+    Returns:
+        The page's HTML text (script and style inlined).
+    """
     if not scenes:
         raise ValueError("viewer: no responses to show")
     if int(per_page) < 1:
@@ -116,7 +133,16 @@ def viewer_html(scenes: list[Scene], title: str = "anticipax", per_page: int = 3
 
 
 def write_viewer(path, scenes: list[Scene], **kwargs) -> str:
-    """Write :func:`viewer_html` to ``path`` (atomically) and return the path."""
+    """Write :func:`viewer_html` to ``path`` (atomically) and return the path.
+
+    Arguments:
+        path: the HTML file to write.
+        scenes: the scenes to show.
+        **kwargs: keyword arguments of :func:`viewer_html`.
+
+    Returns:
+        The path written.
+    """
     path = os.fspath(path)
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as f:

@@ -84,7 +84,16 @@ def _view_axes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def filmstrip(scene: Scene, path, frames: list[int] | None = None) -> str:
-    """Key frames of the response side by side (Figure 1 of the seed), written to ``path``."""
+    """Key frames of the response side by side (Figure 1 of the seed), written to ``path``.
+
+    Arguments:
+        scene: a :class:`Scene` (:func:`make_scene`).
+        path: the PNG file to write.
+        frames: the frames to draw (default: key frames of the response).
+
+    Returns:
+        The path written.
+    """
     frames = _key_frames(scene) if frames is None else list(frames)
     h_axis, v_axis = _view_axes(scene)
     stature = scene.stature_m
@@ -122,7 +131,15 @@ def _circle(xy, r, alpha):
 
 
 def balance_plot(scene: Scene, path) -> str:
-    """The projected COM and support polygons from above, and the margin over time."""
+    """The projected COM and support polygons from above, and the margin over time.
+
+    Arguments:
+        scene: a :class:`Scene` (:func:`make_scene`).
+        path: the PNG file to write.
+
+    Returns:
+        The path written.
+    """
     fig = _figure(9.0, 3.6)
     top, over = fig.subplots(1, 2, width_ratios=[1, 1.6])
     frames = np.flatnonzero(scene.key > 0)
@@ -167,7 +184,16 @@ def balance_plot(scene: Scene, path) -> str:
 
 def offsets_plot(scene: Scene, path, min_deg: float = 0.5) -> str:
     """Each joint's rotation away from the clip (degrees) over time, joints that move more than
-    ``min_deg``."""
+    ``min_deg``.
+
+    Arguments:
+        scene: a :class:`Scene` (:func:`make_scene`).
+        path: the PNG file to write.
+        min_deg: leave out joints that move less, degrees.
+
+    Returns:
+        The path written.
+    """
     if scene.offsets_deg is None:
         raise ValueError("offsets_plot: the scene has no clip to compare with (save the response with its clip)")
     off = scene.offsets_deg
@@ -190,7 +216,16 @@ def offsets_plot(scene: Scene, path, min_deg: float = 0.5) -> str:
 
 def plot_response(scene: Scene, out_dir, stem: str = "response") -> list[str]:
     """All the pictures of one response into ``out_dir`` as ``{stem}_filmstrip.png``,
-    ``{stem}_balance.png`` and (with the clip) ``{stem}_offsets.png``."""
+    ``{stem}_balance.png`` and (with the clip) ``{stem}_offsets.png``.
+
+    Arguments:
+        scene: a :class:`Scene`.
+        out_dir: the folder to write into.
+        stem: the files' name stem.
+
+    Returns:
+        The paths written.
+    """
     os.makedirs(out_dir, exist_ok=True)
     out = [filmstrip(scene, os.path.join(out_dir, f"{stem}_filmstrip.png")),
            balance_plot(scene, os.path.join(out_dir, f"{stem}_balance.png"))]
@@ -209,7 +244,16 @@ _DISTRIBUTIONS = (("min_margin_m", "min balance margin (cm)", 100.0), ("foot_ska
 
 def metrics_plot(summaries: list[dict], path, title: str = "") -> str:
     """Histograms of the metrics of many responses (``summaries``: :func:`anticipax.metrics.summary`
-    dicts, with a ``hit`` key), over the responses that hit."""
+    dicts, with a ``hit`` key), over the responses that hit.
+
+    Arguments:
+        summaries: the metrics of many responses (:func:`~anticipax.metrics.summary` dicts with ``hit``).
+        path: the PNG file to write.
+        title: the figure's title.
+
+    Returns:
+        The path written.
+    """
     hits = [s for s in summaries if s.get("hit", True)]
     fig = _figure(10.0, 5.2)
     axes = fig.subplots(2, 3).ravel()
@@ -231,7 +275,16 @@ def metrics_plot(summaries: list[dict], path, title: str = "") -> str:
 def tuning_plot(result, path, title: str | None = None) -> str:
     """The course of a tuning run (:class:`~anticipax.TuneResult`): the loss on the training and
     held-out threats over the steps, the best step marked, and each objective term (training, mean
-    over threats). Returns the path written."""
+    over threats). Returns the path written.
+
+    Arguments:
+        result: a :class:`~anticipax.TuneResult`.
+        path: the PNG file to write.
+        title: the figure's title.
+
+    Returns:
+        The path written.
+    """
     h = result.history
     steps = np.arange(len(h["loss"]))
     fig = _figure(9.0, 3.4)

@@ -35,7 +35,14 @@ class Phase:
 def phases(timeline) -> list[Phase]:
     """The phases to show for a timeline: appearance, startle (to the startle pose), sustained (to
     contact: the pose is reached at ``sustain_s`` and held), contact, hold, recovery (a miss has
-    only its appearance)."""
+    only its appearance).
+
+    Arguments:
+        timeline: a :class:`~anticipax.Timeline`.
+
+    Returns:
+        A list of :class:`Phase` (name, start, end).
+    """
     tl = {k: float(getattr(timeline, k)) for k in ("appear_s", "startle_s", "sustain_s", "contact_s",
                                                      "release_s", "end_s")}
     out = [Phase("appearance", tl["appear_s"], tl["appear_s"])]
@@ -54,7 +61,14 @@ def phases(timeline) -> list[Phase]:
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
     """Convex hull of 2-D points ``(N, 2)``, counter-clockwise, without repeats (Andrew's monotone
-    chain); fewer than three distinct points come back as they are."""
+    chain); fewer than three distinct points come back as they are.
+
+    Arguments:
+        points: 2-D points ``(N, 2)``.
+
+    Returns:
+        The hull's vertices ``(H, 2)``, counter-clockwise.
+    """
     pts = np.unique(np.asarray(points, float), axis=0)
     if len(pts) < 3:
         return pts
@@ -159,7 +173,17 @@ def _one_dtype(tree):
 
 def make_scene(character, response, clip=None, label: str = "") -> Scene:
     """The scene of one (unbatched) response; ``clip``, the motion it was made from, adds the
-    per-joint offsets."""
+    per-joint offsets.
+
+    Arguments:
+        character: the character.
+        response: one :class:`~anticipax.Response`.
+        clip: the clip it was made on (adds the per-joint offsets), or None.
+        label: the scene's title.
+
+    Returns:
+        The :class:`Scene`: what is drawn, frame by frame.
+    """
     if np.ndim(response.window_start) != 0:
         raise ValueError("make_scene: one response at a time (this one is batched)")
     if response.motion.rotations.shape[-2] != character.num_joints:
