@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import numpy as np
-from jaxtyping import Array, Float
 
 from .body import Body, Reference, body_from_de_leva
 from .limits import JointLimits, anatomical_limits

@@ -13,7 +13,6 @@ from jaxtyping import Array, Bool, Float, Int
 from . import quaternion as quat
 from .maths import safe_normalize
 from .kinematics import ground
-from .motion import Pose
 from .threat import body_frame
 
 __all__ = ["Metrics", "measure", "touched_joints", "CONTACT_HEIGHT_M", "sole_contacts", "summary"]
