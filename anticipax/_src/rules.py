@@ -22,13 +22,12 @@ from .character import upper_body_mask
 from .ik import bend_axes, compose_world, identity_offsets, offset_pose, parents_world, two_bone_ik, world_to_offset
 from .kinematics import fk_transforms, foot_contact_points
 from .limits import limit_violation
-from .maths import deg, dist_to_line, put_rows, safe_normalize, smoothstep, take_rows
+from .maths import deg, dist_to_line, safe_normalize, smoothstep, take_rows
 from .motion import Pose
 from .params import RuleParams
 from .threat import ThreatFeatures, body_frame
 
-__all__ = ["lean", "turn", "recoil", "block", "startle", "BlockInfo", "Anticipation", "anticipate", "anticipation_poses",
-           "mirror_pose"]
+__all__ = ["lean", "turn", "recoil", "block", "startle", "BlockInfo"]
 
 
 _UP = (0.0, 1.0, 0.0)

@@ -161,6 +161,10 @@ def screw_path(rot0, pos0, rot1, pos1, w):
     return quat.slerp(rot0, rot1, w), jnp.where(big, screw, line)
 
 
+#: How much further one foot must have to go to step back before the other (a tie goes left first).
+_ORDER_MARGIN_M = 1e-3
+
+
 def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, back_foot_pos=None):
     """Where each foot is at times ``t (W,)``: ``(rotations (W, 2, 4), positions (W, 2, 3))``.
 
@@ -193,7 +197,10 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     k_end = jnp.argmin(jnp.abs(t1 - tl.end_s))
     end_pos = back_pos[k_end]
     dist = jnp.linalg.norm(ground(end_pos) - ground(support.positions_m), axis=-1)  # (2,)
-    first = jnp.where(dist[0] >= dist[1], jnp.asarray([0.0, 1.0], dtype), jnp.asarray([1.0, 0.0], dtype))
+    # the left foot goes first unless the right has clearly (1 mm) further to go: equal distances
+    # (a clip in place) must not be decided by the last bits of the input
+    first = jnp.where(dist[0] >= dist[1] - _ORDER_MARGIN_M, jnp.asarray([0.0, 1.0], dtype),
+                      jnp.asarray([1.0, 0.0], dtype))
     half = 0.5 * (tl.end_s - tl.release_s)
     t0 = jnp.broadcast_to(tl.release_s + first * half, t.shape)
     u = jnp.clip((t - t0) / jnp.maximum(half, 1e-9), 0.0, 1.0)  # (..., 2)
