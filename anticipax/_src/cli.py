@@ -254,15 +254,21 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
 
 
 def _output_dir(path: str, flag: str) -> str:
-    """An output folder checked before any work: not a file, created if missing, writable."""
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"{flag} {path}: exists and is not a folder; give a folder for the outputs")
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"{flag} {path}: cannot create the folder ({e.strerror or e})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise ValueError(f"{flag} {path}: the folder is not writable")
+    """An output folder checked before any work (nothing is created yet): a folder that is
+    writable, or a path whose nearest existing folder is writable and no file stands in its way."""
+    if os.path.exists(path):
+        if not os.path.isdir(path):
+            raise ValueError(f"{flag} {path}: exists and is not a folder; give a folder for the outputs")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise ValueError(f"{flag} {path}: the folder is not writable")
+        return path
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ValueError(f"{flag} {path}: cannot create the folder ({parent} is a file)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: cannot create the folder ({parent} is not writable)")
     return path
 
 
