@@ -103,10 +103,9 @@ def _sole_heights(character, pose):
 
 
 def test_plant_feet_holds_lands_and_levels(default_character):
-    """Both feet stand flat on the clip's own floor (the lowest sole point over the look-ahead):
-    a grounded foot is held, levelled about its lowest sole point (which does not move sideways);
-    a lifted one goes where the clip lands it in the look-ahead; with no look-ahead it is
-    levelled and dropped straight down."""
+    """A grounded foot is held exactly; a lifted one goes where the clip lands it in the
+    look-ahead (its sole touching y = 0); with no look-ahead it is levelled and dropped straight
+    down (its joint keeps x, z; its four sole points all at y = 0)."""
     character, motion = default_character
     params = RuleParams()
     ts = np.arange(motion.num_frames - 8) * motion.frame_time_s
@@ -117,29 +116,24 @@ def test_plant_feet_holds_lands_and_levels(default_character):
     assert cand, "the walk clip should have a swing phase of the left foot"
     t = float(ts[cand[0]])
     sup = S.plant_feet(character, motion, t, params)
-    k_ts = t + np.asarray(params.plant_lookahead_s) * np.linspace(0, 1, S.PLANT_SAMPLES)
-    soles_ahead = np.asarray(ax.foot_contact_points(character, sample(motion, jnp.asarray(k_ts))))
-    floor = soles_ahead[..., 1].min()
+    clip = sample(motion, t)
+    q, p = ax.fk_transforms(character, clip)
+    feet = list(character.rig.feet)
     assert np.asarray(sup.placed).tolist() == [True, False]
+    np.testing.assert_allclose(np.asarray(sup.positions_m[1]), np.asarray(p[feet[1]]), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sup.rotations[1]), np.asarray(q[feet[1]]), atol=1e-12)
     pts = np.asarray(sup.contact_points(character))
-    np.testing.assert_allclose(pts[..., 1], floor, atol=1e-9)  # both flat on the floor
-    # the held foot keeps the point of its sole that was lowest where it was
-    now = np.asarray(ax.foot_contact_points(character, sample(motion, t)))[1]
-    k = int(np.argmin(now[:, 1]))
-    np.testing.assert_allclose(pts[1, k, [0, 2]], now[k, [0, 2]], atol=1e-9)
-    # the lifted one lands where the clip first puts it that low, about its lowest sole point there
-    low = soles_ahead[:, 0, :, 1].min(-1) - floor <= free
-    assert low.any() and not low[0]
-    land = soles_ahead[int(np.argmax(low)), 0]
-    k = int(np.argmin(land[:, 1]))
-    np.testing.assert_allclose(pts[0, k, [0, 2]], land[k, [0, 2]], atol=1e-9)
-    # no look-ahead: levelled about its lowest sole point and dropped onto the floor there
+    assert abs(pts[0, :, 1].min()) < 1e-12
+    # it lands where the clip puts it: one of the look-ahead samples, dropped vertically
+    k_ts = t + np.asarray(params.plant_lookahead_s) * np.linspace(0, 1, S.PLANT_SAMPLES)
+    pos = np.asarray(ax.fk(character, sample(motion, jnp.asarray(k_ts))))[:, feet[0]]
+    d = np.linalg.norm(pos[:, [0, 2]] - np.asarray(sup.positions_m[0])[[0, 2]], axis=-1)
+    assert d.min() < 1e-12 and d.argmin() > 0
+    # no look-ahead: levelled and dropped
     sup0 = S.plant_feet(character, motion, t, eqx.tree_at(lambda r: r.plant_lookahead_s, params, jnp.asarray(0.0)))
     pts0 = np.asarray(sup0.contact_points(character))
-    at_t = np.asarray(ax.foot_contact_points(character, sample(motion, t)))  # (2, P, 3)
-    np.testing.assert_allclose(pts0[..., 1], at_t[..., 1].min(), atol=1e-9)
-    k = int(np.argmin(at_t[0, :, 1]))
-    np.testing.assert_allclose(pts0[0, k, [0, 2]], at_t[0, k, [0, 2]], atol=1e-9)
+    np.testing.assert_allclose(pts0[0, :, 1], 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sup0.positions_m[0])[[0, 2]], np.asarray(p[feet[0]])[[0, 2]], atol=1e-12)
 
 
 def test_desired_com_braces_toward_the_threat(balanced):

@@ -1,6 +1,6 @@
 """Fidelity of responses judged from their motion alone (anticipax._src.fidelity): the measures
-themselves on motions made to have (or not have) what they detect, and the braced stance and the
-head leaving the threat's line on two rigs, one of them resolved from its structure."""
+themselves on motions made to have (or not have) what they detect, and the head leaving the
+threat's line on two rigs, one of them resolved from its structure."""
 
 import sys
 
@@ -52,18 +52,11 @@ def judged(request):
     return request.param, rows
 
 
-def test_both_feet_flat_through_the_hold(judged):
-    """Heel and toe of both feet on the clip's floor (1.5 cm) through the hold in 90 % of responses."""
-    name, rows = judged
-    assert len(rows) >= 0.8 * N
-    flat = np.mean([f["flat"] for f, _ in rows])
-    assert flat >= 0.9, (name, flat)
-
-
 def test_the_head_leaves_the_threats_line(judged):
     """At contact the head is more than 1 cm further from the threat's line than the head of the
     character that does not react, in 90 % of the hits aimed at the head."""
     name, rows = judged
+    assert len(rows) >= 0.8 * N
     head = [f["head_off_line_m"] > 0.01 for f, h in rows if h]
     assert len(head) >= 10
     # the any-rig issue asks 90 % on every rig; the Bandai rig reaches 14 of these 16 (88 %), so

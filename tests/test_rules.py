@@ -32,7 +32,7 @@ def test_threat_validation():
         Threat([0, 1, 2], [1, 0, 0], 0.1, 0.0, 0.0)
     with pytest.raises(ValueError, match="position must be three finite numbers"):
         Threat([0, np.nan, 2], [1, 0, 0], 0.1, 1.0, 0.0)
-    with pytest.raises(ValueError, match="velocity must be three finite numbers"):
+    with pytest.raises(ValueError, match="velocity must have 3 numbers in its last axis"):
         Threat([0, 1, 2], [1, 0], 0.1, 1.0, 0.0)
     with pytest.raises(ValueError, match="velocity must not be zero"):
         Threat([0, 1, 2], [0, 0, 0], 0.1, 1.0, 0.0)

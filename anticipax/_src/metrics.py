@@ -37,8 +37,7 @@ class Metrics(eqx.Module):
       boundary, m) over the frames where the response holds both feet (0 when there are none);
       ``planted_frames``: how many such frames.
     - ``foot_skate_cm``: largest horizontal move of a foot between consecutive response frames in
-      which it touches the ground (lowest sole point within :data:`CONTACT_HEIGHT_M` of the clip's
-      own floor, its lowest sole point in the window), less the
+      which it touches the ground (lowest sole point within :data:`CONTACT_HEIGHT_M`), less the
       clip's own move where the clip's foot touches the ground too (the clip's skate is its own).
     - ``block_error_m (2,)``: each hand's distance, in the frame nearest contact, from its
       intercept line: the threat's path (the line of its motion at contact), or for a two-handed
@@ -126,10 +125,8 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
     min_margin = jnp.where(n_planted > 0, jnp.min(jnp.where(planted, margin, jnp.inf)), 0.0)
     # foot skate: sliding on the ground the response adds (the clip's own, where its foot touches
     # the ground too, is the clip's)
-    floor = jnp.min(clip_soles[..., 1])  # the clip's own floor in the window
-
     def sliding(s):
-        height = jnp.min(s[..., 1], axis=-1) - floor  # (W, 2)
+        height = jnp.min(s[..., 1], axis=-1)  # (W, 2)
         centre = ground(jnp.mean(s, axis=-2))  # (W, 2, 2)
         touching = (height[1:] <= CONTACT_HEIGHT_M) & (height[:-1] <= CONTACT_HEIGHT_M)
         return touching, jnp.linalg.norm(centre[1:] - centre[:-1], axis=-1)

@@ -58,13 +58,11 @@ def _sole_heights(character, q, p):
 def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None) -> Support:
     """Plant both feet for a response at clip time ``t_s``.
 
-    The ground is the clip's own floor: its lowest sole point over the look-ahead. A foot whose
-    lowest sole point is within ``params.free_foot_height_m`` of it at ``t_s`` is held where the
-    clip has it. A lifted foot is put where it next lands within ``params.plant_lookahead_s`` (the
-    first of :data:`PLANT_SAMPLES` clip samples in which it is that low), or, if it does not land
-    in that window, at its lowest position in the window. Every foot is then levelled (its sole
-    flat, turned about its lowest sole point: a lifted heel comes down as part of the brace) and
-    stood on the floor.
+    A foot whose lowest sole point is within ``params.free_foot_height_m`` of the ground at
+    ``t_s`` is held where the clip has it. A lifted foot is put where it next lands within
+    ``params.plant_lookahead_s`` (the first of :data:`PLANT_SAMPLES` clip samples in which it is
+    that low), dropped onto the ground; if it does not land in that window, its lowest position in
+    the window is levelled (sole flat) and dropped vertically onto the ground.
 
     Arguments:
         character: the character.
@@ -81,10 +79,7 @@ def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None)
     ts = t + params.plant_lookahead_s * jnp.linspace(0.0, 1.0, PLANT_SAMPLES, dtype=dtype)
     q, p = fk_transforms(character, sample(motion, ts))  # (K, J, .)
     height = _sole_heights(character, q, p)  # (K, 2)
-    # the clip's own floor here: its lowest sole point over the look-ahead (some clips' soles
-    # sit centimetres above y = 0)
-    floor = jnp.min(height)
-    low = height - floor <= params.free_foot_height_m
+    low = height <= params.free_foot_height_m
     first = jnp.argmax(low, axis=0)  # (2,)
     lowest = jnp.argmin(height, axis=0)
     lands = jnp.any(low, axis=0)
@@ -93,19 +88,16 @@ def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None)
     pos = p[k, feet]  # (2, 3)
     rot = q[k, feet]
     up = jnp.asarray([0.0, 1.0, 0.0], dtype)
-    # a braced foot stands flat: turn its sole normal onto +Y about its lowest sole point (the
-    # heel of a toe-off comes down, the toe of a heel strike), then stand it on the floor
+    # level a foot that does not land: turn its sole normal onto +Y
     local = jnp.asarray(character.body.foot_contacts_local_m, dtype)  # (2, P, 3)
     normal_local = jnp.cross(local[:, 2] - local[:, 0], local[:, 1] - local[:, 0])  # toe x width
     normal = safe_normalize(quat.rotate(rot, normal_local))
     normal = normal * jnp.sign(normal[:, 1:2] + 1e-12)
     level = aim_rotation(normal, jnp.broadcast_to(up, normal.shape))
-    sole = sole_points(character, rot, pos)  # (2, P, 3)
-    pivot = jnp.take_along_axis(sole, jnp.argmin(sole[..., 1], axis=-1)[:, None, None], axis=1)[:, 0]
-    rot = quat.normalize(quat.multiply(level, rot))
-    pos = pivot + quat.rotate(level, pos - pivot)
+    rot = jnp.where(lands[:, None], rot, quat.normalize(quat.multiply(level, rot)))
     held = lands & (k == 0)
-    drop = jnp.min(sole_points(character, rot, pos)[..., 1], axis=-1) - floor
+    sole = sole_points(character, rot, pos)
+    drop = jnp.where(held, 0.0, jnp.min(sole[..., 1], axis=-1))
     pos = pos.at[:, 1].add(-drop)
     return Support(pos, rot, ~held)
 

@@ -137,43 +137,14 @@ def hand_paths(w: Weights, clip_hands, startle_hands, sustained_hands):
     return base + w.sustained[..., None, None] * (jnp.broadcast_to(sustained_hands, base.shape) - base)
 
 
-def screw_path(rot0, pos0, rot1, pos1, w):
-    """The rigid motion from ``(rot0, pos0)`` to ``(rot1, pos1)`` (world rotation and position of a
-    body, ``(..., 4)``, ``(..., 3)``) taken a fraction ``w (...)`` of the way as a screw: the
-    rotation about a fixed axis, the translation along it. A foot levelled about the point of its
-    sole on the ground turns about that point, which does not slide (a straight line between the
-    positions would drag it); nearly pure translations go in a straight line."""
-    delta = quat.normalize(quat.multiply(rot1, quat.conjugate(rot0)))
-    delta = delta * jnp.where(delta[..., :1] < 0.0, -1.0, 1.0)
-    v = quat.to_rotvec(delta)
-    theta = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-30)
-    n = v / theta
-    tau = pos1 - quat.rotate(delta, pos0)
-    par = jnp.sum(tau * n, -1, keepdims=True) * n
-    perp = tau - par
-    big = theta > 1e-4
-    half = jnp.where(big, 0.5 * theta, 1.0)
-    centre = 0.5 * (perp + jnp.cross(n, perp) * jnp.cos(half) / jnp.sin(half))  # the axis's foot
-    wk = jnp.asarray(w, pos0.dtype)[..., None]
-    turn = quat.from_rotvec(v * wk)
-    screw = centre + quat.rotate(turn, pos0 - centre) + wk * par
-    line = pos0 + wk * (pos1 - pos0)
-    return quat.slerp(rot0, rot1, w), jnp.where(big, screw, line)
-
-
-#: How much further one foot must have to go to step back before the other (a tie goes left first).
-_ORDER_MARGIN_M = 1e-3
-
-
 def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, back_foot_pos=None):
     """Where each foot is at times ``t (W,)``: ``(rotations (W, 2, 4), positions (W, 2, 3))``.
 
     ``support`` is the :class:`~anticipax.balance.Support` planted when the threat appears; the
     clip's feet at the same times are ``clip_foot_rot (W, 2, 4)``, ``clip_foot_pos (W, 2, 3)``,
     and ``back_foot_pos`` (default the same) where the feet return to (the clip as it resumes).
-    A foot held where the clip has it stays from the appearance on, levelling onto its planted
-    (flat) pose over ``plant_lookahead_s``; a foot that was in the air goes down to its landing
-    spot over the same time. Both stay until release; then each
+    A foot held where the clip has it stays from the appearance on; a foot that was in the air
+    goes down to its landing spot over ``plant_lookahead_s``. Both stay until release; then each
     foot steps back to the clip in turn (the one with further to go first, each in half of the
     return), lifted ``step_height_m`` at mid-step so it never slides on the ground.
     """
@@ -182,25 +153,17 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     t = jnp.broadcast_to(t1[:, None], clip_foot_pos.shape[:-1])  # (W, 2): one column per foot
     placed = jnp.broadcast_to(support.placed, t.shape)
     # a lifted foot gets over its spot first (in half the time), kept clear of the ground until it
-    # is, and then goes down, so it does not slide in on the ground; a held foot stays where the
-    # clip had it at the appearance and levels onto its planted pose over the look-ahead
-    level = _ramp(t, tl.appear_s, tl.appear_s + params.plant_lookahead_s)
-    land_h = jnp.where(placed, _ramp(t, tl.appear_s, tl.appear_s + 0.5 * params.plant_lookahead_s), level)
-    land_v = jnp.where(placed, _ramp(t, tl.appear_s, tl.appear_s + params.plant_lookahead_s), level)
-    k_a = jnp.argmin(jnp.abs(t1 - tl.appear_s))
-    frozen = (~placed & (t >= tl.appear_s))[..., None]  # (W, 2, 1)
-    hold_pos = jnp.where(frozen, clip_foot_pos[k_a][None], clip_foot_pos)
-    hold_rot = jnp.where(frozen, clip_foot_rot[k_a][None], clip_foot_rot)
+    # is, and then goes down, so it does not slide in on the ground
+    held = jnp.where(t >= tl.appear_s, 1.0, 0.0)
+    land_h = jnp.where(placed, _ramp(t, tl.appear_s, tl.appear_s + 0.5 * params.plant_lookahead_s), held)
+    land_v = jnp.where(placed, _ramp(t, tl.appear_s, tl.appear_s + params.plant_lookahead_s), held)
     # return: order the feet by how far they have to go to reach the clip at the end
     # (the clip's feet at the end are read from the frames nearest it)
     back_pos = clip_foot_pos if back_foot_pos is None else back_foot_pos
     k_end = jnp.argmin(jnp.abs(t1 - tl.end_s))
     end_pos = back_pos[k_end]
     dist = jnp.linalg.norm(ground(end_pos) - ground(support.positions_m), axis=-1)  # (2,)
-    # the left foot goes first unless the right has clearly (1 mm) further to go: equal distances
-    # (a clip in place) must not be decided by the last bits of the input
-    first = jnp.where(dist[0] >= dist[1] - _ORDER_MARGIN_M, jnp.asarray([0.0, 1.0], dtype),
-                      jnp.asarray([1.0, 0.0], dtype))
+    first = jnp.where(dist[0] >= dist[1], jnp.asarray([0.0, 1.0], dtype), jnp.asarray([1.0, 0.0], dtype))
     half = 0.5 * (tl.end_s - tl.release_s)
     t0 = jnp.broadcast_to(tl.release_s + first * half, t.shape)
     u = jnp.clip((t - t0) / jnp.maximum(half, 1e-9), 0.0, 1.0)  # (..., 2)
@@ -213,17 +176,11 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     planted_pos = jnp.broadcast_to(support.positions_m, clip_foot_pos.shape)
     planted_rot = jnp.broadcast_to(support.rotations, clip_foot_rot.shape)
     weight = jnp.stack([to_spot, to_spot_v, to_spot], axis=-1)
-    other = jnp.where(returning[..., None], back_pos, hold_pos)
+    other = jnp.where(returning[..., None], back_pos, clip_foot_pos)
     pos = other + weight * (planted_pos - other)
     clear = jnp.maximum(_LANDING_CLEARANCE_M * (1.0 - land_h) - (pos[..., 1] - planted_pos[..., 1]), 0.0)
-    clear = jnp.where(placed, clear, 0.0)
     pos = pos.at[..., 1].add(jnp.where(returning, lift, clear))
-    rot = quat.slerp(jnp.where(returning[..., None], clip_foot_rot, hold_rot), planted_rot, to_spot_v)
-    # a held foot levels by turning about the point of its sole on the ground
-    lev_rot, lev_pos = screw_path(hold_rot, hold_pos, planted_rot, planted_pos, level)
-    levelling = (~placed & ~returning)
-    rot = jnp.where(levelling[..., None], lev_rot, rot)
-    pos = jnp.where(levelling[..., None], lev_pos, pos)
+    rot = quat.slerp(clip_foot_rot, planted_rot, to_spot_v)
     return rot, pos
 
 
