@@ -7,7 +7,6 @@ import re
 import subprocess
 import sys
 
-import pytest
 
 import anticipax as ax
 
@@ -31,9 +30,7 @@ def test_readme_links_resolve():
     assert not missing, missing
 
 
-@pytest.mark.skipif(not (ROOT / "mkdocs.yml").exists(), reason="no mkdocs.yml (not a source checkout)")
 def test_site_builds_strictly_with_every_public_function(tmp_path):
-    pytest.importorskip("mkdocstrings", reason="the documentation extra is not installed")
     site = tmp_path / "site"
     run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-d", str(site)], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)

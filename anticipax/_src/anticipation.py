@@ -146,7 +146,7 @@ def balance_anticipation(character, motion: Motion, anticipation: Anticipation, 
 @compiled
 def balanced_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None,
                    **options) -> tuple[Pose, Pose]:
-    """``(startle, sustained)`` poses, balanced: :func:`~anticipax.rules.anticipate` then
+    """``(startle, sustained)`` poses, balanced: :func:`anticipate` then
     :func:`balance_anticipation`.
 
     Arguments:
