@@ -18,9 +18,13 @@ import jax  # noqa: E402
 
 # a persistent compilation cache for the session, shared with the processes it starts (the
 # notebooks' kernels read it from the environment): a program compiled by one test is not compiled
-# again by a notebook that runs it with the same shapes; removed at exit
-_CACHE = tempfile.mkdtemp(prefix="anticipax-test-jax-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# again by a notebook that runs it with the same shapes; removed at exit. Under pytest-xdist the
+# workers inherit the controller's folder, so one worker's programs are the other's cache hits.
+_CACHE = os.environ.get("ANTICIPAX_TEST_JAX_CACHE", "")
+if not _CACHE or not os.path.isdir(_CACHE):
+    _CACHE = tempfile.mkdtemp(prefix="anticipax-test-jax-cache-")
+    os.environ["ANTICIPAX_TEST_JAX_CACHE"] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
 jax.config.update("jax_compilation_cache_dir", _CACHE)
@@ -104,3 +108,32 @@ def cli(monkeypatch, capsys):
         return rc, out.out, out.err
 
     return run
+
+
+# -- running in parallel (pytest-xdist, ``-n auto --dist loadgroup`` in pyproject.toml) --------------
+#: Modules that run on one worker, in this order: the tuning notebook reuses the tuning program
+#: test_objectives compiled (the session's persistent cache), and the viewer tests reuse the
+#: session's ``anticipax demo`` run (a session fixture is made once per worker).
+_GROUPS = {"test_objectives": "tuning", "test_walkthrough_notebooks": "tuning", "test_cli": "demo",
+           "test_viz": "demo"}
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per core, at most four (each worker compiles its own programs and
+    holds them in memory; more than four gain little on this suite)."""
+    return max(1, min(os.cpu_count() or 1, 4))
+
+
+#: The longest groups first (minutes on two cores), so that no worker starts one near the end.
+_FIRST = ("tuning", "demo", "test_dataset", "test_balance", "test_rules")
+
+
+def pytest_collection_modifyitems(config, items):
+    def group(item):
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else item.nodeid
+        return _GROUPS.get(module, module)
+
+    rank = lambda item: _FIRST.index(group(item)) if group(item) in _FIRST else len(_FIRST)
+    items.sort(key=rank)  # stable: each module's own order is kept
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(group(item)))

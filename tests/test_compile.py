@@ -69,12 +69,12 @@ def test_response_gradient_matches_central_differences(default_character):
         return jnp.concatenate([r.motion.root_positions.ravel(), r.motion.rotations[:, rig.upper_arms[0]].ravel()])
 
     theta = jnp.zeros(len(names))
-    f = jax.jit(out)
-    jvp = jax.jit(lambda t, v: jax.jvp(out, (t,), (v,))[1])
-    J = np.stack([np.asarray(jvp(theta, jnp.eye(len(names))[k])) for k in range(len(names))], -1)
+    # one program: its primal output gives the central differences, its tangent the derivative
+    jvp = jax.jit(lambda t, v: jax.jvp(out, (t,), (v,)))
+    J = np.stack([np.asarray(jvp(theta, jnp.eye(len(names))[k])[1]) for k in range(len(names))], -1)
     h = 1e-6
-    fd = np.stack([(np.asarray(f(theta.at[k].add(h))) - np.asarray(f(theta.at[k].add(-h)))) / (2 * h)
-                   for k in range(len(names))], -1)
+    f = lambda t: np.asarray(jvp(t, jnp.zeros_like(t))[0])
+    fd = np.stack([(f(theta.at[k].add(h)) - f(theta.at[k].add(-h))) / (2 * h) for k in range(len(names))], -1)
     for k, n in enumerate(names):
         scale = np.abs(fd[:, k]).max()
         assert scale > 1e-4, f"{n}: the outputs do not move"

@@ -10,6 +10,7 @@ its subprocesses and Ray workers read, so they compile nothing."""
 import filecmp
 import json
 import os
+import pathlib
 import shutil
 import signal
 import subprocess
@@ -58,21 +59,11 @@ hold_s = 0.2
 
 
 @pytest.fixture(scope="module")
-def cli_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("jax-cache")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def persistent_cache(cli_cache):
-    """This module's programs go to a persistent cache that its subprocesses and Ray workers
-    read: each of the two devices' programs compiles once."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    cc.reset_cache()
-    jax.config.update("jax_compilation_cache_dir", str(cli_cache))
-    yield cli_cache
-    jax.config.update("jax_compilation_cache_dir", None)
-    cc.reset_cache()
+def cli_cache():
+    """The session's persistent compilation cache (conftest), which this module's subprocesses and
+    Ray workers also read: each of the two devices' programs compiles once, and what this module
+    compiles stays cached for the modules after it."""
+    return pathlib.Path(jax.config.jax_compilation_cache_dir)
 
 
 @pytest.fixture(scope="module")
@@ -364,12 +355,10 @@ def test_ray_cluster_gives_the_same_dataset(reference, scene, config, cli_cache,
     character, clip = scene
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        jax.config.update("jax_compilation_cache_dir", str(cli_cache))  # what the workers use
         data = tmp_path / "data"
         report = generate(character, clip, config.sampler, N, data, shard_size=SHARD, lanes=LANES, chunk_size=4,
                           backend="ray", progress=False)
         assert sorted(report.written) == [0, 1] and report.complete
         same_files(reference, data)
     finally:
-        jax.config.update("jax_compilation_cache_dir", None)
         ray.shutdown()
