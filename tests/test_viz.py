@@ -229,3 +229,41 @@ def test_viewer_page_in_headless_chromium(demo, scenes, tmp_path):
         finally:
             browser.close()
     assert errors == []
+
+
+@pytest.mark.parametrize("rig", ["humanoid3d", "cmu-iclone", "bandai"])
+def test_no_drawn_bone_is_longer_than_a_limb_segment(rig):
+    """On every rig family of the shared data, the bones the filmstrip and the viewer draw are
+    at most as long as the rig's longest limb segment (upper arm, forearm, thigh or shin) in every
+    frame of a clip: helper joints above the pelvis, such as the Bandai rig's root at the floor,
+    are not drawn. On the Bandai rig the bone left out is longer than any limb segment, so drawing
+    it would fail."""
+    from conftest import shared_path
+    from anticipax._src.viz.scene import drawn_bones
+
+    if rig == "humanoid3d":
+        character, clip = ax.load_default()
+    else:
+        path = {"cmu-iclone": ("cmu-iclone", "002_01.bvh"),
+                "bandai": ("bandai", "dataset-2_walk_normal_001.bvh")}[rig]
+        character, clip = ax.load_bvh(shared_path(*path))
+    _, p = ax.fk_transforms(character, clip)
+    p = np.asarray(p)
+    ends = np.asarray(ax.end_site_positions(character, clip))
+    parents = np.asarray(character.skeleton.parents)
+    end_parents = np.asarray(character.skeleton.end_site_parents, int)
+    r = character.rig
+    segments = [(r.upper_arms[s], r.forearms[s]) for s in range(2)] + [(r.forearms[s], r.hands[s]) for s in range(2)]
+    segments += [(r.thighs[s], r.shins[s]) for s in range(2)] + [(r.shins[s], r.feet[s]) for s in range(2)]
+    longest = max(np.linalg.norm(p[:, b] - p[:, a], axis=-1).max() for a, b in segments)
+    bone, end = drawn_bones(character)
+    lengths = np.linalg.norm(p - p[:, np.maximum(parents, 0)], axis=-1)  # (T, J)
+    end_lengths = np.linalg.norm(ends - p[:, end_parents], axis=-1)  # (T, E)
+    too_long = [(character.joint_names[j], float(lengths[:, j].max())) for j in np.flatnonzero(bone)
+                if lengths[:, j].max() > longest + 1e-6]
+    too_long += [(f"end site of {character.joint_names[end_parents[e]]}", float(end_lengths[:, e].max()))
+                 for e in np.flatnonzero(end) if end_lengths[:, e].max() > longest + 1e-6]
+    assert not too_long, (longest, too_long)
+    if rig == "bandai":
+        left_out = [j for j in np.flatnonzero(~bone) if parents[j] >= 0]
+        assert left_out and max(lengths[:, j].max() for j in left_out) > longest

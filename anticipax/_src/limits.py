@@ -16,6 +16,7 @@ from jaxtyping import Array, Float
 
 from . import quaternion as quat
 from .maths import take_rows
+from .rig import Rig
 from .skeleton import Skeleton
 
 __all__ = ["JointLimits", "ANATOMICAL_LIMITS_DEG", "anatomical_limits", "widened_limits", "limit_excess",

@@ -195,6 +195,16 @@ def _resolve(family: dict[str, tuple[str, ...]], norm: dict[str, int], parents) 
     return found, missing
 
 
+def helper_joints(parents, pelvis: int) -> frozenset[int]:
+    """The joints above the pelvis in the tree (a root at the floor, a "reference" or "Hips
+    helper" joint): they carry the body but are no part of it, so they are not drawn as bones."""
+    above, j = set(), parents[pelvis]
+    while j >= 0:
+        above.add(int(j))
+        j = parents[j]
+    return frozenset(above)
+
+
 def _is_ancestor(parents, a: int, b: int) -> bool:
     while b >= 0:
         if b == a:

@@ -17,6 +17,7 @@ import os
 import numpy as np
 
 from ..objectives import TERMS
+from ..rig import helper_joints
 from .scene import Scene
 
 __all__ = ["filmstrip", "balance_plot", "offsets_plot", "metrics_plot", "plot_response", "tuning_plot",
@@ -102,13 +103,12 @@ def filmstrip(scene: Scene, path, frames: list[int] | None = None) -> str:
     ax = fig.add_subplot()
     for i, f in enumerate(frames):
         colour = KEY_COLOURS[int(scene.key[f])]
-        root = scene.joints[f, 0] @ h_axis
-        x0 = i * gap - root
+        x0 = i * gap - scene.joints[f, scene.pelvis] @ h_axis
         for c in range(scene.capsules.shape[1]):
             seg = scene.capsules[f, c]
             ax.plot(x0 + seg @ h_axis, seg @ v_axis - scene.floor_m, color=colour, lw=max(1.5, 130 * scene.radii[c] / stature),
                     solid_capstyle="round", alpha=0.9)
-        for j in range(1, len(scene.parents)):
+        for j in np.flatnonzero(scene.bone_drawn):
             seg = scene.joints[f, [scene.parents[j], j]]
             ax.plot(x0 + seg @ h_axis, seg @ v_axis - scene.floor_m, color="#333", lw=0.6, alpha=0.6)
         b = scene.ball[f]
@@ -339,11 +339,7 @@ def rig_plot(character, positions, path, title: str = "") -> str:
     lr = lr / (np.linalg.norm(lr) or 1.0)
     fwd = np.cross(lr, np.array([0.0, 1.0, 0.0]))
     fig = _figure(8.0, 5.2)
-    # joints above the pelvis in the tree (a root at the floor) are helpers: not drawn
-    above, j = set(), skel.parents[rig.pelvis]
-    while j >= 0:
-        above.add(j)
-        j = skel.parents[j]
+    above = helper_joints(skel.parents, rig.pelvis)  # a root at the floor: not drawn
     floor = float(np.delete(p, sorted(above), axis=0)[:, 1].min())
     for n, (h_axis, name) in enumerate(((lr, "front (the character's left on the right)"), (fwd, "side (facing right)"))):
         ax = fig.add_subplot(1, 2, n + 1)

@@ -17,6 +17,7 @@ from ..kinematics import (com_ground, end_site_positions, fk_transforms, foot_co
                           signed_distance_to_support, support_from_soles)
 from ..metrics import sole_contacts, summary
 from ..quaternion import angle_between
+from ..rig import helper_joints
 from ..body import body_capsules, capsule_segments
 from ..threat import threat_position
 
@@ -90,6 +91,9 @@ class Scene:
     """One response, frame by frame (``T`` frames of the whole output motion).
 
     ``joints (T, J, 3)`` and ``end_sites (T, E, 3)`` with ``parents (J,)`` and ``end_parents (E,)``;
+    ``bone_drawn (J,)`` and ``end_drawn (E,)`` mark the bones drawn (from the parent to the joint or
+    end site: not the root's, nor those of helper joints above the pelvis, such as a root at the
+    floor); ``pelvis`` is the pelvis joint's index;
     ``capsules (T, C, 2, 3)`` with ``radii (C,)`` and ``sides (C,)`` (0 left, 1 right, -1 middle);
     ``ball (T, 3)`` (NaN while the object is not in flight), ``ball_radius``, ``after_contact (T,)``;
     ``floor_m`` the ground height under the feet, ``com (T, 2)`` the projected COM as ``(x, z)``,
@@ -106,6 +110,9 @@ class Scene:
     parents: np.ndarray
     end_sites: np.ndarray
     end_parents: np.ndarray
+    bone_drawn: np.ndarray
+    end_drawn: np.ndarray
+    pelvis: int
     capsules: np.ndarray
     radii: np.ndarray
     sides: np.ndarray
@@ -136,6 +143,16 @@ class Scene:
     def impact_frame(self) -> int | None:
         k = np.flatnonzero(self.key == 2)
         return int(k[0]) if k.size else None
+
+
+def drawn_bones(character) -> tuple[np.ndarray, np.ndarray]:
+    """``(bone_drawn (J,), end_drawn (E,))``: whether the bone from each joint's (end site's)
+    parent to it is drawn: not the root's, nor any hanging from a helper joint above the pelvis
+    (:func:`~anticipax._src.rig.helper_joints`)."""
+    parents = np.asarray(character.skeleton.parents)
+    helpers = sorted(helper_joints(parents, character.rig.pelvis))
+    end_parents = np.asarray(character.skeleton.end_site_parents, int)
+    return (parents >= 0) & ~np.isin(parents, helpers), ~np.isin(end_parents, helpers)
 
 
 def _sides(character) -> np.ndarray:
@@ -222,10 +239,13 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
                              f"{tuple(m.rotations.shape)}: not the clip it was made from")
         offsets = np.degrees(np.asarray(angle_between(m.rotations, clip.rotations), float))
     ball, after = _ball(response.threat, times, tl, joints, floor)
+    parents = np.asarray(character.skeleton.parents)
+    end_parents = np.asarray(character.skeleton.end_site_parents, int)
+    bone_drawn, end_drawn = drawn_bones(character)
     return Scene(
         label=label, character=character.name, names=tuple(character.joint_names), times_s=times,
-        joints=joints, parents=np.asarray(character.skeleton.parents), end_sites=ends,
-        end_parents=np.asarray(character.skeleton.end_site_parents, int), capsules=caps, radii=np.asarray(radii),
+        joints=joints, parents=parents, end_sites=ends, end_parents=end_parents, bone_drawn=bone_drawn,
+        end_drawn=end_drawn, pelvis=int(character.rig.pelvis), capsules=caps, radii=np.asarray(radii),
         sides=_sides(character), ball=ball, ball_radius=float(response.threat.radius_m), after_contact=after,
         floor_m=floor, com=np.asarray(com_ground(character, m), float), hulls=hulls, margin_m=margin, planted=planted,
         offsets_deg=offsets, key=key, phases=phases(tl), hit=bool(tl.active), metrics=summary(response.metrics))

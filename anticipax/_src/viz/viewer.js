@@ -142,11 +142,13 @@
       items.push({ kind: "capsule", a: project(cam, a), b: project(cam, b), r: scene.radii[c], side: scene.sides[c] });
     }
     const J = scene.parents.length;
-    for (let j = 1; j < J; j++) {
+    for (let j = 0; j < J; j++) {
+      if (!scene.bone_drawn[j]) continue;
       items.push({ kind: "bone", a: project(cam, vec(scene.joints, f * J + scene.parents[j])), b: project(cam, vec(scene.joints, f * J + j)) });
     }
     const E = scene.end_parents.length;
     for (let e = 0; e < E; e++) {
+      if (!scene.end_drawn[e]) continue;
       items.push({ kind: "bone", a: project(cam, vec(scene.joints, f * J + scene.end_parents[e])), b: project(cam, vec(scene.end_sites, f * E + e)) });
     }
     return items.filter((it) => it.a.z > NEAR && it.b.z > NEAR);
