@@ -322,10 +322,19 @@ def test_the_command_line_tunes_and_writes_its_files(setup, cli):
     params = ax.load_params(out / "params.json")
     assert isinstance(params, ax.RuleParams)
     assert "best step" in stdout and "wrote" in stdout
-    # the tuned parameters drive a response from the command line
-    rc, stdout, stderr = cli("respond", "--params", out / "params.json", "--direction", "front", "--target",
-                                  "head", "--out", s.root / "resp")
+    # a parameter file drives a response from the command line: the tuned one, with a lean far from
+    # the default's so that ignoring the file would show; the response is the API's with them
+    mine = eqx.tree_at(lambda q: q.lean_max_deg, params, 0.25 * float(params.lean_max_deg))
+    ax.save_params(out / "mine.json", mine)
+    rc, stdout, stderr = cli("respond", "--params", out / "mine.json", "--direction", "front", "--target",
+                             "head", "--out", s.root / "resp")
     assert rc == 0, stderr
+    r, character, clip = ax.load_response(s.root / "resp" / "response.npz", with_context=True)
+    same = ax.respond(character, clip, r.threat, mine)
+    default = ax.respond(character, clip, r.threat)
+    got = np.asarray(r.motion.rotations)
+    np.testing.assert_allclose(got, np.asarray(same.motion.rotations), atol=1e-6)
+    assert np.abs(got - np.asarray(default.motion.rotations)).max() > 1e-2
 
 
 # ---------------------------------------------------------------------------------------------
