@@ -36,9 +36,10 @@ class Metrics(eqx.Module):
     - ``min_margin_m``: smallest balance margin (projected COM inside the support polygon's
       boundary, m) over the frames where the response holds both feet (0 when there are none);
       ``planted_frames``: how many such frames.
-    - ``foot_skate_cm``: largest horizontal move of a foot between consecutive response frames in
-      which it touches the ground (lowest sole point within :data:`CONTACT_HEIGHT_M`), less the
-      clip's own move where the clip's foot touches the ground too (the clip's skate is its own).
+    - ``foot_skate_cm``: largest horizontal move of a sole point (every contact point of either
+      foot: heel and toe alike) between consecutive response frames in which it touches the ground
+      (within :data:`CONTACT_HEIGHT_M`), less the clip's own move of that point where it touches
+      the ground in the clip too (the clip's skate is its own).
     - ``block_error_m (2,)``: each hand's distance, in the frame nearest contact, from its
       intercept line: the threat's path (the line of its motion at contact), or for a two-handed
       block the parallel line through the hand's intercept, half the hand spacing to the side; ``block_weight (2,)``: how much each arm blocks;
@@ -125,16 +126,17 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
     min_margin = jnp.where(n_planted > 0, jnp.min(jnp.where(planted, margin, jnp.inf)), 0.0)
     # foot skate: sliding on the ground the response adds (the clip's own, where its foot touches
     # the ground too, is the clip's)
+    # the ground, per sole point (heel and toe alike: a foot that pivots on its heel slides its toe)
     def sliding(s):
-        height = jnp.min(s[..., 1], axis=-1)  # (W, 2)
-        centre = ground(jnp.mean(s, axis=-2))  # (W, 2, 2)
+        height = s[..., 1]  # (W, 2, P)
         touching = (height[1:] <= CONTACT_HEIGHT_M) & (height[:-1] <= CONTACT_HEIGHT_M)
-        return touching, jnp.linalg.norm(centre[1:] - centre[:-1], axis=-1)
+        g = ground(s)  # (W, 2, P, 2)
+        return touching, jnp.linalg.norm(g[1:] - g[:-1], axis=-1)
 
     touching, move = sliding(soles)
     clip_touching, clip_move = sliding(clip_soles)
     excess = jnp.maximum(move - jnp.where(clip_touching, clip_move, 0.0), 0.0)
-    pair = (engaged[1:] | engaged[:-1])[:, None] & touching
+    pair = (engaged[1:] | engaged[:-1])[:, None, None] & touching
     skate = 100.0 * jnp.max(jnp.where(pair, excess, 0.0))
     # at contact: block and face
     kc = jnp.argmin(jnp.abs(times - tl.contact_s))
