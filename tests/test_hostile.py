@@ -81,3 +81,47 @@ def test_a_nan_threat_under_jit_is_a_miss_and_leaves_the_clip(default_character)
     assert not bool(r.timeline.active)
     np.testing.assert_array_equal(np.asarray(r.motion.rotations), np.asarray(clip.rotations))
     assert np.all(np.isfinite(np.asarray(r.motion.root_positions)))
+
+
+def test_existing_outputs_are_kept_without_force(tmp_path):
+    """A command whose outputs exist already stops before any work (one line, exit status 2,
+    within seconds: no program is compiled), and the files are left as they were."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "response.bvh").write_text("my hand-edited take\n")
+    r = run("respond", "--direction", "front", "--out", out, cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "response.bvh: exists already" in r.stderr and "--force" in r.stderr
+    assert (out / "response.bvh").read_text() == "my hand-edited take\n"
+    assert sorted(p.name for p in out.iterdir()) == ["response.bvh"]
+    (tmp_path / "tune.toml").write_text('kind = "protect"\n')
+    (out / "params.json").write_text("{}\n")
+    r = run("tune", "--config", tmp_path / "tune.toml", "--out", out, cwd=tmp_path)
+    assert r.returncode == 2 and "params.json: exists already" in r.stderr, r.stderr
+
+
+def test_no_write_follows_a_link(tmp_path):
+    """Every file anticipax writes goes through one writer: a temporary file made exclusively
+    beside the target, then renamed over it. A link at the target is replaced, not written
+    through, so the file it pointed to is untouched; the new file has the umask's permissions."""
+    import os
+    import stat
+
+    from anticipax._src.io.archive import write_bytes
+
+    outside = tmp_path / "outside.txt"
+    outside.write_text("precious\n")
+    target = tmp_path / "response.bvh"
+    target.symlink_to(outside)
+    character, clip = ax.load_default()
+    ax.save_bvh(target, character, clip)
+    assert outside.read_text() == "precious\n"
+    assert not target.is_symlink() and target.read_text().startswith("HIERARCHY")
+    link = tmp_path / "metrics.json"
+    link.symlink_to(outside)
+    write_bytes(link, b"{}\n")
+    assert outside.read_text() == "precious\n" and link.read_bytes() == b"{}\n" and not link.is_symlink()
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(link).st_mode) == 0o666 & ~mask
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "outside.txt", "response.bvh"]

@@ -142,7 +142,9 @@ def test_view_and_plot_commands(demo, loaded, tmp_path, cli):
     text = page.read_text()
     assert "<script src" not in text and "http" not in text.split('id="anticipax-data"')[0].lower()
     assert text.count('"label":') == 2
-    rc, out, _ = cli("view", demo, "--first", 1, "--limit", 1, "--html", page)
+    rc, out, err = cli("view", demo, "--first", 1, "--limit", 1, "--html", page)  # the page exists: refused
+    assert rc == 2 and "exists already; give --force" in err and page.read_text() == text
+    rc, out, _ = cli("view", demo, "--first", 1, "--limit", 1, "--html", page, "--force")
     assert rc == 0 and "showing responses 2 to 2 of 3" in out and page.read_text().count('"label":"response_1"') == 1
     assert cli("plot", demo / "response_2.npz", "--out", tmp_path / "p")[0] == 0
     assert sorted(os.listdir(tmp_path / "p")) == ["response_2_balance.png", "response_2_filmstrip.png",

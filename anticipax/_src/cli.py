@@ -19,7 +19,7 @@ from .dataset import generate, load_dataset
 from .io.generate_config import DEFAULT_CONFIG_DOC, read_generate_config
 from .dynamics.physics import SimParams
 from .dynamics.transition import simulate
-from .io.archive import write_bytes
+from .io.archive import write_bytes, write_text
 from .io.bvh import load_bvh, save_bvh
 from .io.params import load_params
 from .kinematics import com, com_ground, fk, signed_distance_to_support, support_polygon
@@ -114,7 +114,6 @@ def _clip_for(args, character, motion, appear_s, params=None):
 
 
 def _responder(character, motion, startle: bool, params=None):
-
     return lambda th: respond(character, motion, th, params, startle=startle)
 
 
@@ -155,9 +154,6 @@ def _cache_watch() -> _CacheWatch:
 
 
 def _write(out_dir, stem, character, clip, response) -> list[str]:
-    import json
-
-
     os.makedirs(out_dir, exist_ok=True)
     bvh = os.path.join(out_dir, f"{stem}.bvh")
     npz = os.path.join(out_dir, f"{stem}.npz")
@@ -170,10 +166,7 @@ def _write(out_dir, stem, character, clip, response) -> list[str]:
                                                               "contact_s", "release_s", "end_s")},
            "startle": bool(tl.startle_on), "hit": bool(tl.active), "late": bool(tl.late),
            "compressed": bool(tl.compressed), "root_shift_m": [float(x) for x in response.root_shift_m]}
-    tmp = js + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=2)
-    os.replace(tmp, js)
+    write_text(js, json.dumps(doc, indent=2))
     return [bvh, npz, js]
 
 
@@ -225,17 +218,13 @@ def _run_responses(character, motion, threats, startle, out_dir, stems, simulate
 
 
 def _simulate(character, motion, response):
-
     # one response at a time: the dense solve compiles faster and runs faster unbatched
     return simulate(character, motion, response, SimParams(solver="cholesky"))
 
 
 def _write_simulated(out_dir, stem, character, s) -> list[str]:
     """``STEM_simulated.bvh`` (the whole motion with the impact simulated) and ``STEM_impact.json``."""
-    import json
-
     import numpy as np
-
 
     bvh = os.path.join(out_dir, f"{stem}_simulated.bvh")
     js = os.path.join(out_dir, f"{stem}_impact.json")
@@ -246,10 +235,7 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
            "impulse_ns": [float(x) for x in s.impulse_ns], "ball_end_mps": [float(x) for x in s.ball_end_mps],
            "start_s": int(s.start_frame) * ft, "reentry_s": int(s.reentry_frame) * ft,
            "clip_frame": int(s.clip_frame), "match_error": float(s.match_error)}
-    tmp = js + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=2)
-    os.replace(tmp, js)
+    write_text(js, json.dumps(doc, indent=2))
     return [bvh, js]
 
 
@@ -272,6 +258,23 @@ def _output_dir(path: str, flag: str) -> str:
     return path
 
 
+def _not_replacing(paths, force: bool) -> None:
+    """Before any work: refuse to replace an output that exists already (a file, or a link, which
+    is never written through) unless ``--force``."""
+    there = [p for p in paths if os.path.lexists(p)]
+    if there and not force:
+        more = f" (and {len(there) - 1} more of this command's outputs)" if len(there) > 1 else ""
+        raise ValueError(f"{there[0]}: exists already{more}; give --force to replace it, or another output")
+
+
+def _response_outputs(out_dir, stems, simulate=False, pictures=False) -> list[str]:
+    """The files :func:`_run_responses` (and with ``pictures`` :func:`_pictures`) write for ``stems``."""
+    ends = ["bvh", "npz", "_metrics.json"] + (["_simulated.bvh", "_impact.json"] if simulate else [])
+    ends += ["_filmstrip.png", "_balance.png", "_offsets.png"] if pictures else []
+    files = [os.path.join(out_dir, stem + (e if e.startswith("_") else "." + e)) for stem in stems for e in ends]
+    return files + ([os.path.join(out_dir, "view.html")] if pictures else [])
+
+
 def _output_file(path: str, flag: str) -> str:
     """An output file checked before any work: not a folder, in a folder that exists and is
     writable (the file itself is written atomically, replacing any old one)."""
@@ -287,6 +290,8 @@ def _output_file(path: str, flag: str) -> str:
 
 def cmd_demo(args) -> int:
     _output_dir(args.out, "--out")
+    stems = [f"response_{k}" for k in range(len(DEMO_THREATS))]
+    _not_replacing(_response_outputs(args.out, stems, pictures=True), args.force)
     t0 = time.perf_counter()
     character, motion = _load(args.motion, args.clip, None, 70.0)
     print(_summary(character, motion))
@@ -294,7 +299,6 @@ def cmd_demo(args) -> int:
     threats = [(name, threat_from_spec(spec, f"demo threat {name!r}", character, clip))
                for name, spec in DEMO_THREATS]
     print(f"responding to {len(threats)} threats on {clip.num_frames} frames ({clip.duration_s:.2f} s) ...", flush=True)
-    stems = [f"response_{k}" for k in range(len(threats))]
     done = _run_responses(character, clip, threats, True, args.out, stems)
     print(_table([r for r, _ in done]))
     for (row, files) in done:
@@ -332,6 +336,7 @@ def cmd_view(args) -> int:
         raise ValueError(f"--time must be a finite number of seconds >= 0 (got {args.time})")
     if args.html:
         _output_file(args.html, "--html")
+        _not_replacing([args.html], args.force)
     files = response_files(args.responses)
     chosen = files[args.first:args.first + args.limit]
     if not chosen:
@@ -358,7 +363,6 @@ def cmd_plot(args) -> int:
         _output_dir(args.out, "--out")
     target = args.responses
     if os.path.isdir(target):
-
         if os.path.exists(os.path.join(target, "dataset.json")):  # a dataset: its manifest has the metrics
 
             docs = [dict(row["metrics"], hit=row["timeline"]["active"]) for row in load_dataset(target).rows]
@@ -378,10 +382,10 @@ def cmd_plot(args) -> int:
 
 def cmd_respond(args) -> int:
     _output_dir(args.out, "--out")
+    _not_replacing(_response_outputs(args.out, ["response"], simulate=args.simulate), args.force)
     character, motion = _load(args.motion, args.clip, args.rig, args.body_mass)
     params = None
     if args.params:
-
         params = load_params(args.params)
     shorthand = _shorthand_from_args(args)
     if args.threat:
@@ -416,7 +420,6 @@ def cmd_respond(args) -> int:
 
 
 def cmd_generate(args) -> int:
-
     _output_dir(args.out, "--out")  # a dataset is a folder (an unfinished one is resumed)
     cfg = read_generate_config(args.config, seed=args.seed)
     if args.config is None:
@@ -438,6 +441,7 @@ def cmd_generate(args) -> int:
 
 def cmd_tune(args) -> int:
     _output_dir(args.out, "--out")
+    _not_replacing([os.path.join(args.out, n) for n in ("params.json", "tune_log.csv", "tune.png")], args.force)
     cfg = read_tune_config(args.config)
     character, clip, threats, examples, holdout, holdout_examples = cfg.load()
     options = dict(cfg.options)
@@ -471,6 +475,7 @@ def cmd_rig(args) -> int:
     _output_file(png, "--png")
     if args.write:
         _output_file(args.write, "--write")
+    _not_replacing([png] + ([args.write] if args.write else []), args.force)
     character, motion = _load(args.motion, "walk", args.rig, args.mass)
     names, rig = character.skeleton.names, character.rig
     how = {"structure": "from the skeleton's structure (no naming family matched)",
@@ -501,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--motion", help="a BVH file instead of the embedded humanoid3d clip")
     d.add_argument("--clip", default="walk", help="which humanoid3d clip (default: walk)")
     d.add_argument("--out", default="anticipax-demo", help="output folder (default: anticipax-demo)")
+    d.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
     d.set_defaults(func=cmd_demo)
     r = sub.add_parser("respond", help="the response to one threat: BVH, archive (.npz) and metrics (JSON)")
     r.add_argument("--motion", help="a BVH file (default: the embedded humanoid3d clip)")
@@ -523,6 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--simulate", action="store_true",
                    help="also simulate the impact: response_simulated.bvh (the whole motion) and response_impact.json")
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
+    r.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
     r.set_defaults(func=cmd_respond)
     g = sub.add_parser("generate", help="a dataset of responses to sampled threats (sharded, resumable)")
     g.add_argument("--config", help="TOML or JSON file: seed, [threat], [params], [clip], n, shard_size, lanes, "
@@ -547,6 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--first", type=int, default=0, help="from a folder: the first response to show, from 0")
     v.add_argument("--limit", type=int, default=48, help="at most this many responses in one page (default 48)")
     v.add_argument("--title", help="page title")
+    v.add_argument("--force", action="store_true", help="replace the --html file if it exists")
     v.set_defaults(func=cmd_view)
     pl = sub.add_parser("plot", help="PNG pictures of a response, or metric distributions of a folder of them "
                                       "or of a dataset")
@@ -559,6 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default="anticipax-tune", help="output folder (default: anticipax-tune)")
     t.add_argument("--steps", type=int, help="at most this many steps (default: steps in the file)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
     t.set_defaults(func=cmd_tune)
 
     rg = sub.add_parser("rig", help="the roles resolved for a BVH file's joints, with a picture; --write a rig file "
@@ -569,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--png", help="the picture (default: FILE_rig.png in the current folder)")
     rg.add_argument("--frame", type=int, default=0, help="the frame to draw (default 0)")
     rg.add_argument("--mass", type=float, default=70.0, help="body mass in kg (default 70)")
+    rg.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
     rg.set_defaults(func=cmd_rig)
 
     i = sub.add_parser("info", help="summarise a BVH file: rig roles, masses, COM and balance")

@@ -23,7 +23,7 @@ import importlib
 import io
 import json
 import os
-import secrets
+import tempfile
 import zipfile
 import zlib
 
@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["CLASSES", "save_tree", "load_tree", "encode_tree", "npz_bytes", "write_bytes", "write_npz", "sha256_file", "ArchiveError", "FORMAT"]
+__all__ = ["CLASSES", "save_tree", "load_tree", "encode_tree", "npz_bytes", "write_bytes", "write_text", "write_npz", "sha256_file", "ArchiveError", "FORMAT"]
 
 FORMAT = "anticipax-archive/1"
 #: Every class an archive may hold: the name archives store (``"anticipax:<name>"``, independent of
@@ -127,22 +127,38 @@ def npz_bytes(arrays: dict) -> bytes:
 
 
 def write_bytes(path, data: bytes, *, fsync: bool = False) -> None:
-    """Write ``data`` to ``path`` atomically: a temporary file beside it (``.NAME.tmpPID-RANDOM``),
-    then a rename, so ``path`` is either absent or whole; ``fsync`` flushes it to the disk first."""
+    """Write ``data`` to ``path`` atomically: a temporary file made beside it with
+    :func:`tempfile.mkstemp` (created exclusively, so a link planted at its name is never
+    followed), then a rename over ``path`` (which replaces a link at ``path`` rather than writing
+    through it), so ``path`` is either absent or whole. The file gets the usual permissions (those
+    of ``open`` under the process's umask); ``fsync`` flushes it to the disk first."""
     path = os.fspath(path)
-    unique = f"{os.getpid()}-{secrets.token_hex(4)}"  # no two writers share one, on one machine or many
-    tmp = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)}.tmp{unique}")
+    folder, name = os.path.split(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder or ".")
     try:
-        with open(tmp, "wb") as f:
+        os.fchmod(fd, 0o666 & ~_umask())
+        with os.fdopen(fd, "wb") as f:
             f.write(data)
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
+        if os.path.lexists(tmp):
             os.remove(tmp)
         raise
+
+
+def write_text(path, text: str) -> str:
+    """Write ``text`` (UTF-8, newlines as given) to ``path`` with :func:`write_bytes`; returns the path."""
+    write_bytes(path, text.encode("utf-8"))
+    return os.fspath(path)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def write_npz(path, arrays: dict, *, fsync: bool = False) -> str:

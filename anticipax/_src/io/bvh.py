@@ -30,6 +30,7 @@ import numpy as np
 
 from .. import quaternion as quat
 from ..body import Reference
+from .archive import write_text
 from ..character import Character, make_character
 from ..rig import RigError, detect_rig
 from ..motion import Motion
@@ -646,7 +647,4 @@ def save_bvh(path: str | os.PathLike, character: Character, motion: Motion, prec
     """
     path = os.fspath(path)
     text = bvh_text(character, motion, precision, scale_m, up)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", newline="\n") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    write_text(path, text)

@@ -6,11 +6,11 @@ from __future__ import annotations
 import html
 import json
 import math
-import os
 from importlib import resources
 
 import numpy as np
 
+from ..io.archive import write_text
 from .scene import Scene
 
 __all__ = ["scene_json", "viewer_html", "write_viewer"]
@@ -144,9 +144,4 @@ def write_viewer(path, scenes: list[Scene], **kwargs) -> str:
     Returns:
         The path written.
     """
-    path = os.fspath(path)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(viewer_html(scenes, **kwargs))
-    os.replace(tmp, path)
-    return path
+    return write_text(path, viewer_html(scenes, **kwargs))

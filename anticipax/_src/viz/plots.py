@@ -11,11 +11,13 @@
 
 from __future__ import annotations
 
+import io
 import math
 import os
 
 import numpy as np
 
+from ..io.archive import write_bytes
 from ..objectives import TERMS
 from ..rig import helper_joints
 from .scene import Scene
@@ -35,11 +37,10 @@ def _figure(w, h):
 
 
 def _save(fig, path) -> str:
-    path = os.fspath(path)
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    fig.savefig(tmp)
-    os.replace(tmp, path)
-    return path
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    write_bytes(path, buf.getvalue())
+    return os.fspath(path)
 
 
 def _shade_phases(ax, scene: Scene) -> None:
