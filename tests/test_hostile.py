@@ -13,7 +13,7 @@ import pytest
 
 import anticipax as ax
 from anticipax._src.io.archive import FORMAT as ARCHIVE
-from anticipax._src.threat import threat_from_spec
+from anticipax._src.threat import GRAVITY_MPS2, threat_from_spec
 
 from conftest import run_cli as run
 
@@ -125,3 +125,68 @@ def test_no_write_follows_a_link(tmp_path):
     os.umask(mask)
     assert stat.S_IMODE(os.stat(link).st_mode) == 0o666 & ~mask
     assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "outside.txt", "response.bvh"]
+
+
+def _capsules_numpy(character, pose_motion):
+    """The body's capsules at frame 0 of a held pose, as numpy ``(segments (C, 2, 3), radii (C,))``."""
+    from anticipax._src.body import body_capsules, capsule_segments
+
+    q, p = ax.fk_transforms(character, pose_motion.pose(0))
+    return np.asarray(capsule_segments(character, q, p)), np.asarray(body_capsules(character)[1])
+
+
+def _closest_gap_numpy(start, velocity, gravity, radius, segs, radii, horizon_s):
+    """Smallest surface gap between a sphere on the path ``start + v t + g t^2 / 2`` (``t`` in
+    ``[0, horizon_s]``, ``g`` = 9.81 m/s^2 down times ``gravity``) and the capsules: a dense search
+    over time refined by golden sections (independent of the package's geometry)."""
+    g = np.array([0.0, -GRAVITY_MPS2 * gravity, 0.0])
+    ab = segs[:, 1] - segs[:, 0]
+
+    def gap(t):
+        c = start + velocity * t + 0.5 * g * t * t
+        u = np.clip(np.sum((c - segs[:, 0]) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-18), 0.0, 1.0)
+        return np.min(np.linalg.norm(c - (segs[:, 0] + u[:, None] * ab), axis=-1) - radii) - radius
+
+    ts = np.linspace(0.0, horizon_s, 200001)
+    c = start[None] + velocity[None] * ts[:, None] + 0.5 * g[None] * ts[:, None] ** 2
+    u = np.clip(np.einsum("tcx,cx->tc", c[:, None] - segs[None, :, 0], ab) / np.maximum(np.sum(ab * ab, -1), 1e-18), 0, 1)
+    d = np.min(np.linalg.norm(c[:, None] - (segs[None, :, 0] + u[..., None] * ab[None]), axis=-1) - radii[None], -1)
+    k = int(np.argmin(d))
+    lo, hi = ts[max(k - 1, 0)], ts[min(k + 1, len(ts) - 1)]
+    for _ in range(60):
+        m1, m2 = lo + 0.382 * (hi - lo), hi - 0.382 * (hi - lo)
+        lo, hi = (lo, m2) if gap(m1) < gap(m2) else (m1, hi)
+    return gap(0.5 * (lo + hi))
+
+
+@pytest.mark.parametrize("gravity", [False, True])
+def test_a_fast_threat_is_not_missed(default_character, gravity):
+    """A threat aimed at the head is judged a hit at every speed from 4 to 200 m/s (the look-ahead
+    is sampled 64 times, so at 200 m/s the ball moves almost 5 m between samples), and one passing
+    5 cm beyond the miss margin is judged a miss; the closest distance agrees with a numpy closest
+    approach to 1 mm. Straight and thrown (a ballistic arc); the body holds still."""
+    character, clip = default_character
+    still = ax.Motion(jnp.broadcast_to(clip.root_positions[:1], (90, 3)),
+                      jnp.broadcast_to(clip.rotations[:1], (90, *clip.rotations.shape[1:])), clip.frame_time_s)
+    segs, radii = _capsules_numpy(character, still)
+    params = ax.RuleParams()
+    margin, horizon = float(params.miss_margin_m), float(params.lookahead_s)
+    features = jax.jit(lambda th: ax.threat_features(character, still, th))
+    for speed in (4.0, 20.0, 80.0, 200.0):
+        th = ax.aimed_threat(character, still, "front-left", "head", speed_mps=speed, radius_m=0.06,
+                             appear_time_s=0.1, flight_s=0.5, thrown=gravity, halted=False)
+        pos, vel, grav = np.asarray(th.position_m), np.asarray(th.velocity_mps), float(th.gravity)
+        f = features(th)
+        assert bool(f.will_hit), speed
+        side = np.cross(vel, [0.0, 1.0, 0.0])
+        side /= np.linalg.norm(side)
+        # the sideways offset at which the sphere passes margin + 5 cm from the body (bisection)
+        lo, hi = 0.0, 1.5
+        for _ in range(25):
+            mid = 0.5 * (lo + hi)
+            gap = _closest_gap_numpy(pos + mid * side, vel, grav, 0.06, segs, radii, horizon)
+            lo, hi = (mid, hi) if gap < margin + 0.05 else (lo, mid)
+        wide = eqx.tree_at(lambda t: t.position_m, th, jnp.asarray(pos + hi * side, th.position_m.dtype))
+        fw = features(wide)
+        assert not bool(fw.will_hit), speed
+        np.testing.assert_allclose(float(fw.closest_distance_m), margin + 0.05, atol=1e-3)

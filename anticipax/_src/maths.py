@@ -68,6 +68,31 @@ def point_segment(p, a, b):
     return c, jnp.where(ok, jnp.sqrt(jnp.where(ok, d2, 1.0)), 0.0)
 
 
+def segment_segment(p0, p1, q0, q1):
+    """Closest points of segments ``p0-p1`` and ``q0-q1`` (broadcast over leading axes):
+    ``(s, t, distance)``, the closest points being ``p0 + s (p1 - p0)`` and ``q0 + t (q1 - q0)``
+    with ``s, t`` in ``[0, 1]``. Exact for every configuration: parallel segments and segments of
+    zero length (points) included."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e = jnp.sum(d1 * d1, -1), jnp.sum(d2 * d2, -1)
+    b, c, f = jnp.sum(d1 * d2, -1), jnp.sum(d1 * r, -1), jnp.sum(d2 * r, -1)
+    tiny = 1e-12 * (1.0 + a + e)
+    safe = lambda x: jnp.where(x > tiny, x, 1.0)
+    denom = a * e - b * b
+    # s on the infinite lines (0 where they are parallel), then t for it, then s again for t clamped
+    s = jnp.where(denom > tiny * (a + e), jnp.clip((b * f - c * e) / safe(denom), 0.0, 1.0), 0.0)
+    t = jnp.where(e > tiny, (b * s + f) / safe(e), 0.0)
+    s = jnp.where(t < 0.0, jnp.clip(-c / safe(a), 0.0, 1.0), jnp.where(t > 1.0, jnp.clip((b - c) / safe(a), 0.0, 1.0), s))
+    s = jnp.where(e > tiny, s, jnp.clip(-c / safe(a), 0.0, 1.0))  # q a point: the nearest point of p to it
+    s = jnp.where(a > tiny, s, 0.0)  # p a point
+    # t for the final s (exact when q is a point or s moved)
+    t = jnp.where(e > tiny, jnp.clip((b * s + f) / safe(e), 0.0, 1.0), 0.0)
+    d = (p0 + s[..., None] * d1) - (q0 + t[..., None] * d2)
+    d2sum = jnp.sum(d * d, -1)
+    ok = d2sum > 1e-18
+    return s, t, jnp.where(ok, jnp.sqrt(jnp.where(ok, d2sum, 1.0)), 0.0)
+
+
 def softmin(values, tau):
     """Soft minimum of a list of arrays, within ``tau`` of the true one (``-tau logsumexp(-v/tau)``)."""
     v = jnp.stack(values)

@@ -22,7 +22,7 @@ from . import quaternion as quat
 from .character import compiled
 from .body import REGIONS, body_capsules, capsule_segments
 from .kinematics import fk_transforms
-from .maths import point_segment, safe_normalize
+from .maths import point_segment, safe_normalize, segment_segment
 from .motion import Motion, halt, sample
 from .params import RuleParams
 
@@ -270,7 +270,6 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     d_k = jnp.min(surf, axis=-1)  # (N,)
     k_min = jnp.argmin(d_k)
     hit_k = d_k <= 0
-    any_hit = jnp.any(hit_k)
     k_hit = jnp.argmax(hit_k)  # first sample at or inside contact
     # contact time: linear interpolation of the surface distance between samples k-1 and k
     k_prev = jnp.maximum(k_hit - 1, 0)
@@ -278,11 +277,27 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     denom = jnp.where(jnp.abs(d0 - d1) > 1e-12, d0 - d1, 1.0)
     frac = jnp.where(k_hit > 0, jnp.clip(d0 / denom, 0.0, 1.0), 0.0)
     t_hit = ts[k_prev] + frac * (ts[k_hit] - ts[k_prev])
-    k_use = jnp.where(any_hit, k_hit, k_min)
-    t_c = jnp.where(any_hit, t_hit, ts[k_min])
-    cap = jnp.argmin(surf[k_use])
+    # between samples: the threat's path from each sample to the next (a straight segment) against
+    # the capsules as they are at the earlier sample, exactly, so that a threat fast enough to
+    # cross the body between two samples is not judged a miss
+    u, _, between = segment_segment(c[:-1, None, :], c[1:, None, :], seg[:-1, :, 0, :], seg[:-1, :, 1, :])
+    gap_i = between - jnp.asarray(radii, dtype)[None, :] - threat.radius_m  # (N-1, C)
+    d_i = jnp.min(gap_i, axis=-1)
+    i_hit = jnp.argmax(d_i <= 0)  # first interval that reaches contact
+    i_min = jnp.argmin(d_i)
+    sampled_hit = jnp.any(hit_k)
+    # through the body unseen by the samples: contact in an interval before the one the samples see
+    crossed = jnp.any(d_i <= 0) & (~sampled_hit | (i_hit < k_hit - 1))
+    closer_between = ~sampled_hit & ~crossed & (d_i[i_min] < d_k[k_min])  # a miss closest between samples
+    use_i = crossed | closer_between
+    i_use = jnp.where(crossed, i_hit, i_min)
+    t_between = ts[i_use] + jnp.take_along_axis(u[i_use], jnp.argmin(gap_i[i_use])[None], 0)[0] * (ts[i_use + 1] - ts[i_use])
+    any_hit = sampled_hit | crossed
+    k_use = jnp.where(use_i, i_use, jnp.where(any_hit, k_hit, k_min))
+    t_c = jnp.where(use_i, t_between, jnp.where(any_hit, t_hit, ts[k_min]))
+    cap = jnp.where(use_i, jnp.argmin(gap_i[i_use]), jnp.argmin(surf[k_use]))
     c_use = threat_position(threat, t_c)
-    target = closest[k_use, cap]
+    target = jnp.where(use_i, point_segment(c_use, seg[k_use, cap, 0], seg[k_use, cap, 1])[0], closest[k_use, cap])
     # relative velocity of the threat against the pelvis at contact
     dt_fd = jnp.asarray(motion.frame_time_s, dtype)
     pel = lambda t: fk_transforms(character, sample(motion, t))[1][character.rig.pelvis]
@@ -306,7 +321,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         time_to_contact_s=ttc,
         contact_time_s=t_c,
         urgency=speed_rel / ttc,
-        closest_distance_m=jnp.min(d_k),
+        closest_distance_m=jnp.minimum(jnp.min(d_k), jnp.min(d_i)),
         closest_point_m=c_use,
         target_point_m=target,
         target_point_body=axes @ (target - origin),
@@ -314,7 +329,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         threat_dir_world=v_dir,
         path_dir_world=safe_normalize(threat_velocity(threat, t_c)),
         # a threat with a non-finite field (possible under jit, where Threat cannot check) is a miss
-        will_hit=(jnp.min(d_k) <= params.miss_margin_m) & _finite(threat),
+        will_hit=(jnp.minimum(jnp.min(d_k), jnp.min(d_i)) <= params.miss_margin_m) & _finite(threat),
     )
 
 
