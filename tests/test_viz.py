@@ -154,13 +154,14 @@ def test_view_and_plot_commands(demo, loaded, tmp_path, cli):
     (tmp_path / "empty").mkdir()
     (tmp_path / "junk.npz").write_text("not an archive")
     loaded[0][0].save(tmp_path / "bare.npz")  # no character, no clip
-    for args, words in ((["view", str(tmp_path / "nope.npz"), "--html", str(page)], "nope.npz: no such file"),
-                        (["view", str(tmp_path / "empty"), "--html", str(page)], "no response archives"),
+    fresh = tmp_path / "fresh.html"  # each case fails on its own error, not on an existing page
+    for args, words in ((["view", str(tmp_path / "nope.npz"), "--html", str(fresh)], "nope.npz: no such file"),
+                        (["view", str(tmp_path / "empty"), "--html", str(fresh)], "no response archives"),
                         (["plot", str(tmp_path / "junk.npz")], "junk.npz: not a numpy archive"),
-                        (["view", str(tmp_path / "bare.npz"), "--html", str(page)], "bare.npz: saved without its character"),
-                        (["view", str(demo), "--per-page", "0", "--html", str(page)], "--per-page must be"),
-                        (["view", str(demo), "--time", "nan", "--html", str(page)], "--time must be"),
-                        (["view", str(demo), "--first", "7", "--html", str(page)], "there are only 3 responses")):
+                        (["view", str(tmp_path / "bare.npz"), "--html", str(fresh)], "bare.npz: saved without its character"),
+                        (["view", str(demo), "--per-page", "0", "--html", str(fresh)], "--per-page must be"),
+                        (["view", str(demo), "--time", "nan", "--html", str(fresh)], "--time must be"),
+                        (["view", str(demo), "--first", "7", "--html", str(fresh)], "there are only 3 responses")):
         rc, _, err = cli(*args)
         assert rc == 2, args
         assert words in err and len(err.strip().splitlines()) == 1, (args, err)
