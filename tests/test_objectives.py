@@ -331,7 +331,7 @@ def test_the_command_line_tunes_and_writes_its_files(setup, cli):
     assert rc == 0, stderr
     r, character, clip = ax.load_response(s.root / "resp" / "response.npz", with_context=True)
     same = ax.respond(character, clip, r.threat, mine)
-    default = ax.respond(character, clip, r.threat)
+    default = ax.respond(character, clip, r.threat, ax.RuleParams())  # the same program as the line above
     got = np.asarray(r.motion.rotations)
     np.testing.assert_allclose(got, np.asarray(same.motion.rotations), atol=1e-6)
     assert np.abs(got - np.asarray(default.motion.rotations)).max() > 1e-2
