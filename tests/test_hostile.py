@@ -190,3 +190,23 @@ def test_a_fast_threat_is_not_missed(default_character, gravity):
         fw = features(wide)
         assert not bool(fw.will_hit), speed
         np.testing.assert_allclose(float(fw.closest_distance_m), margin + 0.05, atol=1e-3)
+
+
+def test_a_chunk_size_of_zero_and_a_body_of_no_size_are_refused(tmp_path):
+    """``--chunk-size 0`` is an error naming the flag (it used to be replaced by the default
+    silently), and a BVH file whose OFFSETs are all zero is refused when loaded (it used to load as
+    a character 0 m tall with a NaN centre of mass)."""
+    r = run("generate", "--n", 8, "--chunk-size", 0, "--out", tmp_path / "data", cwd=tmp_path)
+    assert r.returncode == 2 and "--chunk-size must be a positive multiple of the lanes" in r.stderr, r.stderr
+    assert not (tmp_path / "data").exists()
+    from conftest import shared_path
+    import re
+
+    text = shared_path("cmu-iclone", "002_01.bvh").read_text()
+    hierarchy, motion = text.split("MOTION", 1)
+    zero = tmp_path / "zero.bvh"
+    zero.write_text(re.sub(r"OFFSET\s+\S+\s+\S+\s+\S+", "OFFSET 0 0 0", hierarchy) + "MOTION" + motion)
+    with pytest.raises(ax.BVHError, match=r"zero.bvh: the skeleton measures 0 m across .*every OFFSET is zero"):
+        ax.load_bvh(zero)
+    r = run("info", zero, cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "every OFFSET is zero" in r.stderr

@@ -267,12 +267,18 @@ def _not_replacing(paths, force: bool) -> None:
         raise ValueError(f"{there[0]}: exists already{more}; give --force to replace it, or another output")
 
 
+def _picture_outputs(out_dir, stem) -> list[str]:
+    """The PNGs :func:`~anticipax.viz.plot_response` writes for ``stem``."""
+    return [os.path.join(out_dir, f"{stem}_{kind}.png") for kind in ("filmstrip", "balance", "offsets")]
+
+
 def _response_outputs(out_dir, stems, simulate=False, pictures=False) -> list[str]:
     """The files :func:`_run_responses` (and with ``pictures`` :func:`_pictures`) write for ``stems``."""
-    ends = ["bvh", "npz", "_metrics.json"] + (["_simulated.bvh", "_impact.json"] if simulate else [])
-    ends += ["_filmstrip.png", "_balance.png", "_offsets.png"] if pictures else []
-    files = [os.path.join(out_dir, stem + (e if e.startswith("_") else "." + e)) for stem in stems for e in ends]
-    return files + ([os.path.join(out_dir, "view.html")] if pictures else [])
+    ends = [".bvh", ".npz", "_metrics.json"] + (["_simulated.bvh", "_impact.json"] if simulate else [])
+    files = [os.path.join(out_dir, stem + e) for stem in stems for e in ends]
+    if pictures:
+        files += [f for stem in stems for f in _picture_outputs(out_dir, stem)] + [os.path.join(out_dir, "view.html")]
+    return files
 
 
 def _output_file(path: str, flag: str) -> str:
@@ -370,12 +376,15 @@ def cmd_plot(args) -> int:
             docs = [dict(summary(r.metrics), hit=bool(r.timeline.active))
                     for r in map(load_response, response_files([target]))]
         out = args.out or target
+        _not_replacing([os.path.join(out, "metrics.png")], args.force)
         os.makedirs(out, exist_ok=True)
         print(f"wrote {metrics_plot(docs, os.path.join(out, 'metrics.png'), title=f'{target}: {len(docs)} responses')}")
         return 0
-    scene, = scenes_from_files([target])
     stem = os.path.splitext(os.path.basename(target))[0]
-    files = plot_response(scene, args.out or os.path.dirname(os.path.abspath(target)), stem)
+    out = args.out or os.path.dirname(os.path.abspath(target))
+    _not_replacing(_picture_outputs(out, stem), args.force)
+    scene, = scenes_from_files([target])
+    files = plot_response(scene, out, stem)
     print("wrote " + ", ".join(files))
     return 0
 
@@ -429,9 +438,12 @@ def cmd_generate(args) -> int:
         raise ValueError(f"{args.config or 'the default configuration'}: no n: give --n or n = ... in the file")
     if n < 1:
         raise ValueError(f"--n must be at least 1 (got {n})")
+    if args.chunk_size is not None and (args.chunk_size < cfg.lanes or args.chunk_size % cfg.lanes):
+        raise ValueError(f"--chunk-size must be a positive multiple of the lanes ({cfg.lanes}); got {args.chunk_size}")
+    chunk_size = cfg.chunk_size if args.chunk_size is None else args.chunk_size
     character, motion = cfg.load_clip()
     report = generate(character, motion, cfg.sampler, n, args.out, shard_size=cfg.shard_size,
-                      chunk_size=args.chunk_size or cfg.chunk_size, lanes=cfg.lanes, startle=cfg.startle,
+                      chunk_size=chunk_size, lanes=cfg.lanes, startle=cfg.startle,
                       window_s=cfg.window_s, shards=args.shards, backend=args.backend, ray_address=args.ray_address,
                       repair=args.repair, progress=not args.quiet, fsync=args.fsync)
     if args.quiet:
@@ -560,6 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
                                       "or of a dataset")
     pl.add_argument("responses", help="a response archive (.npz), a folder of them, or a dataset folder")
     pl.add_argument("--out", help="output folder (default: beside the archive, or the folder itself)")
+    pl.add_argument("--force", action="store_true", help="replace pictures that exist already")
     pl.set_defaults(func=cmd_plot)
     t = sub.add_parser("tune", help="tune the rule parameters by gradient: an objective over threats (TOML or JSON)")
     t.add_argument("--config", required=True, help="TOML or JSON file: kind (protect or match), [objective], "
