@@ -4,6 +4,7 @@ message naming the file and what is wrong (one line and exit status 2 on the com
 nothing outside the dataset's folder is read."""
 
 import json
+import re
 
 import equinox as eqx
 import jax
@@ -15,7 +16,7 @@ import anticipax as ax
 from anticipax._src.io.archive import FORMAT as ARCHIVE
 from anticipax._src.threat import GRAVITY_MPS2, threat_from_spec
 
-from conftest import run_cli as run
+from conftest import run_cli as run, shared_path
 
 
 def test_damaged_archives_are_named(tmp_path):
@@ -199,9 +200,6 @@ def test_a_chunk_size_of_zero_and_a_body_of_no_size_are_refused(tmp_path):
     r = run("generate", "--n", 8, "--chunk-size", 0, "--out", tmp_path / "data", cwd=tmp_path)
     assert r.returncode == 2 and "--chunk-size must be a positive multiple of the lanes" in r.stderr, r.stderr
     assert not (tmp_path / "data").exists()
-    from conftest import shared_path
-    import re
-
     text = shared_path("cmu-iclone", "002_01.bvh").read_text()
     hierarchy, motion = text.split("MOTION", 1)
     zero = tmp_path / "zero.bvh"

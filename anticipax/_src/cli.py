@@ -32,7 +32,7 @@ from .io.tune_config import read_tune_config
 from .tune import tune as tune_params
 from .viz.files import response_files, scenes_from_files
 from .viz.html import write_viewer
-from .viz.plots import metrics_plot, plot_response, rig_plot, tuning_plot
+from .viz.plots import metrics_plot, plot_response, response_picture_paths, rig_plot, tuning_plot
 
 
 def _enable_compilation_cache() -> None:
@@ -267,17 +267,13 @@ def _not_replacing(paths, force: bool) -> None:
         raise ValueError(f"{there[0]}: exists already{more}; give --force to replace it, or another output")
 
 
-def _picture_outputs(out_dir, stem) -> list[str]:
-    """The PNGs :func:`~anticipax.viz.plot_response` writes for ``stem``."""
-    return [os.path.join(out_dir, f"{stem}_{kind}.png") for kind in ("filmstrip", "balance", "offsets")]
-
-
 def _response_outputs(out_dir, stems, simulate=False, pictures=False) -> list[str]:
     """The files :func:`_run_responses` (and with ``pictures`` :func:`_pictures`) write for ``stems``."""
     ends = [".bvh", ".npz", "_metrics.json"] + (["_simulated.bvh", "_impact.json"] if simulate else [])
     files = [os.path.join(out_dir, stem + e) for stem in stems for e in ends]
     if pictures:
-        files += [f for stem in stems for f in _picture_outputs(out_dir, stem)] + [os.path.join(out_dir, "view.html")]
+        files += [f for stem in stems for f in response_picture_paths(out_dir, stem).values()]
+        files.append(os.path.join(out_dir, "view.html"))
     return files
 
 
@@ -382,7 +378,7 @@ def cmd_plot(args) -> int:
         return 0
     stem = os.path.splitext(os.path.basename(target))[0]
     out = args.out or os.path.dirname(os.path.abspath(target))
-    _not_replacing(_picture_outputs(out, stem), args.force)
+    _not_replacing(response_picture_paths(out, stem).values(), args.force)
     scene, = scenes_from_files([target])
     files = plot_response(scene, out, stem)
     print("wrote " + ", ".join(files))
@@ -511,6 +507,9 @@ def cmd_rig(args) -> int:
     return 0
 
 
+_FORCE_HELP = "replace outputs that exist already (without it, the command stops before any work)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="anticipax", description="Motion-captured characters that anticipate impacts.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -518,7 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--motion", help="a BVH file instead of the embedded humanoid3d clip")
     d.add_argument("--clip", default="walk", help="which humanoid3d clip (default: walk)")
     d.add_argument("--out", default="anticipax-demo", help="output folder (default: anticipax-demo)")
-    d.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
+    d.add_argument("--force", action="store_true", help=_FORCE_HELP)
     d.set_defaults(func=cmd_demo)
     r = sub.add_parser("respond", help="the response to one threat: BVH, archive (.npz) and metrics (JSON)")
     r.add_argument("--motion", help="a BVH file (default: the embedded humanoid3d clip)")
@@ -541,7 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--simulate", action="store_true",
                    help="also simulate the impact: response_simulated.bvh (the whole motion) and response_impact.json")
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
-    r.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
+    r.add_argument("--force", action="store_true", help=_FORCE_HELP)
     r.set_defaults(func=cmd_respond)
     g = sub.add_parser("generate", help="a dataset of responses to sampled threats (sharded, resumable)")
     g.add_argument("--config", help="TOML or JSON file: seed, [threat], [params], [clip], n, shard_size, lanes, "
@@ -580,7 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default="anticipax-tune", help="output folder (default: anticipax-tune)")
     t.add_argument("--steps", type=int, help="at most this many steps (default: steps in the file)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
-    t.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
+    t.add_argument("--force", action="store_true", help=_FORCE_HELP)
     t.set_defaults(func=cmd_tune)
 
     rg = sub.add_parser("rig", help="the roles resolved for a BVH file's joints, with a picture; --write a rig file "
@@ -591,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--png", help="the picture (default: FILE_rig.png in the current folder)")
     rg.add_argument("--frame", type=int, default=0, help="the frame to draw (default 0)")
     rg.add_argument("--mass", type=float, default=70.0, help="body mass in kg (default 70)")
-    rg.add_argument("--force", action="store_true", help="replace outputs that exist already (without it, the command stops before any work)")
+    rg.add_argument("--force", action="store_true", help=_FORCE_HELP)
     rg.set_defaults(func=cmd_rig)
 
     i = sub.add_parser("info", help="summarise a BVH file: rig roles, masses, COM and balance")

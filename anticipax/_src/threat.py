@@ -284,18 +284,19 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     gap_i = between - jnp.asarray(radii, dtype)[None, :] - threat.radius_m  # (N-1, C)
     d_i = jnp.min(gap_i, axis=-1)
     i_hit = jnp.argmax(d_i <= 0)  # first interval that reaches contact
-    i_min = jnp.argmin(d_i)
+    nearest = jnp.minimum(jnp.min(d_k), jnp.min(d_i))  # surface to surface at closest approach
     sampled_hit = jnp.any(hit_k)
     # through the body unseen by the samples: contact in an interval before the one the samples see
     crossed = jnp.any(d_i <= 0) & (~sampled_hit | (i_hit < k_hit - 1))
-    closer_between = ~sampled_hit & ~crossed & (d_i[i_min] < d_k[k_min])  # a miss closest between samples
+    closer_between = ~sampled_hit & ~crossed & (jnp.min(d_i) < jnp.min(d_k))  # a miss closest between samples
     use_i = crossed | closer_between
-    i_use = jnp.where(crossed, i_hit, i_min)
-    t_between = ts[i_use] + jnp.take_along_axis(u[i_use], jnp.argmin(gap_i[i_use])[None], 0)[0] * (ts[i_use + 1] - ts[i_use])
+    i_use = jnp.where(crossed, i_hit, jnp.argmin(d_i))
+    cap_i = jnp.argmin(gap_i[i_use])
+    t_between = ts[i_use] + u[i_use, cap_i] * (ts[i_use + 1] - ts[i_use])
     any_hit = sampled_hit | crossed
     k_use = jnp.where(use_i, i_use, jnp.where(any_hit, k_hit, k_min))
     t_c = jnp.where(use_i, t_between, jnp.where(any_hit, t_hit, ts[k_min]))
-    cap = jnp.where(use_i, jnp.argmin(gap_i[i_use]), jnp.argmin(surf[k_use]))
+    cap = jnp.where(use_i, cap_i, jnp.argmin(surf[k_use]))
     c_use = threat_position(threat, t_c)
     target = jnp.where(use_i, point_segment(c_use, seg[k_use, cap, 0], seg[k_use, cap, 1])[0], closest[k_use, cap])
     # relative velocity of the threat against the pelvis at contact
@@ -321,7 +322,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         time_to_contact_s=ttc,
         contact_time_s=t_c,
         urgency=speed_rel / ttc,
-        closest_distance_m=jnp.minimum(jnp.min(d_k), jnp.min(d_i)),
+        closest_distance_m=nearest,
         closest_point_m=c_use,
         target_point_m=target,
         target_point_body=axes @ (target - origin),
@@ -329,7 +330,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         threat_dir_world=v_dir,
         path_dir_world=safe_normalize(threat_velocity(threat, t_c)),
         # a threat with a non-finite field (possible under jit, where Threat cannot check) is a miss
-        will_hit=(jnp.minimum(jnp.min(d_k), jnp.min(d_i)) <= params.miss_margin_m) & _finite(threat),
+        will_hit=(nearest <= params.miss_margin_m) & _finite(threat),
     )
 
 

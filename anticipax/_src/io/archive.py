@@ -18,6 +18,7 @@ the clip it was made from, so it can be viewed and plotted on its own); their ar
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import importlib
 import io
@@ -155,7 +156,10 @@ def write_text(path, text: str) -> str:
     return os.fspath(path)
 
 
+@functools.cache
 def _umask() -> int:
+    """The process's umask, read once (reading it means setting it, which is not thread-safe, so
+    not on every write)."""
     mask = os.umask(0o022)
     os.umask(mask)
     return mask

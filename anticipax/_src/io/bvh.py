@@ -422,7 +422,7 @@ def read_rig_mapping(path: str | os.PathLike) -> dict:
 #: The smallest skeleton :func:`load_bvh` accepts, metres across its reference pose (one smaller
 #: than this has lost its bone lengths, or its units are wrong by far more than the millimetre
 #: guess can fix).
-MIN_STATURE_M = 0.05
+MIN_SIZE_M = 0.05
 
 
 def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "auto",
@@ -491,7 +491,7 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
         _, pose_p, pose_e = skel.world_np(rot[i], root[i], None if trans is None else trans[i])
     points = np.concatenate([pose_p, pose_e.reshape(-1, 3)])
     size = float(np.max(np.ptp(points, axis=0)))
-    if not (np.isfinite(size) and size >= MIN_STATURE_M):
+    if not (np.isfinite(size) and size >= MIN_SIZE_M):
         zero = not np.any(np.asarray(data.offsets, np.float64)) and not np.any(np.asarray(data.end_offsets, np.float64))
         raise BVHError(path, None, f"the skeleton measures {size:.3g} m across in its reference pose"
                        f"{' (every OFFSET is zero)' if zero else ''}: no body to model; a character needs its bone lengths")

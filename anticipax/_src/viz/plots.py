@@ -215,6 +215,12 @@ def offsets_plot(scene: Scene, path, min_deg: float = 0.5) -> str:
     return _save(fig, path)
 
 
+def response_picture_paths(out_dir, stem: str = "response") -> dict[str, str]:
+    """Where :func:`plot_response` writes each picture: ``{kind: path}`` for the filmstrip, the
+    balance plot and the offsets plot."""
+    return {kind: os.path.join(out_dir, f"{stem}_{kind}.png") for kind in ("filmstrip", "balance", "offsets")}
+
+
 def plot_response(scene: Scene, out_dir, stem: str = "response") -> list[str]:
     """All the pictures of one response into ``out_dir`` as ``{stem}_filmstrip.png``,
     ``{stem}_balance.png`` and (with the clip) ``{stem}_offsets.png``.
@@ -228,10 +234,10 @@ def plot_response(scene: Scene, out_dir, stem: str = "response") -> list[str]:
         The paths written.
     """
     os.makedirs(out_dir, exist_ok=True)
-    out = [filmstrip(scene, os.path.join(out_dir, f"{stem}_filmstrip.png")),
-           balance_plot(scene, os.path.join(out_dir, f"{stem}_balance.png"))]
+    paths = response_picture_paths(out_dir, stem)
+    out = [filmstrip(scene, paths["filmstrip"]), balance_plot(scene, paths["balance"])]
     if scene.offsets_deg is not None:
-        out.append(offsets_plot(scene, os.path.join(out_dir, f"{stem}_offsets.png")))
+        out.append(offsets_plot(scene, paths["offsets"]))
     return out
 
 
