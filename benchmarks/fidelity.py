@@ -8,10 +8,11 @@ threat's line, the hand on the intercept, convergence).
 Clips: the embedded humanoid3d clips that keep the feet on the ground (walk, run, punch, kick,
 dance_a, dance_b, spin), the CMU trials (101-joint iClone rig) and the Bandai Namco takes (22-joint
 rig, roles from the structure) in ``../shared/data``. Per clip it prints: responses that engage;
-spikes (% of responses with one, and the joints); the response's peak joint speed over the clip's
-(median, max); the largest limit excess; skate (max, cm, beyond the clip's own); both feet flat
-through the hold (% of responses); the smallest COM margin; the head off the threat's line by more
-than 1 cm (% of hits aimed at the head); the block error (median, cm); convergence; compile
+spikes (% of responses with one; % with one in the legs during the return; the joints); the
+response's peak joint speed over the clip's (median, max); the largest limit excess; skate (max,
+cm, beyond the clip's own); both feet flat through the hold (% of responses); the pelvis's
+largest drop below the clip's (cm); the smallest COM margin; the head off the threat's line by
+more than 1 cm (% of hits aimed at the head); the block error (median, cm); convergence; compile
 seconds and milliseconds per response (a batch under ``vmap``).
 """
 
@@ -89,9 +90,9 @@ def main():
     from anticipax._src.respond import pad_clip
 
     print(header(f"fidelity: {args.n} threats per clip, seed {args.seed}"))
-    cols = ("clip", "joints", "engaged", "spikes %", "spike joints", "peak x clip (med/max)", "limit excess rad",
-            "skate cm", "flat in hold %", "min margin cm", "head off line %", "block err cm", "converged",
-            "compile s", "ms/resp")
+    cols = ("clip", "joints", "engaged", "spikes %", "return leg spikes %", "spike joints", "peak x clip (med/max)",
+            "limit excess rad", "skate cm", "flat in hold %", "pelvis drop cm", "min margin cm", "head off line %",
+            "block err cm", "converged", "compile s", "ms/resp")
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     # the character and the clip are arguments: another clip of a rig runs the same program
@@ -123,10 +124,12 @@ def main():
         blocks = [x["block_error_m"] for x in f if x["block_error_m"] > 0]
         cells = [name, str(character.num_joints), f"{len(f)}/{args.n}",
                  f"{100 * np.mean([x['spikes'] > 0 for x in f]):.0f}",
+                 f"{100 * np.mean([x['spikes_by_phase']['return_legs'] > 0 for x in f]):.0f}",
                  ", ".join(joints[:3]) + (" ..." if len(joints) > 3 else "") or "-",
                  f"{statistics.median(ratio):.2f} / {max(ratio):.2f}",
                  f"{max(x['limit_excess_rad'] for x in f):.3f}", f"{max(x['skate_cm'] for x in f):.2f}",
-                 f"{100 * np.mean([x['flat'] for x in f]):.0f}", f"{100 * min(m for _, _, m in rows):.1f}",
+                 f"{100 * np.mean([x['flat'] for x in f]):.0f}", f"{100 * max(x['pelvis_drop_m'] for x in f):.1f}",
+                 f"{100 * min(m for _, _, m in rows):.1f}",
                  f"{100 * np.mean(head):.0f}" if head else "-",
                  f"{100 * statistics.median(blocks):.1f}" if blocks else "-",
                  f"{min(x['converged'] for x in f):.2f}", f"{c_s:.1f}", f"{ms:.1f}"]

@@ -50,9 +50,25 @@ def shortest_arc(a, b):
     return q / np.linalg.norm(q)
 
 
-def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4):
-    """Law-of-cosines bend at ``mid`` (about ``hinge`` if given), aim from ``root``, swivel to the
-    pole. Returns world rotations (root, mid) and where the end lands."""
+def smoothstep(x):
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def bend_normal(u, pole):
+    """The normal of the plane through ``u`` that bends a limb's middle joint toward ``pole``."""
+    n = np.cross(pole, u)
+    if n @ n <= 1e-12 * (u @ u) * (pole @ pole):
+        n = np.cross([1.0, 0, 0], u)
+        if n @ n < 1e-6 * (u @ u):
+            n = np.cross([0, 0, 1.0], u)
+    return unit(n)
+
+
+def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4, bend_pole=None):
+    """Law-of-cosines bend at ``mid`` (about ``hinge`` if given; a ball joint in its own plane,
+    turning to the plane toward ``bend_pole`` within 0.2 rad of straight), aim from ``root``,
+    swivel to the pole. Returns world rotations (root, mid) and where the end lands."""
     u, f = mid - root, end - mid
     a, b = np.linalg.norm(u), np.linalg.norm(f)
     to_t = target - root
@@ -61,12 +77,13 @@ def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4):
     want = np.pi - np.arccos(np.clip((a * a + b * b - d * d) / (2 * a * b), -1 + 1e-12, 1 - 1e-12))
     plane = np.cross(u, f)
     if hinge is None:
-        n = unit(plane) if plane @ plane > 1e-10 * (a * b) ** 2 else unit(np.cross(u, pole))
-        phi = want - cur
+        w = smoothstep(cur / 0.2)
+        n = unit(w * unit(plane) + (1.0 - w) * bend_normal(u, pole if bend_pole is None else bend_pole))
+        # the lower bone onto the direction at the wanted angle from the upper one, in that plane
+        q_mid = shortest_arc(f, np.cos(want) * unit(u) + np.sin(want) * np.cross(n, unit(u)))
     else:
         n = unit(hinge)
-        phi = want - (-cur if plane @ n < 0 else cur)
-    q_mid = qaxis(n, phi)
+        q_mid = qaxis(n, want - (-cur if plane @ n < 0 else cur))
     bent = mid + qrot(q_mid, f)
     aim = shortest_arc(bent - root, to_t)
     m = root + qrot(aim, u)
@@ -121,8 +138,16 @@ class NumpyBalance:
         for s in range(2):
             off = qrot(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
             h = xz + off[[0, 2]] - pr["feet_pos"][s, [0, 2]]
-            caps.append(pr["feet_pos"][s, 1] + np.sqrt(max(pr["leg_reach"][s] ** 2 - h @ h, 0.0) + 1e-12) - off[1])
+            # soft IK: past 99 % of the reach the distance asked for approaches the reach
+            # exponentially
+            L = pr["leg_reach"][s]
+            d = np.sqrt(h @ h + max(y + off[1] - pr["feet_pos"][s, 1], 0.0) ** 2 + 1e-12)
+            if d > 0.99 * L:
+                d = 0.99 * L + 0.01 * L * (1.0 - np.exp(-(d - 0.99 * L) / (0.01 * L)))
+            caps.append(pr["feet_pos"][s, 1] + np.sqrt(max(d * d - h @ h, 0.0) + 1e-12) - off[1])
         y = softmin([y, *caps], tau)
+        # never lower than 8 % of the stature (softness is 0.1 % of it) below the input's height
+        y = -softmin([-y, -(y0 - 80.0 * tau)], tau)
         x = np.array([xz[0], y, xz[1]])
         return x, pr["head_base"] + f * (x - p0[rig.pelvis])
 
@@ -148,7 +173,8 @@ class NumpyBalance:
         for s in range(2):
             th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
             hinge = None if self.hinge_sign[sh] is None else self.hinge_sign[sh] * qrot(q1[sh], self.hinge_axes[sh])
-            qr, qm, _ = two_bone(p1[th], p1[sh], p1[ft], pr["feet_pos"][s], qrot(q_root, pr["knee_poles"][s]), hinge)
+            qr, qm, _ = two_bone(p1[th], p1[sh], p1[ft], pr["feet_pos"][s], qrot(q_root, pr["knee_poles"][s]), hinge,
+                                 bend_pole=pr["knee_forward"][s])
             self._set(off, q1, sh, qm)
             self._set(off, q1, th, qr)
             shins.append(qmul(qr, qmul(qm, q1[self.parents[ft]])))
@@ -181,6 +207,7 @@ def problem_dict(prob) -> dict:
         "feet_rot": np.asarray(prob.feet_rot), "target_com": np.asarray(prob.target_com),
         "head_base": np.asarray(prob.head_base), "head_follow": np.asarray(prob.head_follow),
         "head_pole": np.asarray(prob.head_pole), "knee_poles": np.asarray(prob.knee_poles),
+        "knee_forward": np.asarray(prob.knee_forward),
         "leg_reach": np.asarray(prob.leg_reach), "trunk_reach": np.asarray(prob.trunk_reach),
         "softness": np.asarray(prob.softness),
     }

@@ -103,37 +103,45 @@ def _sole_heights(character, pose):
 
 
 def test_plant_feet_holds_lands_and_levels(default_character):
-    """A grounded foot is held exactly; a lifted one goes where the clip lands it in the
-    look-ahead (its sole touching y = 0); with no look-ahead it is levelled and dropped straight
-    down (its joint keeps x, z; its four sole points all at y = 0)."""
+    """Both feet go down flat (heel and toe at one height) on the clip's own floor (its lowest sole
+    point, measured here over every frame): a grounded foot where the clip has it, turned about
+    its lowest sole point so that point does not slide; a lifted one where the clip lands it in the
+    look-ahead; with no look-ahead a lifted one is levelled where it is and dropped."""
     character, motion = default_character
     params = RuleParams()
     ts = np.arange(motion.num_frames - 8) * motion.frame_time_s
     h = _sole_heights(character, sample(motion, jnp.asarray(ts)))  # (T, 2)
+    all_soles = np.asarray(ax.foot_contact_points(character, motion))
+    floor = all_soles[..., 1].min()
     free = params.free_foot_height_m
     # a time when one foot is well up and lands within the look-ahead
-    cand = [i for i in range(len(ts)) if h[i, 0] > free + 0.03 and (h[i:i + 6, 0] <= free).any() and h[i, 1] <= free]
+    cand = [i for i in range(len(ts)) if h[i, 0] > floor + free + 0.03 and (h[i:i + 6, 0] <= floor + free).any()
+            and h[i, 1] <= floor + free]
     assert cand, "the walk clip should have a swing phase of the left foot"
     t = float(ts[cand[0]])
     sup = S.plant_feet(character, motion, t, params)
-    clip = sample(motion, t)
-    q, p = ax.fk_transforms(character, clip)
     feet = list(character.rig.feet)
     assert np.asarray(sup.placed).tolist() == [True, False]
-    np.testing.assert_allclose(np.asarray(sup.positions_m[1]), np.asarray(p[feet[1]]), atol=1e-12)
-    np.testing.assert_allclose(np.asarray(sup.rotations[1]), np.asarray(q[feet[1]]), atol=1e-12)
-    pts = np.asarray(sup.contact_points(character))
-    assert abs(pts[0, :, 1].min()) < 1e-12
-    # it lands where the clip puts it: one of the look-ahead samples, dropped vertically
+    pts = np.asarray(sup.contact_points(character))  # (2, P, 3)
+    # flat, on the floor (the program samples the clip for it: within 5 mm of the true lowest)
+    assert np.ptp(pts[..., 1], axis=-1).max() < 1e-9
+    assert np.abs(pts[..., 1] - floor).max() < 0.005, pts[..., 1] - floor
+    # the held foot: its lowest sole point in the clip stays put on the ground plane (1 mm)
+    clip_pts = np.asarray(ax.foot_contact_points(character, sample(motion, t)))
+    low = clip_pts[1, np.argmin(clip_pts[1, :, 1])]
+    assert np.linalg.norm(pts[1, :, [0, 2]].T - low[[0, 2]], axis=-1).min() < 1e-3
+    # the landing foot: where the clip puts it in one of the look-ahead samples (levelling turns
+    # it about its lowest point, which moves its joint by under 3 cm)
     k_ts = t + np.asarray(params.plant_lookahead_s) * np.linspace(0, 1, S.PLANT_SAMPLES)
     pos = np.asarray(ax.fk(character, sample(motion, jnp.asarray(k_ts))))[:, feet[0]]
     d = np.linalg.norm(pos[:, [0, 2]] - np.asarray(sup.positions_m[0])[[0, 2]], axis=-1)
-    assert d.min() < 1e-12 and d.argmin() > 0
-    # no look-ahead: levelled and dropped
+    assert d.min() < 0.03 and d.argmin() > 0, d
+    # no look-ahead: levelled where it is and dropped
     sup0 = S.plant_feet(character, motion, t, eqx.tree_at(lambda r: r.plant_lookahead_s, params, jnp.asarray(0.0)))
     pts0 = np.asarray(sup0.contact_points(character))
-    np.testing.assert_allclose(pts0[0, :, 1], 0.0, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(sup0.positions_m[0])[[0, 2]], np.asarray(p[feet[0]])[[0, 2]], atol=1e-12)
+    assert np.abs(pts0[0, :, 1] - floor).max() < 0.005
+    p = np.asarray(ax.fk(character, sample(motion, t)))
+    assert np.linalg.norm(np.asarray(sup0.positions_m[0])[[0, 2]] - p[feet[0]][[0, 2]]) < 0.03
 
 
 def test_desired_com_braces_toward_the_threat(balanced):

@@ -91,8 +91,16 @@ def test_cmu_files_are_recognised(cmu):
     c = np.asarray(ax.com(character, motion.pose(0)))
     soles = np.asarray(ax.foot_contact_points(character, motion.pose(0)))
     assert 0.52 < (c[1] - soles[..., 1].min()) / character.body.stature_m < 0.62
-    # each sole flat on a horizontal plane in the reference frame (these T-poses float 4-10 cm up)
-    assert np.all(np.ptp(soles[..., 1], axis=-1) < 1e-9), "reference frame soles must be flat"
+    # each sole flat where the foot stands in the clip (frame 0 is a T-pose, whose feet are not
+    # posed as they stand): over the frames where a foot joint is within 2 cm of its lowest and
+    # slower than 0.25 m/s, heel and toe within 1.5 cm of one height (median)
+    soles = np.asarray(ax.foot_contact_points(character, motion))  # (T, 2, P, 3)
+    feet = np.asarray(ax.fk(character, motion))[:, list(character.rig.feet)]  # (T, 2, 3)
+    speed = np.linalg.norm(np.diff(feet, axis=0), axis=-1) * motion.fps
+    stands = (speed < 0.25) & (feet[:-1, :, 1] <= feet[:, :, 1].min(axis=0) + 0.02)
+    for s in range(2):
+        spread = np.ptp(soles[:-1, s, :, 1], axis=-1)[stands[:, s]]
+        assert len(spread) > 10 and np.median(spread) < 0.015, (name, s, len(spread), np.median(spread))
 
 
 def test_root_relative_position_channels_are_detected():

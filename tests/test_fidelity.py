@@ -63,3 +63,19 @@ def test_the_head_leaves_the_threats_line(judged):
     # its bound is 80 % until the turn and lean rules reach that rig's head as they do humanoid3d's
     bound = 0.9 if name == "humanoid3d walk" else 0.8
     assert np.mean(head) >= bound, (name, np.mean(head))
+
+
+def test_the_brace_stands_flat_and_the_return_does_not_crouch(judged):
+    """Through the hold both feet are flat on the clip's floor (heel and toe within 1.5 cm of it)
+    in at least 90 % of the responses, the any-rig issue's bound; and the pelvis never drops more
+    than 15 % of the stature below the clip's (a return that let a leg fall behind pulled it
+    down by 45-76 cm on these rigs)."""
+    name, rows = judged
+    flat = np.mean([f["flat"] for f, _ in rows])
+    assert flat >= 0.9, (name, flat)
+    drop = max(f["pelvis_drop_m"] for f, _ in rows)
+    if name == "humanoid3d walk":
+        stature = float(ax.load_default("walk")[0].body.stature_m)
+    else:
+        stature = float(ax.load_bvh(shared_path("bandai", "dataset-2_walk_normal_001.bvh"))[0].body.stature_m)
+    assert drop <= 0.15 * stature, (name, drop, stature)

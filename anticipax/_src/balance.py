@@ -58,6 +58,10 @@ DEFAULT_SOLVER = "gauss-newton"
 _LEG_REACH_MARGIN = 0.003  # of the leg's length: a planted leg never locks perfectly straight
 _SOFTNESS = 0.001  # of stature: how softly the pelvis height meets the legs' and spine's reach
 _HEIGHT_PASSES = 2  # height -> spine -> pelvis turn -> hips -> height
+#: of stature: how far a knee's swivel pole leans over the toes, so that a leg near straight (whose
+#: own bend direction is noise) swivels its knee over its toes; a bent knee keeps its own direction
+_KNEE_TOE_BIAS = 0.02
+_MAX_DROP = 0.08  # of stature: the most the legs' reach lowers the pelvis below the pose's height
 
 
 class BalanceResult(eqx.Module):
@@ -96,6 +100,7 @@ class _Problem(eqx.Module):
     head_follow: Float[Array, ""]
     head_pole: Float[Array, "3"]
     knee_poles: Float[Array, "2 3"]
+    knee_forward: Float[Array, "2 3"]
     leg_reach: Float[Array, "2"]
     trunk_reach: Float[Array, ""]
     softness: Float[Array, ""]
@@ -116,15 +121,14 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     q0, p0 = fk_transforms(character, pose)
     chest = rig.spine[-1]
     H = jnp.asarray(character.body.stature_m, q0.dtype)
-    # bend the spine and knees the way they already bend; a straight knee toward the toes (a
-    # small bias that only decides when the leg is straight)
+    # bend the spine and knees the way they already bend; a knee near straight over its toes
     head_pole = _perp(p0[chest], p0[rig.pelvis], p0[rig.head])
     local = jnp.asarray(character.body.foot_contacts_local_m, q0.dtype)
     toe_dir = quat.rotate(support.rotations, 0.5 * (local[:, 2] + local[:, 3]) - 0.5 * (local[:, 0] + local[:, 1]))
     knee_poles, reach = [], []
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
-        knee_poles.append(_perp(p0[sh], p0[th], p0[ft]) + 1e-3 * H * safe_normalize(toe_dir[s]))
+        knee_poles.append(_perp(p0[sh], p0[th], p0[ft]) + _KNEE_TOE_BIAS * H * safe_normalize(toe_dir[s]))
         L = jnp.linalg.norm(p0[sh] - p0[th]) + jnp.linalg.norm(p0[ft] - p0[sh])
         reach.append(L * (1.0 - _LEG_REACH_MARGIN))
     trunk = jnp.linalg.norm(p0[chest] - p0[rig.pelvis]) + jnp.linalg.norm(p0[rig.head] - p0[chest])
@@ -132,8 +136,20 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     hand_targets = jnp.zeros((2, 3), q0.dtype) if hand_targets is None else hand_targets
     hand_weights = jnp.zeros((2,), q0.dtype) if hand_weights is None else hand_weights
     return _Problem(pose, q0, p0, support.positions_m, support.rotations, target_com, head_base, head_follow,
-                    head_pole, jnp.stack(knee_poles), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
+                    head_pole, jnp.stack(knee_poles), safe_normalize(toe_dir), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
                     hand_targets, hand_weights, arms)
+
+
+_SOFT_REACH = 0.01  # of a leg's reach: where soft IK starts to hold the leg back from straight
+
+
+def _soft_reach(d, reach):
+    """Soft IK: the distance ``d`` a leg is asked to span, unchanged up to ``1 - _SOFT_REACH`` of
+    its ``reach`` and then approaching the reach exponentially (continuous slope), so the knee
+    angle changes at a bounded rate as the leg nears straight."""
+    start = (1.0 - _SOFT_REACH) * reach
+    band = _SOFT_REACH * reach
+    return jnp.where(d <= start, d, start + band * (1.0 - jnp.exp(-(jnp.maximum(d, start) - start) / band)))
 
 
 def _pelvis_position(character, prob: _Problem, xz, turn):
@@ -142,7 +158,8 @@ def _pelvis_position(character, prob: _Problem, xz, turn):
     The head target moves ``head_follow`` of the pelvis's displacement (1: the upper body keeps
     its place over the pelvis; 0: the head stays put in the world). The height is the input's,
     raised where the spine could not reach the head from it, and capped by the legs (each hip
-    within reach of its planted foot), which win; the min and max are soft (within
+    within reach of its planted foot), which win, down to ``_MAX_DROP`` of the stature below
+    the input's (a foot further out of reach is missed); the min and max are soft (within
     ``softness``). ``turn`` is the pelvis's world rotation change (it moves the hips).
     """
     rig = character.rig
@@ -161,10 +178,17 @@ def _pelvis_position(character, prob: _Problem, xz, turn):
     caps = []
     for s in range(2):
         off = quat.rotate(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
-        h = xz + off[jnp.asarray([0, 2])] - prob.feet_pos[s, jnp.asarray([0, 2])]
-        rise = jnp.sqrt(jax.nn.relu(prob.leg_reach[s] ** 2 - jnp.sum(h * h)) + 1e-12)
+        h2 = jnp.sum(jnp.square(xz + off[jnp.asarray([0, 2])] - prob.feet_pos[s, jnp.asarray([0, 2])]))
+        # the hip-to-ankle distance the height asks for, softened as it nears the leg's reach
+        # (soft IK: the knee straightens gradually instead of snapping to and from straight)
+        rise_in = jax.nn.relu(y + off[1] - prob.feet_pos[s, 1])
+        d = _soft_reach(jnp.sqrt(h2 + jnp.square(rise_in) + 1e-12), prob.leg_reach[s])
+        rise = jnp.sqrt(jax.nn.relu(d * d - h2) + 1e-12)
         caps.append(prob.feet_pos[s, 1] + rise - off[1])
     y = softmin([y, *caps], tau)
+    # the legs lower the pelvis to reach their feet, but never into a crouch: past a drop of
+    # _MAX_DROP of the stature a foot out of reach is missed (its leg points at it) instead
+    y = -softmin([-y, -(y0 - _MAX_DROP * prob.softness / _SOFTNESS)], tau)  # soft max
     x = jnp.stack([xz[0], y, xz[1]])
     return x, prob.head_base + f * (x - p0[rig.pelvis])
 
@@ -195,8 +219,10 @@ def _build(character, prob: _Problem, xz):
     offsets = quat.identity((character.num_joints,), q0.dtype)
     th, sh, ft = (tuple(c[k] for c in rig.leg_chains) for k in range(3))
     poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_poles)
-    leg = jax.vmap(two_bone_ik)(take_rows(p1, th), take_rows(p1, sh), take_rows(p1, ft), prob.feet_pos, poles,
-                                bend_axes(character, q1, sh))
+    # a knee near straight bends over its toes
+    leg = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6]))(
+        take_rows(p1, th), take_rows(p1, sh), take_rows(p1, ft), prob.feet_pos, poles, bend_axes(character, q1, sh),
+        prob.knee_forward)
     offsets = compose_world(offsets, character, q1, sh, leg.delta_mid)
     offsets = compose_world(offsets, character, q1, th, leg.delta_root)
     parent = tuple(character.skeleton.parents[f] for f in ft)  # the shins or joints below them

@@ -185,9 +185,12 @@ class Reference:
     """A pose the body is measured in (standing, flat feet): world rotations ``q (J, 4)``,
     joint positions ``p (J, 3)``, End Site positions ``e (E, 3)``, numpy float64."""
 
-    def __init__(self, skeleton, rotations=None, root_position=None, translations=None, up=None):
+    def __init__(self, skeleton, rotations=None, root_position=None, translations=None, up=None, sole_up_local=None):
         self.skeleton = skeleton
         self.up = up  # the world's up in this pose's frame, when known (else from the body)
+        # each foot's sole normal in its joint's frame, where known (from the clip's stance,
+        # :func:`stance_sole_normals`); else the soles are level in this pose
+        self.sole_up_local = None if sole_up_local is None else np.asarray(sole_up_local, np.float64)
         self.q, self.p, self.e = skeleton.world_np(rotations, root_position, translations)
 
     def to_local(self, j: int, world_vec: np.ndarray) -> np.ndarray:
@@ -220,20 +223,61 @@ class Reference:
         return pts[int(np.argmax(d))] if d.max() > 1e-9 else None
 
 
+_STANCE_SPEED_MPS = 0.25  # a foot joint slower than this, within _STANCE_RISE_M of its lowest, stands
+_STANCE_RISE_M = 0.02
+_STANCE_FRAMES = 240  # clip frames sampled for the stance
+
+
+def stance_sole_normals(skeleton, rig, rotations, root_positions, translations, frame_time_s):
+    """Each foot's sole normal ``(2, 3)`` in its joint's frame, from a clip (Y up) where the foot
+    stands: the mean of the world up seen from the foot joint over the frames in which the joint
+    is near its lowest and nearly still. None for a foot that never stands in the clip (then the
+    reference pose decides). Measured on up to ``_STANCE_FRAMES`` evenly spaced runs of two
+    consecutive frames."""
+    rot = np.asarray(rotations, np.float64)
+    T = rot.shape[0]
+    if T < 2:
+        return None
+    starts = np.unique(np.linspace(0, T - 2, min(_STANCE_FRAMES, T - 1)).astype(int))
+    feet = list(rig.feet)
+    q = np.zeros((len(starts), 2, 2, 4))
+    p = np.zeros((len(starts), 2, 2, 3))
+    for n, i in enumerate(starts):
+        for d in range(2):
+            qq, pp, _ = skeleton.world_np(rot[i + d], None if root_positions is None else root_positions[i + d],
+                                          None if translations is None else translations[i + d])
+            q[n, d], p[n, d] = qq[feet], pp[feet]
+    speed = np.linalg.norm(p[:, 1] - p[:, 0], axis=-1) / float(frame_time_s)  # (N, 2)
+    height = p[:, 0, :, 1]
+    stands = (speed < _STANCE_SPEED_MPS) & (height <= height.min(axis=0) + _STANCE_RISE_M)
+    out = np.zeros((2, 3))
+    for side in range(2):
+        if not stands[:, side].any():
+            return None
+        ups = [quat_to_matrix_np(q[n, 0, side]).T @ np.array([0.0, 1.0, 0.0]) for n in np.flatnonzero(stands[:, side])]
+        m = np.mean(ups, axis=0)
+        out[side] = m / np.linalg.norm(m)
+    return out
+
+
 def sole_geometry(ref: Reference, rig) -> tuple[np.ndarray, float, np.ndarray]:
     """Foot contact points ``(2, 4, 3)`` in foot frames, stature (m) and the vertex (world).
 
     Each sole is a rectangle at the height of the lowest of the foot's joints and End Sites: from
     the heel (below the ankle, a quarter of the ankle-to-toe length behind it) to the toe tip, as
     wide as Drillis-Contini's foot breadth/length ratio. A foot with nothing below its ankle gets
-    Drillis-Contini's ankle height.
+    Drillis-Contini's ankle height. The sole is level in ``ref``, or, where ``ref`` knows the
+    feet's sole normals (``sole_up_local``, from a clip's stance), square to each foot's own.
     """
     up, fwd, right = rest_frame(ref.p, rig, ref.up)
     pos = ref.p
     leg = np.linalg.norm(pos[rig.thighs[0]] - pos[rig.shins[0]]) + np.linalg.norm(pos[rig.shins[0]] - pos[rig.feet[0]])
+    # each sole's normal: the pose's up, or the foot's own from the clip's stance
+    ups = [up if ref.sole_up_local is None else ref.to_world(rig.feet[s], ref.sole_up_local[s]) for s in range(2)]
+    fwds = [(fwd - u * (fwd @ u)) / np.linalg.norm(fwd - u * (fwd @ u)) for u in ups]
     soles = []
     for side in range(2):
-        f = rig.feet[side]
+        f, up, fwd = rig.feet[side], ups[side], fwds[side]
         pts = np.vstack([pos[f][None], ref.descendant_points(f)])
         ankle_h = float(pos[f] @ up - (pts @ up).min())
         toe_len = float(max(((pts - pos[f]) @ fwd).max(), 0.0))
@@ -242,13 +286,17 @@ def sole_geometry(ref: Reference, rig) -> tuple[np.ndarray, float, np.ndarray]:
         if toe_len < 1e-3:
             toe_len = 0.75 * 0.152 * leg / (0.530 - ANKLE_HEIGHT_H)
         soles.append((float(pos[f] @ up) - ankle_h, ankle_h, toe_len))
-    contacts = []
+    contacts, lows, up_pose = [], [], rest_frame(ref.p, rig, ref.up)[0]
     for side in range(2):
         _, ankle_h, toe_len = soles[side]
+        up, fwd = ups[side], fwds[side]
         width = FOOT_BREADTH_OVER_LENGTH * 1.25 * toe_len
-        world = [-up * ankle_h + fwd * a + right * b for a in (-0.25 * toe_len, toe_len) for b in (-0.5 * width, 0.5 * width)]
+        across = np.cross(fwd, up)
+        world = [-up * ankle_h + fwd * a + across * b for a in (-0.25 * toe_len, toe_len) for b in (-0.5 * width, 0.5 * width)]
         contacts.append([ref.to_local(rig.feet[side], w) for w in world])
-    ground_h = min(s[0] for s in soles)
+        lows.append(min(float((pos[rig.feet[side]] + w) @ up_pose) for w in world))
+    up = up_pose
+    ground_h = min(lows)
     head_h = float(pos[rig.head] @ up)
     tops = [float(ref.e[k] @ up) for k, par in enumerate(ref.skeleton.end_site_parents) if par == rig.head]
     if tops:

@@ -72,7 +72,10 @@ def _programs():
 def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     """The measures of one response (not a batch) of ``character`` playing ``clip``: a dict of
     ``spikes`` (count outside the startle and the clip's own), ``spike_joints`` (their names),
-    ``peak_speed_ratio`` (the response's fastest joint over the clip's fastest, in the window),
+    ``spikes_by_phase`` (``approach``: from the appearance to the sustained pose, outside the
+    startle's frames; ``hold``; ``return``, and ``return_legs``: the return's in the thighs, shins
+    and feet), ``pelvis_drop_m`` (the largest drop of the pelvis below the clip's height in the
+    window), ``peak_speed_ratio`` (the response's fastest joint over the clip's fastest, in the window),
     ``limit_excess_rad`` (the final motion's largest excursion past the limits widened by the clip's
     own pose at that frame), ``skate_cm``, ``flat_fraction`` (of the hold's frames with both feet
     flat), ``flat`` (every hold frame flat), ``head_off_line_m`` (at contact, the response's
@@ -115,9 +118,23 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     off = lambda x: float(np.linalg.norm((x - c0) - d * ((x - c0) @ d)))
     blocking = np.asarray(m.block_weight) >= 0.5
     names = character.skeleton.names
+    # spikes by phase: the startle's own frames and the approach (to the sustained pose), the hold
+    # and the return; the return's in the legs apart (the steps back to the clip)
+    legs = np.zeros(s.shape[1], bool)
+    legs[[j for j in (*character.rig.thighs, *character.rig.shins, *character.rig.feet) if j >= 0]] = True
+    phase = lambda a, b: (t + dt > float(a)) & (t < float(b))
+    ret = phase(tl.release_s, tl.end_s)
+    by_phase = {"approach": int(s[phase(tl.appear_s, tl.sustain_s)].sum()),
+                "hold": int(s[phase(tl.sustain_s, tl.release_s)].sum()), "return": int(s[ret].sum()),
+                "return_legs": int(s[ret][:, legs].sum())}
+    # the pelvis below the clip's (its height only: the response may stand elsewhere on the ground)
+    pelvis = character.rig.pelvis
+    drop = np.asarray(fk_fn(character, clip))[i0:i0 + W, pelvis, 1] - np.asarray(fk_fn(character, response.motion))[
+        i0:i0 + W, pelvis, 1]
     # the final motion against the limits widened by the clip's own pose at each frame
     excess = float(np.max(np.asarray(excess_fn(character, response.motion.rotations, clip.rotations))[i0:i0 + W]))
     return {"active": active, "spikes": int(s.sum()), "spike_joints": sorted({names[j] for j in np.nonzero(s)[1]}),
+            "spikes_by_phase": by_phase, "pelvis_drop_m": float(drop.max()),
             "peak_speed_ratio": peak, "limit_excess_rad": excess,
             "skate_cm": float(m.foot_skate_cm), "flat_fraction": flat_fraction, "flat": flat_fraction >= 1.0,
             "head_off_line_m": off(p_r) - off(p_c),

@@ -14,7 +14,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
-from .maths import put_rows, safe_normalize, take_rows
+from .maths import put_rows, safe_normalize, smoothstep, take_rows
 
 __all__ = ["world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "identity_offsets",
            "parents_world", "compose_world", "bend_axes", "offset_pose"]
@@ -60,7 +60,33 @@ class TwoBoneResult(eqx.Module):
     end_world: Float[Array, "*b 3"]  # where the end effector lands
 
 
-def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4, swivel=True) -> TwoBoneResult:
+_STRAIGHT_RAD = 0.2  # a ball joint bent less than this bends toward its pole rather than in its own plane
+
+
+def _bend_plane(u, pole):
+    """The normal ``n`` of the plane through the upper bone ``u`` in which a limb bends so that its
+    middle joint points toward ``pole`` (the convention of ``cross(u, f)`` for a bent limb), or
+    about some axis perpendicular to ``u`` where ``pole`` is along it."""
+    n = jnp.cross(pole, u)
+    alt = jnp.cross(jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0], u.dtype), u.shape), u)
+    alt = jnp.where(jnp.sum(alt * alt, -1, keepdims=True) < 1e-6 * jnp.sum(u * u, -1, keepdims=True),
+                    jnp.cross(jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], u.dtype), u.shape), u), alt)
+    small = jnp.sum(n * n, -1, keepdims=True) <= 1e-12 * jnp.sum(u * u, -1, keepdims=True) * jnp.sum(pole * pole, -1,
+                                                                                                     keepdims=True)
+    return safe_normalize(jnp.where(small, alt, n))
+
+
+def _bend_to(u, f, n, bend):
+    """The shortest rotation of the lower bone ``f`` onto the direction at angle ``bend`` from
+    the upper bone ``u``, turned from it about ``n`` (perpendicular to ``u``): it keeps the
+    joint's twist, and is the rotation about ``n`` when ``n`` is the plane of ``u`` and ``f``."""
+    u_hat = safe_normalize(u)
+    want = jnp.cos(bend)[..., None] * u_hat + jnp.sin(bend)[..., None] * jnp.cross(n, u_hat)
+    return aim_rotation(f, want)
+
+
+def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4, swivel=True,
+                bend_pole=None) -> TwoBoneResult:
     """Analytic two-bone IK (shoulder-elbow-wrist, hip-knee-ankle) in world space.
 
     ``root, mid, end, target (..., 3)`` positions; ``pole (..., 3)`` the direction the middle joint
@@ -71,7 +97,10 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     by the law of cosines, the root aims the end at the target, then swivels about the root-target
     axis to put the middle joint toward ``pole``. With ``swivel=False`` it does not swivel: the
     limb moves by the smallest rotation that reaches (``pole`` is ignored), which changes a pose
-    least and stays continuous along a path of targets.
+    least and stays continuous along a path of targets. A ball joint bends in the plane it is
+    bent in; within ``_STRAIGHT_RAD`` of straight, where that plane is noise, the plane turns
+    smoothly to the one toward ``bend_pole`` (default ``pole``), so a limb passing through
+    straight does not flip its bend.
     """
     u = mid - root
     f = end - mid
@@ -92,9 +121,11 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     cos_int = (a * a + b * b - d * d) / jnp.maximum(2 * a * b, 1e-12)
     bend_des = jnp.pi - jnp.arccos(jnp.clip(cos_int, -edge, edge))
     n_plane = jnp.cross(u, f)
-    fallback = safe_normalize(jnp.cross(u, pole))
-    n_ball = jnp.where(jnp.sum(n_plane * n_plane, -1, keepdims=True) > 1e-10 * (a * b)[..., None] ** 2,
-                       safe_normalize(n_plane), fallback)
+    # a ball joint bends in its own plane; near straight that plane is noise, so the bend plane
+    # turns smoothly to the one through the pole (bend_pole) as the limb straightens
+    toward = _bend_plane(u, pole if bend_pole is None else bend_pole)
+    w_own = smoothstep(bend_cur / _STRAIGHT_RAD)[..., None]
+    n_ball = safe_normalize(w_own * safe_normalize(n_plane) + (1.0 - w_own) * toward)
     if hinge_axis is None:
         n, phi = n_ball, bend_des - bend_cur
     else:
@@ -106,7 +137,10 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
         bend_signed = jnp.where(s < 0, -bend_cur, bend_cur)
         n = jnp.where(is_hinge[..., None], n_hinge, n_ball)
         phi = bend_des - jnp.where(is_hinge, bend_signed, bend_cur)
-    delta_mid = quat.from_axis_angle(n, phi)
+    if hinge_axis is None:
+        delta_mid = _bend_to(u, f, n, bend_des)
+    else:
+        delta_mid = jnp.where(is_hinge[..., None], quat.from_axis_angle(n, phi), _bend_to(u, f, n, bend_des))
     end_bent = mid + quat.rotate(delta_mid, f)
     aim = aim_rotation(end_bent - root, to_t)
     mid_aimed = root + quat.rotate(aim, u)

@@ -17,7 +17,7 @@ from .threat import body_frame
 
 __all__ = ["Metrics", "measure", "touched_joints", "CONTACT_HEIGHT_M", "sole_contacts", "summary"]
 
-#: A foot whose lowest sole point is this close to the ground counts as touching it (foot skate).
+#: A sole point this close to the ground (the clip's floor) counts as touching it (foot skate).
 CONTACT_HEIGHT_M = 0.02
 
 
@@ -38,7 +38,7 @@ class Metrics(eqx.Module):
       ``planted_frames``: how many such frames.
     - ``foot_skate_cm``: largest horizontal move of a sole point (every contact point of either
       foot: heel and toe alike) between consecutive response frames in which it touches the ground
-      (within :data:`CONTACT_HEIGHT_M`), less the clip's own move of that point where it touches
+      (within :data:`CONTACT_HEIGHT_M` of the clip's floor, its lowest sole point in the window), less the clip's own move of that point where it touches
       the ground in the clip too (the clip's skate is its own).
     - ``block_error_m (2,)``: each hand's distance, in the frame nearest contact, from its
       intercept line: the threat's path (the line of its motion at contact), or for a two-handed
@@ -127,8 +127,11 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
     # foot skate: sliding on the ground the response adds (the clip's own, where its foot touches
     # the ground too, is the clip's)
     # the ground, per sole point (heel and toe alike: a foot that pivots on its heel slides its toe)
+    # the ground is the clip's own floor (its lowest sole point in the window), as in sole_contacts
+    floor = jnp.min(clip_soles[..., 1])
+
     def sliding(s):
-        height = s[..., 1]  # (W, 2, P)
+        height = s[..., 1] - floor  # (W, 2, P)
         touching = (height[1:] <= CONTACT_HEIGHT_M) & (height[:-1] <= CONTACT_HEIGHT_M)
         g = ground(s)  # (W, 2, P, 2)
         return touching, jnp.linalg.norm(g[1:] - g[:-1], axis=-1)

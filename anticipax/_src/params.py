@@ -67,8 +67,8 @@ class RuleParams(eqx.Module):
     brace_shift_m: Float[Array, ""] = eqx.field(default=0.03, converter=_as_float)
     head_follow: Float[Array, ""] = eqx.field(default=1.0, converter=_as_float)
     # timeline: the sustained pose is reached sustain_lead_s before contact and held hold_s past
-    # it, then the clip returns over return_s (each foot stepping back to the clip in turn, lifted
-    # step_height_m at mid-step); the startle is left out when it would come less than startle_min_gap_s
+    # it, then the clip returns over return_s (each foot following its clip foot's gait, lifted
+    # step_height_m while it steps); the startle is left out when it would come less than startle_min_gap_s
     # before the sustained pose
     sustain_lead_s: Float[Array, ""] = eqx.field(default=0.05, converter=_as_float)
     hold_s: Float[Array, ""] = eqx.field(default=0.15, converter=_as_float)

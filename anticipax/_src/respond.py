@@ -43,7 +43,7 @@ from .motion import Motion, Pose, halt
 from .params import RuleParams
 from .support import Support, desired_com, plant_feet
 from .threat import Threat
-from .timeline import (Timeline, Weights, blend_offsets, foot_paths, hand_paths, make_timeline, response_window_s,
+from .timeline import (Timeline, Weights, at_time, blend_offsets, foot_paths, hand_paths, make_timeline, response_window_s,
                        weights)
 
 __all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip",
@@ -286,15 +286,35 @@ class FeetPlan(eqx.Module):
     p_world: Float[Array, "W J 3"]
 
 
+_STANCE_SPEED_MPS = 0.3  # a clip foot moving this fast at the release is mostly swinging
+_STANCE_HEIGHT_M = 0.03  # and one this far above the lower foot
+
+
+def _resume_shift(win: ClipWindow, feet, planted_m, release_s):
+    """The ground shift ``(3,)`` of the clip for its return: each foot's offset from its planted
+    spot at the release, weighted by how much the clip's foot stands then (slow and low), so the
+    clip resumes with its standing foot where the character's stands, and its swinging foot goes on
+    to land. Smooth in the release time."""
+    dt = win.times_s[1] - win.times_s[0]
+    at = lambda t: at_time(win.times_s, take_rows(win.p_world, feet), t)  # (2, 3)
+    now = at(release_s)
+    speed = jnp.linalg.norm(ground(at(release_s + 0.5 * dt) - at(release_s - 0.5 * dt)), axis=-1) / dt
+    height = now[:, 1] - jnp.min(now[:, 1])
+    stands = jnp.exp(-jnp.square(speed / _STANCE_SPEED_MPS) - jnp.square(height / _STANCE_HEIGHT_M)) + 1e-3
+    offset = jnp.sum(stands[:, None] * (planted_m - now), axis=0) / jnp.sum(stands)
+    return offset * jnp.asarray([1.0, 0.0, 1.0], offset.dtype)
+
+
 def plan_feet(character, halted: Motion, win: ClipWindow, tl: Timeline, w: Weights, params: RuleParams) -> FeetPlan:
     """Both feet planted when the threat appears, and their paths through the response and the
     return; the clip underneath resumes from where they stand."""
     rig = character.rig
     planted = plant_feet(character, halted, tl.appear_s, params)
-    # the ground shift that puts the clip's feet at the end of the return over the planted ones
-    # (near zero for a clip in place, zero for a miss)
-    end_feet = take_rows(win.p_world[jnp.argmin(jnp.abs(win.times_s - tl.end_s))], rig.feet)
-    shift = jnp.mean(planted.positions_m - end_feet, axis=0) * jnp.asarray([1.0, 0.0, 1.0], end_feet.dtype)
+    # the ground shift that puts the clip's standing foot at the release on the planted one (both
+    # feet, their middle, where both stand or both swing): the clip resumes from where the
+    # character stands, its gait going on from there (near zero for a clip in place, zero for a
+    # miss)
+    shift = _resume_shift(win, rig.feet, planted.positions_m, tl.release_s)
     shift = jnp.where(tl.active, shift, 0.0)
     back = win.travel.root_position + shift[None]
     u = w.resume[:, None]
@@ -304,7 +324,7 @@ def plan_feet(character, halted: Motion, win: ClipWindow, tl: Timeline, w: Weigh
     q_c, p_c = win.q_world, win.p_world + (root - win.travel.root_position)[:, None, :]
     back_feet = take_rows(win.p_world, rig.feet) + shift[None, None]
     foot_rot, foot_pos = foot_paths(tl, win.times_s, planted, take_rows(q_c, rig.feet), take_rows(p_c, rig.feet),
-                                    params, back_feet)
+                                    params, back_feet, jnp.asarray(character.body.foot_contacts_local_m, back_feet.dtype))
     frames = Support(foot_pos, foot_rot, jnp.broadcast_to(planted.placed, foot_pos.shape[:-1]))
     return FeetPlan(planted, frames, shift, clip, q_c, p_c)
 
@@ -402,12 +422,13 @@ def measure_response(character, win: ClipWindow, feet: FeetPlan, final: Pose, so
     q_f, p_f = fk_transforms(character, final)
     c = com_at(character, q_f, p_f)
     soles = sole_points(character, take_rows(q_f, rig.feet), take_rows(p_f, rig.feet))  # (W, 2, P, 3)
-    low = jnp.min(soles[..., 1], axis=-1) <= params.free_foot_height_m
+    clip_soles = sole_points(character, take_rows(win.q_world, rig.feet), take_rows(win.p_world, rig.feet))
+    # near the clip's floor (its lowest sole point in the window)
+    low = jnp.min(soles[..., 1], axis=-1) - jnp.min(clip_soles[..., 1]) <= params.free_foot_height_m
     planted = w.engaged & (win.times_s >= tl.settle_s) & (win.times_s <= tl.release_s)
     polygon = support_from_soles(soles, low | planted[:, None])
     margin = -signed_distance_to_support(ground(c), polygon)
     margin = jnp.where(jnp.isfinite(margin), margin, -1.0)  # no foot on the ground: 1 m outside
-    clip_soles = sole_points(character, take_rows(win.q_world, rig.feet), take_rows(win.p_world, rig.feet))
     metrics = measure(character, feet.clip, final, win.times_s, tl, a, w, planted, margin, solved, soles, clip_soles,
                       (q_f, p_f), (feet.q_world, feet.p_world))
     return Measured(c, polygon, margin, planted, metrics)

@@ -237,7 +237,7 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     more the character recoils."*
 
     Amount ``recoil_max * tanh(recoil_gain * (size + recoil_mass_weight * mass))``: both hands move
-    that fraction of the way to the chest and a lifted foot (sole higher than
+    that fraction of the way to the chest and a lifted foot (sole higher than the other foot's by
     ``free_foot_height_m``) half that toward its hip, by two-bone IK; the neck flexes and the
     clavicles (where the rig has them) elevate by their angles times the amount.
     """
@@ -251,6 +251,7 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     offsets = _pull_arms(character, q, p, axes, offsets, amount)
     soles = foot_contact_points(character, pose)  # (2, P, 3)
     height = jnp.min(soles[..., 1], axis=-1)
+    height = height - jnp.min(height)  # above the lower foot (clips stand on floors of their own)
     free = smoothstep((height - params.free_foot_height_m) / 0.05)
     feet = take_rows(p, rig.feet)
     targets = feet + 0.5 * amount * (take_rows(p, rig.thighs) - feet)

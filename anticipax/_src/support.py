@@ -11,6 +11,7 @@ threat in order to brace for the impending impact."*
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
@@ -23,7 +24,7 @@ from .motion import Motion, Pose, sample
 from .params import RuleParams
 from .threat import ThreatFeatures
 
-__all__ = ["Support", "plant_feet", "desired_com", "ground_pose", "PLANT_SAMPLES"]
+__all__ = ["Support", "plant_feet", "clip_floor", "desired_com", "ground_pose", "PLANT_SAMPLES", "FLOOR_SAMPLES"]
 
 
 #: Number of clip samples in the foot-planting look-ahead (static).
@@ -54,15 +55,45 @@ def _sole_heights(character, q, p):
     return jnp.min(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
 
 
+#: Number of clip samples from which :func:`clip_floor` finds the clip's floor (static).
+FLOOR_SAMPLES = 64
+
+
+def clip_floor(character, motion: Motion):
+    """The clip's own floor: the lowest sole point over :data:`FLOOR_SAMPLES` poses evenly
+    spaced through it (some clips stand a few centimetres above or below ``y = 0``)."""
+    dtype = jnp.result_type(motion.rotations)
+    ts = (motion.num_frames - 1) * motion.frame_time_s * jnp.linspace(0.0, 1.0, FLOOR_SAMPLES, dtype=dtype)
+    q, p = fk_transforms(character, sample(motion, ts))
+    return jnp.min(_sole_heights(character, q, p))
+
+
+def _level(character, rot, pos, on_ground):
+    """Feet at world ``rot (2, 4)``, ``pos (2, 3)`` turned until their soles face up (heel and toe
+    at one height): a foot ``on_ground (2,)`` about its lowest sole point (it does not slide), one
+    in the air about its joint."""
+    local = jnp.asarray(character.body.foot_contacts_local_m, rot.dtype)  # (2, P, 3)
+    normal_local = jnp.cross(local[:, 2] - local[:, 0], local[:, 1] - local[:, 0])  # toe x width
+    normal = safe_normalize(quat.rotate(rot, normal_local))
+    normal = normal * jnp.sign(normal[:, 1:2] + 1e-12)
+    level = aim_rotation(normal, jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], rot.dtype), normal.shape))
+    sole = sole_points(character, rot, pos)  # (2, P, 3)
+    w = jax.nn.softmax(-sole[..., 1] / 0.005, axis=-1)  # the lowest point, smoothly
+    pivot = jnp.where(on_ground[:, None], jnp.sum(w[..., None] * sole, axis=-2), pos)
+    return quat.normalize(quat.multiply(level, rot)), pivot + quat.rotate(level, pos - pivot)
+
+
 @compiled
 def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None) -> Support:
-    """Plant both feet for a response at clip time ``t_s``.
+    """Plant both feet for a response at clip time ``t_s``, flat on the clip's floor
+    (:func:`clip_floor`): a braced stance bears weight on heel and toe.
 
-    A foot whose lowest sole point is within ``params.free_foot_height_m`` of the ground at
-    ``t_s`` is held where the clip has it. A lifted foot is put where it next lands within
-    ``params.plant_lookahead_s`` (the first of :data:`PLANT_SAMPLES` clip samples in which it is
-    that low), dropped onto the ground; if it does not land in that window, its lowest position in
-    the window is levelled (sole flat) and dropped vertically onto the ground.
+    A foot whose lowest sole point is within ``params.free_foot_height_m`` of the floor at
+    ``t_s`` stays where the clip has it, its heel (or toe) brought down. A lifted foot is put
+    where it next lands within ``params.plant_lookahead_s`` (the first of :data:`PLANT_SAMPLES`
+    clip samples in which it is that low), turned flat about its lowest sole point, or, if it does
+    not land in that window, at its lowest position in the window, turned flat about its joint;
+    either way put down on the floor.
 
     Arguments:
         character: the character.
@@ -76,30 +107,20 @@ def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None)
     params = RuleParams() if params is None else params
     dtype = jnp.result_type(motion.rotations)
     t = jnp.asarray(t_s, dtype)
+    floor = clip_floor(character, motion)
     ts = t + params.plant_lookahead_s * jnp.linspace(0.0, 1.0, PLANT_SAMPLES, dtype=dtype)
     q, p = fk_transforms(character, sample(motion, ts))  # (K, J, .)
-    height = _sole_heights(character, q, p)  # (K, 2)
+    height = _sole_heights(character, q, p) - floor  # (K, 2)
     low = height <= params.free_foot_height_m
     first = jnp.argmax(low, axis=0)  # (2,)
     lowest = jnp.argmin(height, axis=0)
     lands = jnp.any(low, axis=0)
     k = jnp.where(lands, first, lowest)
     feet = jnp.asarray(character.rig.feet)
-    pos = p[k, feet]  # (2, 3)
-    rot = q[k, feet]
-    up = jnp.asarray([0.0, 1.0, 0.0], dtype)
-    # level a foot that does not land: turn its sole normal onto +Y
-    local = jnp.asarray(character.body.foot_contacts_local_m, dtype)  # (2, P, 3)
-    normal_local = jnp.cross(local[:, 2] - local[:, 0], local[:, 1] - local[:, 0])  # toe x width
-    normal = safe_normalize(quat.rotate(rot, normal_local))
-    normal = normal * jnp.sign(normal[:, 1:2] + 1e-12)
-    level = aim_rotation(normal, jnp.broadcast_to(up, normal.shape))
-    rot = jnp.where(lands[:, None], rot, quat.normalize(quat.multiply(level, rot)))
+    rot, pos = _level(character, q[k, feet], p[k, feet], lands)
     held = lands & (k == 0)
-    sole = sole_points(character, rot, pos)
-    drop = jnp.where(held, 0.0, jnp.min(sole[..., 1], axis=-1))
-    pos = pos.at[:, 1].add(-drop)
-    return Support(pos, rot, ~held)
+    drop = jnp.min(sole_points(character, rot, pos)[..., 1], axis=-1) - floor
+    return Support(pos.at[:, 1].add(-drop), rot, ~held)
 
 
 def desired_com(character, support: Support, features: ThreatFeatures, params: RuleParams | None = None):

@@ -31,7 +31,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
 from .kinematics import ground
-from .maths import minimum_jerk
+from .maths import minimum_jerk, smoothstep
 from .params import RuleParams
 
 __all__ = ["response_window_s", "Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "hand_paths",
@@ -137,16 +137,100 @@ def hand_paths(w: Weights, clip_hands, startle_hands, sustained_hands):
     return base + w.sustained[..., None, None] * (jnp.broadcast_to(sustained_hands, base.shape) - base)
 
 
-def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, back_foot_pos=None):
+def at_time(t, values, t0):
+    """``values (W, ...)`` sampled at frame times ``t (W,)`` (uniform), linearly interpolated
+    at ``t0`` (held outside)."""
+    dt = jnp.maximum(t[1] - t[0], 1e-9) if t.shape[0] > 1 else jnp.ones((), t.dtype)
+    x = jnp.clip((t0 - t[0]) / dt, 0.0, t.shape[0] - 1.0)
+    i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, max(t.shape[0] - 2, 0))
+    f = (x - i.astype(x.dtype)).astype(values.dtype)
+    nxt = jnp.minimum(i + 1, t.shape[0] - 1)
+    return values[i] + f * (values[nxt] - values[i])
+
+
+def _smoothed(t, x, width_s):
+    """``x (W, ...)`` at frame times ``t (W,)`` blurred by a Gaussian of ``width_s`` (both ways in
+    time, each frame's weights summing to one)."""
+    W = t.shape[0]
+    if W < 2:
+        return x
+    d = (t[:, None] - t[None, :]) / width_s
+    k = jnp.exp(-0.5 * d * d)
+    return jnp.tensordot((k / jnp.sum(k, axis=1, keepdims=True)).astype(x.dtype), x, axes=1)
+
+
+def _gait_progress(t, release_s, end_s, back_foot_pos, slack_m):
+    """How far ``(W, 2)`` each foot's return has come at frame times ``t (W,)`` (0 at the release,
+    1 from the end of its clip foot's first swing after the release on, or of the return where
+    the clip foot never swings), at the clip's pace: the path its clip foot (``back_foot_pos (W,
+    2, 3)``) has travelled on the ground in that swing, over the swing's whole path, with
+    ``slack_m`` of it spread evenly over the return's time (so a clip foot that never moves still
+    gets back). A foot's offset goes while its clip foot swings, at the clip's own gait phase, and
+    never while the clip's foot stands."""
+    g = ground(back_foot_pos)
+    step = jnp.linalg.norm(g[1:] - g[:-1], axis=-1)  # (W-1, 2)
+    a, b = t[:-1], t[1:]
+    overlap = jnp.clip((jnp.minimum(b, end_s) - jnp.maximum(a, release_s)) / jnp.maximum(b - a, 1e-9), 0.0, 1.0)
+    # the first swing: the clip foot moving, from the release until it has moved and stopped
+    moving = smoothstep((step / jnp.maximum(b - a, 1e-9)[:, None] - _SWING_FROM_MPS) / _SWING_FROM_MPS) \
+        * overlap[:, None]
+    has_moved = jax.lax.cummax(moving, axis=0)
+    landed = jnp.concatenate([jnp.zeros_like(moving[:1]), jax.lax.cummax(has_moved * (1.0 - moving), axis=0)[:-1]])
+    counts = step * overlap[:, None] * (1.0 - landed)
+    path = jnp.concatenate([jnp.zeros_like(step[:1]), jnp.cumsum(counts, axis=0)], axis=0)
+    r = _ramp(t, release_s, end_s)[:, None]
+    return (path + slack_m * r) / (path[-1] + slack_m)[None]
+
+
+def _lagged(t, x, lag_s):
+    """``x (W, ...)`` at frame times ``t (W,)`` through a critically damped lag of ``lag_s``: a
+    causal filter (kernel ``n e^-n``, ``n`` in lags, summing to one) that keeps a monotone path
+    monotone and starts a path from rest with no jump in velocity."""
+    W = t.shape[0]
+    if W < 2:
+        return x
+    n = jnp.arange(W, dtype=t.dtype) * jnp.maximum(t[1] - t[0], 1e-9) / lag_s
+    kernel = n * jnp.exp(-n)
+    kernel = kernel / jnp.maximum(jnp.sum(kernel), 1e-12)
+    k = jnp.arange(W)[:, None] - jnp.arange(W)[None, :]
+    toeplitz = jnp.where(k >= 0, kernel[jnp.clip(k, 0, W - 1)], 0.0).astype(x.dtype)
+    return jnp.tensordot(toeplitz, x, axes=1)
+
+
+def _lift(leading, start, trailing, goal, height_m, rise_m, reach_m):
+    """How far ``(W, 2)`` to lift stepping feet: ``height_m``, smoothly from nothing while the
+    ``leading`` path (``(W, 2, 3)``, ahead of the foot) is within ``rise_m`` of the ``start`` and
+    while the ``trailing`` one (behind the foot) is within ``reach_m`` of the ``goal``, so a step
+    never scuffs: it rises before it moves and lands before it stops."""
+    d = lambda x, y: jnp.linalg.norm(ground(x) - ground(y), axis=-1)
+    return height_m * smoothstep(d(leading, start) / rise_m) * smoothstep(d(trailing, goal) / reach_m)
+
+
+_SWING_FROM_MPS = 0.4  # a clip foot moving faster than this (fully at twice) swings
+_GAIT_SLACK_M = 0.02  # of a foot's return path spread over time rather than over the clip's swing
+_GAIT_LAG_S = 0.06  # a step follows its clip foot this far behind (a few lags make a step)
+_CATCH_UP_LAGS = 4.0  # what the lag leaves is made up over this many lags before the end
+_STEP_RISE_M = 0.05  # a step is lifted step_height_m once a path ahead of it is this far from its start
+_STEP_REACH_M = 0.15  # and until a path behind it is this close to its end
+_LIFT_SMOOTH_S = 0.05  # a step's lift rises and falls over a few of these, whatever the frame rate
+
+
+def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, back_foot_pos=None, sole_local=None):
     """Where each foot is at times ``t (W,)``: ``(rotations (W, 2, 4), positions (W, 2, 3))``.
 
     ``support`` is the :class:`~anticipax.balance.Support` planted when the threat appears; the
     clip's feet at the same times are ``clip_foot_rot (W, 2, 4)``, ``clip_foot_pos (W, 2, 3)``,
     and ``back_foot_pos`` (default the same) where the feet return to (the clip as it resumes).
-    A foot held where the clip has it stays from the appearance on; a foot that was in the air
-    goes down to its landing spot over ``plant_lookahead_s``. Both stay until release; then each
-    foot steps back to the clip in turn (the one with further to go first, each in half of the
-    return), lifted ``step_height_m`` at mid-step so it never slides on the ground.
+    A foot held where the clip has it stays on its spot from the appearance on and settles flat
+    onto it over ``plant_lookahead_s``; a foot that was in the air goes down to its landing spot
+    over the same time. Both stay until release. Then each
+    foot follows its clip foot, offset by where it stood from it at the release, and the offset
+    goes as the clip's foot travels (:func:`_gait_progress`): the feet step when and as the clip
+    steps them, lifted by the clip, and a foot never slides while the clip's foot stands. A foot
+    whose clip foot stands through the return steps over to it in time, lifted up to
+    ``step_height_m`` at mid-step. With ``sole_local (2, P, 3)`` (the feet's sole points in their
+    joints' frames), a stepping foot that turns is raised so no sole point goes below its flat
+    sole's height.
     """
     dtype = clip_foot_pos.dtype
     t1 = jnp.asarray(t, dtype)
@@ -154,33 +238,55 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     placed = jnp.broadcast_to(support.placed, t.shape)
     # a lifted foot gets over its spot first (in half the time), kept clear of the ground until it
     # is, and then goes down, so it does not slide in on the ground
-    held = jnp.where(t >= tl.appear_s, 1.0, 0.0)
-    land_h = jnp.where(placed, _ramp(t, tl.appear_s, tl.appear_s + 0.5 * params.plant_lookahead_s), held)
-    land_v = jnp.where(placed, _ramp(t, tl.appear_s, tl.appear_s + params.plant_lookahead_s), held)
-    # return: order the feet by how far they have to go to reach the clip at the end
-    # (the clip's feet at the end are read from the frames nearest it)
-    back_pos = clip_foot_pos if back_foot_pos is None else back_foot_pos
-    k_end = jnp.argmin(jnp.abs(t1 - tl.end_s))
-    end_pos = back_pos[k_end]
-    dist = jnp.linalg.norm(ground(end_pos) - ground(support.positions_m), axis=-1)  # (2,)
-    first = jnp.where(dist[0] >= dist[1], jnp.asarray([0.0, 1.0], dtype), jnp.asarray([1.0, 0.0], dtype))
-    half = 0.5 * (tl.end_s - tl.release_s)
-    t0 = jnp.broadcast_to(tl.release_s + first * half, t.shape)
-    u = jnp.clip((t - t0) / jnp.maximum(half, 1e-9), 0.0, 1.0)  # (..., 2)
-    # a step lifts the foot first and puts it down last: it travels in the middle 70 %
-    back = minimum_jerk((u - 0.15) / 0.7)
-    lift = params.step_height_m * 4.0 * u * (1.0 - u)
-    returning = t >= tl.release_s
-    to_spot = jnp.where(returning, 1.0 - back, land_h)  # weight of the planted spot
-    to_spot_v = jnp.where(returning, 1.0 - back, land_v)
+    # a held foot stays on its spot from the appearance (it does not slide) and settles flat
+    # onto it over the look-ahead
+    land_h = jnp.where(placed, _ramp(t, tl.appear_s, tl.appear_s + 0.5 * params.plant_lookahead_s),
+                       jnp.where(t >= tl.appear_s, 1.0, 0.0))
+    land_v = _ramp(t, tl.appear_s, tl.appear_s + params.plant_lookahead_s)
     planted_pos = jnp.broadcast_to(support.positions_m, clip_foot_pos.shape)
     planted_rot = jnp.broadcast_to(support.rotations, clip_foot_rot.shape)
-    weight = jnp.stack([to_spot, to_spot_v, to_spot], axis=-1)
-    other = jnp.where(returning[..., None], back_pos, clip_foot_pos)
-    pos = other + weight * (planted_pos - other)
+    weight = jnp.stack([land_h, land_v, land_h], axis=-1)
+    pos = clip_foot_pos + weight * (planted_pos - clip_foot_pos)
     clear = jnp.maximum(_LANDING_CLEARANCE_M * (1.0 - land_h) - (pos[..., 1] - planted_pos[..., 1]), 0.0)
-    pos = pos.at[..., 1].add(jnp.where(returning, lift, clear))
-    rot = quat.slerp(clip_foot_rot, planted_rot, to_spot_v)
+    pos = pos.at[..., 1].add(jnp.where(placed & (t > tl.appear_s), clear, 0.0))
+    rot = quat.slerp(clip_foot_rot, planted_rot, land_v)
+    # the return: each foot follows its clip foot from where it stands at the release
+    back_pos = clip_foot_pos if back_foot_pos is None else back_foot_pos
+    offset = support.positions_m - at_time(t1, back_pos, tl.release_s)  # (2, 3)
+    progress = _gait_progress(t1, tl.release_s, tl.end_s, back_pos, _GAIT_SLACK_M)
+    left = 1.0 - progress
+    ret = jnp.where((t1 >= tl.release_s)[:, None, None], back_pos + left[..., None] * offset[None], planted_pos)
+    # a step takes a few lags, even from a clip foot in mid-stride at the release, and starts from
+    # rest; what the lag leaves is made up before the end
+    lagged = _lagged(t1, ret, _GAIT_LAG_S)
+    catch_up = _ramp(t1, tl.end_s - _CATCH_UP_LAGS * _GAIT_LAG_S, tl.end_s)[:, None]
+    # lifted over where it stood while it steps: from when a path leading its own leaves its spot
+    # (the foot rises before it moves) to when one lagging its own arrives (it lands, then
+    # stops); that one catches up too, so a foot still making up its lag is still lifted
+    ahead, behind = _lagged(t1, ret, 0.5 * _GAIT_LAG_S), _lagged(t1, lagged, _GAIT_LAG_S)
+    behind = behind + catch_up[..., None] * (ret - behind)
+    lift = _lift(ahead, planted_pos, behind, back_pos, params.step_height_m, _STEP_RISE_M, _STEP_REACH_M)
+    lifted = planted_pos[..., 1] + _smoothed(t1, lift, _LIFT_SMOOTH_S)
+    ret = lagged + catch_up[..., None] * (ret - lagged)
+    # and at least as far up as its clip foot has risen since the release (the clip's own lift,
+    # giving way over the catch-up); all of it goes in the last moments, so the return ends on
+    # the clip's foot
+    risen = planted_pos[..., 1] + (1.0 - catch_up) * (back_pos[..., 1] - at_time(t1, back_pos, tl.release_s)[None, :, 1])
+    late = _ramp(t1, tl.end_s - 2.0 * _LIFT_SMOOTH_S, tl.end_s)[:, None]
+    under = jax.nn.relu(jnp.maximum(lifted, risen) - ret[..., 1])
+    ret = ret.at[..., 1].add((1.0 - late) * under)
+    returning = t >= tl.release_s
+    pos = jnp.where(returning[..., None], ret, pos)
+    rot = jnp.where(returning[..., None], quat.slerp(clip_foot_rot, planted_rot, left), rot)
+    if sole_local is not None:
+        # a foot turned from flat (toe down as it lands or steps off) is raised so that no sole
+        # point goes lower than its flat sole would at the same height; the return still ends on
+        # the clip's foot
+        below = lambda r: jnp.min(quat.rotate(r[..., None, :], jnp.broadcast_to(sole_local, r.shape[:-2] + sole_local.shape))[
+            ..., 1], axis=-1)  # (..., 2)
+        raise_m = jax.nn.relu(below(planted_rot[:1]) - below(rot))
+        keep = jnp.where(returning, 1.0 - late, jnp.where(t >= tl.appear_s, 1.0, 0.0))
+        pos = pos.at[..., 1].add(keep * raise_m)
     return rot, pos
 
 

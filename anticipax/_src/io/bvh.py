@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import quaternion as quat
-from ..body import Reference
+from ..body import Reference, stance_sole_normals
 from .archive import write_text
 from ..character import Character, make_character
 from ..rig import RigError, detect_rig
@@ -512,11 +512,15 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
         q = _up_to_y_quat(up_arg)
         root = root @ quat.quat_to_matrix_np(q).T
         rot[:, 0] = quat.multiply_np(np.broadcast_to(q, rot[:, 0].shape), rot[:, 0])
+    # the soles square to the feet as they stand in the clip (a reference frame can catch a foot
+    # at toe-off)
+    soles = stance_sole_normals(skel, rig_, rot, root, trans, float(data.frame_time)) if T >= 2 else None
     if reference_frame == "rest" or T == 0:
-        reference = Reference(skel)
+        reference = Reference(skel, sole_up_local=soles)
     else:
         i = int(reference_frame)
-        reference = Reference(skel, rot[i], root[i], None if trans is None else trans[i], up=np.array([0.0, 1.0, 0.0]))
+        reference = Reference(skel, rot[i], root[i], None if trans is None else trans[i], up=np.array([0.0, 1.0, 0.0]),
+                              sole_up_local=soles)
     name = os.path.splitext(os.path.basename(path))[0]
     try:
         character = make_character(skel, rig=rig_, body_mass_kg=body_mass_kg, name=name, file_scale_m=scale,
