@@ -20,7 +20,7 @@ def test_an_archive_from_before_the_move_loads_into_todays_classes(tmp_path):
     """``tests/data/response-0.1.0.npz`` was written by anticipax 0.1 (commit 4fa51ed): a response
     of the humanoid3d walk to a ball at the head, with its character and clip. It loads, its
     classes are today's, and its character and clip respond again to the same threat with the
-    same key poses (the rules are unchanged: 1e-5 rad in float32)."""
+    same key poses (1e-5 in float32, but for the lifted leg's recoil, which has changed)."""
     with np.load(OLD, allow_pickle=False) as z:
         tree = str(z["__tree__"])
     assert '"anticipax.rules:RuleParams"' in tree and '"anticipax.respond:Response"' in tree  # the old paths
@@ -35,7 +35,9 @@ def test_an_archive_from_before_the_move_loads_into_todays_classes(tmp_path):
     character, clip, threat = f64(character), f64(clip), f64(r.threat)
     a = ax.anticipate(character, ax.halt(clip, threat.appear_time_s, ax.RuleParams().plant_lookahead_s), threat)
     d = np.abs(np.abs(np.sum(np.asarray(a.sustained.rotations) * np.asarray(r.anticipation.sustained.rotations), -1)) - 1)
-    assert d.max() < 1e-5, d.max()
+    # since the recoil measures a lifted foot from the lower foot (c2941e8), not from y = 0, the
+    # lifted leg's recoil differs by about 1e-3 (two joints); everything else is as written
+    assert np.sort(d)[-3] < 1e-5 and d.max() < 2e-3, np.sort(d)[-3:]
     # written again, it names its classes by their stable names
     path = tmp_path / "again.npz"
     r.save(path, character, clip)

@@ -17,6 +17,12 @@ def safe_normalize(v, eps=1e-9):
     return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def smooth_norm(v, eps=1e-6):
+    """``|v|`` over the last axis, as ``sqrt(|v|^2 + eps^2)``: differentiable where ``v`` is zero
+    (a still foot, a padded frame), where the plain norm's gradient is NaN."""
+    return jnp.sqrt(jnp.sum(v * v, axis=-1) + eps * eps)
+
+
 def take_rows(x, index):
     """``x[..., index, :]`` for a static tuple of row indices, as stacked slices (XLA fuses those;
     a gather with a constant index array it does not, and on the CPU it is slow)."""

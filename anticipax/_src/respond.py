@@ -35,7 +35,7 @@ from .character import strip_metadata
 from .ik import apply_offsets
 from .io.archive import load_tree, save_tree
 from .limits import enforce_limits, limit_excess
-from .maths import smoothstep, take_rows
+from .maths import smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
 from .metrics import Metrics, measure
@@ -298,7 +298,7 @@ def _resume_shift(win: ClipWindow, feet, planted_m, release_s):
     dt = win.times_s[1] - win.times_s[0]
     at = lambda t: at_time(win.times_s, take_rows(win.p_world, feet), t)  # (2, 3)
     now = at(release_s)
-    speed = jnp.linalg.norm(ground(at(release_s + 0.5 * dt) - at(release_s - 0.5 * dt)), axis=-1) / dt
+    speed = smooth_norm(ground(at(release_s + 0.5 * dt) - at(release_s - 0.5 * dt))) / dt
     height = now[:, 1] - jnp.min(now[:, 1])
     stands = jnp.exp(-jnp.square(speed / _STANCE_SPEED_MPS) - jnp.square(height / _STANCE_HEIGHT_M)) + 1e-3
     offset = jnp.sum(stands[:, None] * (planted_m - now), axis=0) / jnp.sum(stands)

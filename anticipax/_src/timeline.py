@@ -31,7 +31,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
 from .kinematics import ground
-from .maths import minimum_jerk, smoothstep
+from .maths import minimum_jerk, smooth_norm, smoothstep
 from .params import RuleParams
 
 __all__ = ["response_window_s", "Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "hand_paths",
@@ -168,7 +168,7 @@ def _gait_progress(t, release_s, end_s, back_foot_pos, slack_m):
     gets back). A foot's offset goes while its clip foot swings, at the clip's own gait phase, and
     never while the clip's foot stands."""
     g = ground(back_foot_pos)
-    step = jnp.linalg.norm(g[1:] - g[:-1], axis=-1)  # (W-1, 2)
+    step = smooth_norm(g[1:] - g[:-1])  # (W-1, 2)
     a, b = t[:-1], t[1:]
     overlap = jnp.clip((jnp.minimum(b, end_s) - jnp.maximum(a, release_s)) / jnp.maximum(b - a, 1e-9), 0.0, 1.0)
     # the first swing: the clip foot moving, from the release until it has moved and stopped
@@ -202,7 +202,7 @@ def _lift(leading, start, trailing, goal, height_m, rise_m, reach_m):
     ``leading`` path (``(W, 2, 3)``, ahead of the foot) is within ``rise_m`` of the ``start`` and
     while the ``trailing`` one (behind the foot) is within ``reach_m`` of the ``goal``, so a step
     never scuffs: it rises before it moves and lands before it stops."""
-    d = lambda x, y: jnp.linalg.norm(ground(x) - ground(y), axis=-1)
+    d = lambda x, y: smooth_norm(ground(x) - ground(y))
     return height_m * smoothstep(d(leading, start) / rise_m) * smoothstep(d(trailing, goal) / reach_m)
 
 
