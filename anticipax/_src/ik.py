@@ -126,21 +126,15 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     toward = _bend_plane(u, pole if bend_pole is None else bend_pole)
     w_own = smoothstep(bend_cur / _STRAIGHT_RAD)[..., None]
     n_ball = safe_normalize(w_own * safe_normalize(n_plane) + (1.0 - w_own) * toward)
-    if hinge_axis is None:
-        n, phi = n_ball, bend_des - bend_cur
-    else:
+    delta_mid = _bend_to(u, f, n_ball, bend_des)
+    if hinge_axis is not None:
         # a zero axis marks a ball joint, so limbs of both kinds share one batched call
         n_hinge = safe_normalize(hinge_axis)
         is_hinge = jnp.sum(hinge_axis * hinge_axis, -1) > 0
         # with a hinge the bend is signed: positive rotation about the axis bends
         s = jnp.sign(jnp.sum(n_plane * n_hinge, -1))
         bend_signed = jnp.where(s < 0, -bend_cur, bend_cur)
-        n = jnp.where(is_hinge[..., None], n_hinge, n_ball)
-        phi = bend_des - jnp.where(is_hinge, bend_signed, bend_cur)
-    if hinge_axis is None:
-        delta_mid = _bend_to(u, f, n, bend_des)
-    else:
-        delta_mid = jnp.where(is_hinge[..., None], quat.from_axis_angle(n, phi), _bend_to(u, f, n, bend_des))
+        delta_mid = jnp.where(is_hinge[..., None], quat.from_axis_angle(n_hinge, bend_des - bend_signed), delta_mid)
     end_bent = mid + quat.rotate(delta_mid, f)
     aim = aim_rotation(end_bent - root, to_t)
     mid_aimed = root + quat.rotate(aim, u)

@@ -290,12 +290,11 @@ _STANCE_SPEED_MPS = 0.3  # a clip foot moving this fast at the release is mostly
 _STANCE_HEIGHT_M = 0.03  # and one this far above the lower foot
 
 
-def _resume_shift(win: ClipWindow, feet, planted_m, release_s):
+def _resume_shift(win: ClipWindow, feet, planted_m, release_s, dt):
     """The ground shift ``(3,)`` of the clip for its return: each foot's offset from its planted
     spot at the release, weighted by how much the clip's foot stands then (slow and low), so the
     clip resumes with its standing foot where the character's stands, and its swinging foot goes on
-    to land. Smooth in the release time."""
-    dt = win.times_s[1] - win.times_s[0]
+    to land. Smooth in the release time; ``dt`` is the clip's frame time."""
     at = lambda t: at_time(win.times_s, take_rows(win.p_world, feet), t)  # (2, 3)
     now = at(release_s)
     speed = smooth_norm(ground(at(release_s + 0.5 * dt) - at(release_s - 0.5 * dt))) / dt
@@ -314,7 +313,7 @@ def plan_feet(character, halted: Motion, win: ClipWindow, tl: Timeline, w: Weigh
     # feet, their middle, where both stand or both swing): the clip resumes from where the
     # character stands, its gait going on from there (near zero for a clip in place, zero for a
     # miss)
-    shift = _resume_shift(win, rig.feet, planted.positions_m, tl.release_s)
+    shift = _resume_shift(win, rig.feet, planted.positions_m, tl.release_s, halted.frame_time_s)
     shift = jnp.where(tl.active, shift, 0.0)
     back = win.travel.root_position + shift[None]
     u = w.resume[:, None]

@@ -252,7 +252,8 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     rot = quat.slerp(clip_foot_rot, planted_rot, land_v)
     # the return: each foot follows its clip foot from where it stands at the release
     back_pos = clip_foot_pos if back_foot_pos is None else back_foot_pos
-    offset = support.positions_m - at_time(t1, back_pos, tl.release_s)  # (2, 3)
+    at_release = at_time(t1, back_pos, tl.release_s)  # (2, 3): the clip's feet at the release
+    offset = support.positions_m - at_release
     progress = _gait_progress(t1, tl.release_s, tl.end_s, back_pos, _GAIT_SLACK_M)
     left = 1.0 - progress
     ret = jnp.where((t1 >= tl.release_s)[:, None, None], back_pos + left[..., None] * offset[None], planted_pos)
@@ -271,7 +272,7 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     # and at least as far up as its clip foot has risen since the release (the clip's own lift,
     # giving way over the catch-up); all of it goes in the last moments, so the return ends on
     # the clip's foot
-    risen = planted_pos[..., 1] + (1.0 - catch_up) * (back_pos[..., 1] - at_time(t1, back_pos, tl.release_s)[None, :, 1])
+    risen = planted_pos[..., 1] + (1.0 - catch_up) * (back_pos[..., 1] - at_release[None, :, 1])
     late = _ramp(t1, tl.end_s - 2.0 * _LIFT_SMOOTH_S, tl.end_s)[:, None]
     under = jax.nn.relu(jnp.maximum(lifted, risen) - ret[..., 1])
     ret = ret.at[..., 1].add((1.0 - late) * under)
