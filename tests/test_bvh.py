@@ -176,7 +176,7 @@ def _humanoid_hierarchy(pos_below_root=False, orders=None, sep="\t", comment=Fal
     return joints
 
 
-def _write_hierarchy(joints, orders, pos_joints=(), sep="\t", eol="\n", comment=False):
+def _write_hierarchy(joints, orders, pos_joints=(), sep="\t", eol="\n", comment=False, root_pos=True):
     kids = {i: [k for k, j in enumerate(joints) if j[1] == i] for i in range(len(joints))}
     lines = ["HIERARCHY"]
     counts = []
@@ -188,7 +188,7 @@ def _write_hierarchy(joints, orders, pos_joints=(), sep="\t", eol="\n", comment=
         lines.append(f"{ind}{{")
         lines.append(f"{ind}{sep}OFFSET {off[0]:.4f} {off[1]:.4f} {off[2]:.4f}")
         ch = []
-        if parent < 0 or i in pos_joints:
+        if (parent < 0 and root_pos) or i in pos_joints:
             ch += ["Xposition", "Yposition", "Zposition"]
         ch += [f"{a}rotation" for a in orders[i]]
         counts.append(len(ch))
@@ -222,6 +222,51 @@ def test_dialects_tabs_crlf_comments_position_channels(tmp_path, rng):
     out = tmp_path / "out.bvh"
     ax.save_bvh(out, character, motion, precision=5)
     np.testing.assert_allclose(read_bvh_data(out).values, vals, atol=1.0001e-5)
+
+
+def test_reduced_channels_are_extended_with_a_warning_or_dropped_as_told(tmp_path, rng):
+    """A rig with no root position channels and one-channel knees and elbows: a motion that moves
+    the root and turns those joints about other axes is written with the channels it needs (read
+    back within 0.1 mm), with a warning naming each joint; ``"drop"`` keeps the rig's channels and
+    says so; ``"error"`` refuses; a motion the channels can carry is written as the rig is."""
+    import warnings
+
+    joints = _humanoid_hierarchy()
+    hinges = (7, 11, 14, 18)  # forearms and shins
+    orders = ["X" if i in hinges else "ZXY" for i in range(len(joints))]
+    lines, C = _write_hierarchy(joints, orders, root_pos=False)
+    T = 5
+    vals = rng.uniform(-30, 30, (T, C))
+    p = tmp_path / "reduced.bvh"
+    p.write_text("\n".join(lines + ["MOTION", f"Frames: {T}", "Frame Time: 0.033333"] +
+                           [" ".join(f"{v:.5f}" for v in row) for row in vals]) + "\n")
+    character, clip = ax.load_bvh(p, scale=0.01, up="y")
+    assert [len(c) for c in character.skeleton.channels] == [3 if i not in hinges else 1 for i in range(len(joints))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # what the channels carry is written without a word
+        ax.save_bvh(tmp_path / "same.bvh", character, clip)
+    assert read_bvh_data(tmp_path / "same.bvh").channels == read_bvh_data(p).channels
+    turn = ax.quaternion.from_rotvec(np.asarray(rng.uniform(-0.6, 0.6, (T, len(joints), 3))))
+    rot = ax.quaternion.multiply(np.asarray(clip.rotations), turn)
+    moved = ax.Motion(np.asarray(clip.root_positions) + np.array([0.3, 0.0, -0.2]), rot, clip.frame_time_s)
+    out = tmp_path / "moved.bvh"
+    with pytest.warns(ax.io.ChannelLossWarning) as record:
+        ax.save_bvh(out, character, moved)
+    text = str(record[0].message)
+    for name in ("Hips needs Xposition Yposition Zposition", "LeftForeArm needs", "RightLeg needs"):
+        assert name in text, text
+    assert "wrote the extra channels" in text
+    c2, m2 = ax.load_bvh(out, scale=0.01, up="y")
+    assert [len(c) for c in c2.skeleton.channels] == [6] + [3] * (len(joints) - 1)
+    np.testing.assert_allclose(np.asarray(ax.fk(c2, m2)), np.asarray(ax.fk(character, moved)), atol=1e-4)
+    with pytest.warns(ax.io.ChannelLossWarning, match="dropped what they cannot carry"):
+        ax.save_bvh(tmp_path / "dropped.bvh", character, moved, reduced_channels="drop")
+    assert read_bvh_data(tmp_path / "dropped.bvh").channels == read_bvh_data(p).channels
+    with pytest.raises(ValueError, match="cannot carry this motion: Hips needs"):
+        ax.save_bvh(tmp_path / "refused.bvh", character, moved, reduced_channels="error")
+    assert not (tmp_path / "refused.bvh").exists()
+    with pytest.raises(ValueError, match="reduced_channels must be one of"):
+        ax.save_bvh(tmp_path / "refused.bvh", character, moved, reduced_channels="keep")
 
 
 @st.composite

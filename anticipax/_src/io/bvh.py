@@ -36,7 +36,8 @@ from ..rig import RigError, detect_rig
 from ..motion import Motion
 from ..skeleton import POSITION_CHANNELS, ROTATION_CHANNELS, make_skeleton
 
-__all__ = ["read_rig_mapping", "BVHError", "BVHData", "read_bvh_data", "load_bvh", "save_bvh", "bvh_text"]
+__all__ = ["read_rig_mapping", "BVHError", "BVHData", "read_bvh_data", "load_bvh", "save_bvh", "bvh_text",
+           "ChannelLossWarning"]
 
 KNOWN_CHANNELS = POSITION_CHANNELS + ROTATION_CHANNELS
 
@@ -540,8 +541,75 @@ def _fmt(v: float, precision: int) -> str:
     return "0." + "0" * precision if s.lstrip("-").strip("0.") == "" else s
 
 
+#: What the rig's channels may lose of a motion before :func:`bvh_text` calls it a loss: radians
+#: of joint rotation, and metres of joint position.
+CHANNEL_LOSS_RAD = 1e-4
+CHANNEL_LOSS_M = 1e-5
+REDUCED_CHANNELS = ("extend", "drop", "error")
+
+
+class ChannelLossWarning(UserWarning):
+    """The rig's channels could not carry a motion as it was: says what was added, or dropped."""
+
+
+def _channel_needs(chans, t, offset, rot, scale):
+    """The channels a joint's motion needs beyond ``chans``, and what leaving them out loses.
+
+    ``t (T, 3)`` the joint's local position in file units, ``offset (3,)`` its OFFSET, ``rot (T, 4)``
+    its local rotation. Returns ``(missing channel names, lost metres, lost radians)``."""
+    missing, lost_m, lost_rad = [], 0.0, 0.0
+    absent = [c for c, name in enumerate(POSITION_CHANNELS) if name not in chans]
+    lost_m = max((float(np.max(np.abs(t[:, c] - offset[c]), initial=0.0)) * scale for c in absent), default=0.0)
+    if lost_m > CHANNEL_LOSS_M:  # all three, as files write them, rather than an odd subset
+        missing = [POSITION_CHANNELS[c] for c in absent]
+    else:
+        lost_m = 0.0
+    order = "".join(c[0] for c in chans if c in ROTATION_CHANNELS)
+    if len(order) < 3 and len(rot):
+        kept = quat.euler_to_quat_np(quat.quat_to_euler_np(rot, order), order)
+        err = 2.0 * np.arccos(np.clip(np.abs(np.sum(kept * rot, -1)), 0.0, 1.0))
+        if float(err.max()) > CHANNEL_LOSS_RAD:
+            missing += [f"{a}rotation" for a in quat._complete_order(order)[len(order):]]
+            lost_rad = float(err.max())
+    return missing, lost_m, lost_rad
+
+
+def _carried_channels(skel, dfs, root, trans, offsets, rot, scale, reduced):
+    """Each joint's channels for writing: the rig's own, extended (``reduced="extend"``) with those
+    the motion needs, warning what was added or (``"drop"``) what is lost; ``"error"`` raises."""
+    if reduced not in REDUCED_CHANNELS:
+        raise ValueError(f"reduced_channels must be one of {', '.join(map(repr, REDUCED_CHANNELS))}; got {reduced!r}")
+    channels = list(skel.channels)
+    found = []
+    for j in dfs:
+        t = root / scale if j == 0 else (trans[:, j] if trans is not None else np.broadcast_to(offsets[j], root.shape))
+        missing, lost_m, lost_rad = _channel_needs(skel.channels[j], t, offsets[j], rot[:, j], scale)
+        if missing:
+            found.append((skel.names[j], missing, lost_m, lost_rad))
+            if reduced == "extend":  # positions first, then rotations (the order BVH files write them)
+                pos = [c for c in POSITION_CHANNELS if c in skel.channels[j] or c in missing]
+                channels[j] = tuple(pos) + tuple(c for c in skel.channels[j] if c in ROTATION_CHANNELS) + \
+                    tuple(c for c in missing if c in ROTATION_CHANNELS)
+    if found:
+        def loss(lm, lr):
+            parts = ([f"{lm * 100:.1f} cm"] if lm else []) + ([f"{np.rad2deg(lr):.1f} deg"] if lr else [])
+            return " and ".join(parts)
+
+        what = "; ".join(f"{n} needs {' '.join(m)} ({loss(lm, lr)} otherwise lost)" for n, m, lm, lr in found[:6])
+        if len(found) > 6:
+            what += f"; and {len(found) - 6} more joints"
+        if reduced == "error":
+            raise ValueError(f"the rig's channels cannot carry this motion: {what}")
+        import warnings
+
+        act = ("wrote the extra channels (reduced_channels='drop' keeps the rig's and loses this)"
+               if reduced == "extend" else "dropped what they cannot carry")
+        warnings.warn(f"the rig's channels cannot carry this motion: {what}; {act}", ChannelLossWarning, stacklevel=4)
+    return channels
+
+
 def bvh_text(character: Character, motion: Motion, precision: int = 6, scale_m: float | None = None,
-             up: str | None = None) -> str:
+             up: str | None = None, reduced_channels: str = "extend") -> str:
     """The BVH file text for ``motion`` on ``character`` (see :func:`save_bvh`).
 
     Arguments:
@@ -550,6 +618,11 @@ def bvh_text(character: Character, motion: Motion, precision: int = 6, scale_m: 
         precision: decimals of every number.
         scale_m: metres per file unit (default the character's).
         up: the file's up axis (default the character's).
+        reduced_channels: what to do where a joint's channels cannot carry its motion (a root
+            without position channels that the motion moves, a one-channel knee the motion turns
+            about another axis): ``"extend"`` writes the channels needed, ``"drop"`` keeps the
+            rig's and loses the rest, both with a :class:`ChannelLossWarning` naming the joints;
+            ``"error"`` raises ``ValueError``.
 
     Returns:
         The file's text.
@@ -571,30 +644,6 @@ def bvh_text(character: Character, motion: Motion, precision: int = 6, scale_m: 
     for e, p in enumerate(skel.end_site_parents):
         ends_of[p].append(e)
 
-    out = ["HIERARCHY"]
-
-    def vec(v):
-        return " ".join(_fmt(float(x), precision) for x in v)
-
-    def write(j, depth):
-        ind = "\t" * depth
-        out.append(f"{ind}{'ROOT' if j == 0 else 'JOINT'} {skel.names[j]}")
-        out.append(f"{ind}{{")
-        out.append(f"{ind}\tOFFSET {vec(offsets[j])}")
-        out.append(f"{ind}\tCHANNELS {len(skel.channels[j])}{''.join(' ' + c for c in skel.channels[j])}")
-        for c in children[j]:
-            write(c, depth + 1)
-        for e in ends_of[j]:
-            out.append(f"{ind}\tEnd Site")
-            out.append(f"{ind}\t{{")
-            out.append(f"{ind}\t\tOFFSET {vec(ends[e])}")
-            out.append(f"{ind}\t}}")
-        out.append(f"{ind}}}")
-
-    import sys
-
-    sys.setrecursionlimit(max(sys.getrecursionlimit(), 4 * J + 100))
-    write(0, 0)
     # the file lists joints depth first: channel columns follow that order
     dfs, stack = [], [0]
     while stack:
@@ -612,13 +661,39 @@ def bvh_text(character: Character, motion: Motion, precision: int = 6, scale_m: 
         rot[:, 0] = quat.multiply_np(np.broadcast_to(q_inv, rot[:, 0].shape), rot[:, 0])
     trans = None if motion.translations is None else np.asarray(motion.translations, np.float64) / scale
     ref = None if motion.euler_reference_deg is None else np.asarray(motion.euler_reference_deg, np.float64)
+    channels = _carried_channels(skel, dfs, root, trans, offsets, rot, scale, reduced_channels)
+
+    out = ["HIERARCHY"]
+
+    def vec(v):
+        return " ".join(_fmt(float(x), precision) for x in v)
+
+    def write(j, depth):
+        ind = "\t" * depth
+        out.append(f"{ind}{'ROOT' if j == 0 else 'JOINT'} {skel.names[j]}")
+        out.append(f"{ind}{{")
+        out.append(f"{ind}\tOFFSET {vec(offsets[j])}")
+        out.append(f"{ind}\tCHANNELS {len(channels[j])}{''.join(' ' + c for c in channels[j])}")
+        for c in children[j]:
+            write(c, depth + 1)
+        for e in ends_of[j]:
+            out.append(f"{ind}\tEnd Site")
+            out.append(f"{ind}\t{{")
+            out.append(f"{ind}\t\tOFFSET {vec(ends[e])}")
+            out.append(f"{ind}\t}}")
+        out.append(f"{ind}}}")
+
+    import sys
+
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 4 * J + 100))
+    write(0, 0)
     cols = []
     for j in dfs:
-        chans = skel.channels[j]
+        chans = channels[j]
         order = "".join(c[0] for c in chans if c in ROTATION_CHANNELS)
         euler = None
         if order:
-            r = ref[:, j, : len(order)] if ref is not None else None
+            r = ref[:, j, : len(order)] if ref is not None and chans == skel.channels[j] else None
             euler = quat.quat_to_euler_np(rot[:, j], order, r)
             if r is None and T > 1:  # keep curves continuous across +-180
                 euler = np.rad2deg(np.unwrap(np.deg2rad(euler), axis=0))
@@ -643,7 +718,7 @@ def bvh_text(character: Character, motion: Motion, precision: int = 6, scale_m: 
 
 
 def save_bvh(path: str | os.PathLike, character: Character, motion: Motion, precision: int = 6,
-             scale_m: float | None = None, up: str | None = None) -> None:
+             scale_m: float | None = None, up: str | None = None, reduced_channels: str = "extend") -> None:
     """Write ``motion`` as BVH with the character's joint names, channel orders and End Sites.
 
     By default in the units and up axis of the file the character came from (``scale_m`` metres
@@ -657,10 +732,12 @@ def save_bvh(path: str | os.PathLike, character: Character, motion: Motion, prec
         precision: decimals of every number.
         scale_m: metres per file unit (default: the unit the character was read in).
         up: the file's up axis (default: the axis it was read with).
+        reduced_channels: where a joint's channels cannot carry its motion, ``"extend"`` (write
+            the channels needed), ``"drop"`` (keep the rig's) or ``"error"``; see :func:`bvh_text`.
 
     Returns:
         None.
     """
     path = os.fspath(path)
-    text = bvh_text(character, motion, precision, scale_m, up)
+    text = bvh_text(character, motion, precision, scale_m, up, reduced_channels)
     write_text(path, text)
