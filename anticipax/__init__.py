@@ -14,7 +14,7 @@ _apply_xla_defaults()  # before anything starts JAX's backend
 # characters and clips
 from ._src.version import __version__  # noqa: E402
 from ._src.skeleton import Skeleton, make_skeleton  # noqa: E402
-from ._src.rig import Rig, RigError, detect_rig, rig_from_structure  # noqa: E402
+from ._src.rig import Rig, RigError, RigWarning, detect_rig, rig_from_structure  # noqa: E402
 from ._src.body import Body  # noqa: E402
 from ._src.character import Character, make_character  # noqa: E402
 from ._src.limits import JointLimits  # noqa: E402
@@ -59,7 +59,7 @@ from . import dynamics, io, quaternion, viz  # noqa: E402
 
 __all__ = [
     # characters and clips
-    "Skeleton", "make_skeleton", "Rig", "RigError", "detect_rig", "rig_from_structure", "Body", "Character", "JointLimits",
+    "Skeleton", "make_skeleton", "Rig", "RigError", "RigWarning", "detect_rig", "rig_from_structure", "Body", "Character", "JointLimits",
     "make_character", "Motion", "Pose", "cycle", "halt", "sample", "default_clips", "load_default", "BVHError",
     "load_bvh", "save_bvh", "DeepMimicError", "load_deepmimic_character", "load_deepmimic_motion",
     "load_humanoid_urdf", "SupportPolygon", "com", "com_ground", "end_site_positions", "fk", "fk_transforms",

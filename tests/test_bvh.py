@@ -409,8 +409,10 @@ def test_load_errors_are_clear(tmp_path):
         ax.load_bvh(tmp_path / "missing.bvh")
     p = tmp_path / "good.bvh"
     p.write_text(GOOD)
-    with pytest.raises(ax.BVHError, match="missing .*neck.*Pass rig="):
-        ax.load_bvh(p)
+    with pytest.warns(ax.RigWarning, match="missing .*neck.*Pass rig="):  # loads, without roles
+        character, motion = ax.load_bvh(p)
+    with pytest.raises(ax.RigError, match="anticipate needs the character's roles.*Pass rig="):
+        ax.anticipate(character, motion, ax.Threat([1.0, 1.0, 0.0], [-5.0, 0.0, 0.0], 0.1, 0.5, 0.0))
     with pytest.raises(ValueError, match="up must be one of"):
         ax.load_bvh(p, up="w")
     with pytest.raises(ValueError, match="scale must be a positive number"):

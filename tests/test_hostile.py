@@ -17,6 +17,7 @@ from anticipax._src.io.archive import FORMAT as ARCHIVE
 from anticipax._src.threat import GRAVITY_MPS2, threat_from_spec
 
 from conftest import run_cli as run, shared_path
+from helpers import bvhio_world_positions
 
 
 def test_damaged_archives_are_named(tmp_path):
@@ -208,3 +209,90 @@ def test_a_chunk_size_of_zero_and_a_body_of_no_size_are_refused(tmp_path):
         ax.load_bvh(zero)
     r = run("info", zero, cwd=tmp_path)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "every OFFSET is zero" in r.stderr
+
+
+def _tree_bvh(path, parents, offsets_cm, frames):
+    """A BVH file of the tree ``parents`` (each joint after its parent), three rotation channels
+    per joint (and the root's position), ``frames (T, J, 3)`` Euler angles in degrees; joints
+    written depth first, named ``b{index}``."""
+    J = len(parents)
+    kids = [[] for _ in range(J)]
+    for j in range(1, J):
+        kids[parents[j]].append(j)
+    lines, order, stack = ["HIERARCHY"], [], [(0, 0, False)]
+    while stack:  # iterative: the chain is deeper than Python's recursion
+        j, d, closing = stack.pop()
+        ind = " " * min(d, 8)
+        if closing:
+            lines.append(ind + "}")
+            continue
+        order.append(j)
+        lines += [f"{ind}{'ROOT' if j == 0 else 'JOINT'} b{j}", ind + "{",
+                  f"{ind} OFFSET {offsets_cm[j][0]:.4f} {offsets_cm[j][1]:.4f} {offsets_cm[j][2]:.4f}",
+                  f"{ind} CHANNELS {6 if j == 0 else 3} " + ("Xposition Yposition Zposition " if j == 0 else "")
+                  + "Zrotation Xrotation Yrotation"]
+        if not kids[j]:
+            lines += [f"{ind} End Site", ind + " {", ind + "  OFFSET 0 0 0", ind + " }"]
+        stack.append((j, d, True))
+        stack.extend((k, d + 1, False) for k in reversed(kids[j]))
+    T = len(frames)
+    lines += ["MOTION", f"Frames: {T}", "Frame Time: 0.033333"]
+    for f in frames:
+        lines.append(" ".join(["0 100 0"] + [f"{f[j, 0]:.4f} {f[j, 1]:.4f} {f[j, 2]:.4f}" for j in order]))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("shape", ["chain-256", "tree-1000"])
+def test_a_deep_chain_and_a_large_tree_load_compile_fk_fast_and_need_roles_only_to_respond(tmp_path, shape, rng):
+    """Issue 20's bounded work and issue 18's loading without roles: a 256-deep chain and a
+    1,000-joint random tree (no humanoid in either) load with a RigWarning, compile FK in under
+    10 s and 30 s, match bvhio's FK to 1e-5 m (it works in float32), put the COM where uniform bones by length put it
+    (computed here from bvhio's positions), and write back what they read; ``respond`` refuses
+    with a RigError naming the roles, before any work."""
+    import time
+
+    J = 256 if shape == "chain-256" else 1000
+    parents = [-1] + ([j - 1 for j in range(1, J)] if J == 256 else [int(rng.integers(max(0, j - 40), j)) for j in range(1, J)])
+    offsets = rng.uniform(-4.0, 4.0, (J, 3))
+    offsets[0] = 0.0
+    frames = rng.uniform(-8.0, 8.0, (3, J, 3))
+    path = _tree_bvh(tmp_path / f"{shape}.bvh", parents, offsets, frames)
+    with pytest.warns(ax.RigWarning, match="no roles resolved, loaded without them"):
+        character, motion = ax.load_bvh(path, scale=0.01)
+    assert character.rig.family == "none" and character.num_joints == J
+    t0 = time.perf_counter()
+    p = np.asarray(ax.fk(character, motion))
+    took = time.perf_counter() - t0
+    assert took < (10.0 if J == 256 else 30.0), took
+    names, ref = bvhio_world_positions(path, range(3))
+    idx = [character.skeleton.names.index(n) for n in names]
+    np.testing.assert_allclose(p[:, idx], ref * 0.01, atol=1e-5)  # bvhio works in float32
+    # COM: every bone a uniform rod, mass in proportion to its length, from bvhio's positions
+    ref_m = np.zeros_like(p)
+    ref_m[:, idx] = ref * 0.01
+    par = np.asarray(character.skeleton.parents)
+    a, b = ref_m[:, par[1:]], ref_m[:, 1:]
+    rest = np.asarray(character.skeleton.rest_positions_np())
+    L = np.linalg.norm(rest[1:] - rest[par[1:]], axis=-1)
+    expected = np.einsum("b,tbk->tk", L, 0.5 * (a + b)) / L.sum()
+    np.testing.assert_allclose(np.asarray(ax.com(character, motion)), expected, atol=1e-5)
+    assert abs(character.body.total_mass_kg - 70.0) < 1e-9
+    ax.save_bvh(tmp_path / "again.bvh", character, motion)
+    with pytest.warns(ax.RigWarning):
+        c2, m2 = ax.load_bvh(tmp_path / "again.bvh", scale=0.01)
+    np.testing.assert_allclose(np.asarray(ax.fk(c2, m2)), p, atol=1e-5)
+    threat = ax.Threat([1.0, 1.0, 0.0], [-5.0, 0.0, 0.0], 0.1, 0.5, 0.0)
+    with pytest.raises(ax.RigError, match=r"respond needs the character's roles \(pelvis, spine.*has none: .*chain|tree"):
+        ax.respond(character, motion, threat)
+    with pytest.raises(ax.RigError, match="support_polygon needs the character's roles"):
+        ax.support_polygon(character, motion)
+    if J == 256:  # the command line shows what it can and writes a rig file to fill in
+        r = run("rig", path, "--write", tmp_path / "rig.json", "--png", tmp_path / "rig.png", cwd=tmp_path)
+        assert r.returncode == 0 and "roles not resolved" in r.stdout, r.stderr
+        assert r.stderr.startswith("anticipax rig: warning: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert json.loads((tmp_path / "rig.json").read_text())["left_hand"] is None
+        r = run("info", path, cwd=tmp_path)
+        assert r.returncode == 0 and "COM height" in r.stdout, r.stderr
+        r = run("respond", "--motion", path, "--out", tmp_path / "out", cwd=tmp_path)
+        assert r.returncode == 2 and "respond needs the character's roles" in r.stderr.strip().splitlines()[-1], r.stderr

@@ -23,6 +23,7 @@ from .params import RuleParams
 from .rules import BlockInfo, block, lean, recoil, startle, turn
 from .support import Support, desired_com, plant_feet
 from .threat import Threat, ThreatFeatures, threat_features
+from .rig import needs_roles
 
 __all__ = ["Anticipation", "anticipate", "anticipation_poses", "BalancedAnticipation", "balance_anticipation",
            "balanced_poses"]
@@ -43,6 +44,7 @@ class Anticipation(eqx.Module):
     hands_m: Float[Array, "2 3"]  # where the hands are in the sustained pose
 
 
+@needs_roles
 @compiled
 def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> Anticipation:
     """Startle pose (clip at ``appear_time + startle_latency`` plus the startle rule) and sustained
@@ -83,6 +85,7 @@ def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | N
     return Anticipation(st, sus, clip_s, clip_c, t_s, t_c, feats, info, hands)
 
 
+@needs_roles
 def anticipation_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None) -> tuple[Pose, Pose]:
     """``(startle, sustained)`` target poses (unbalanced); see :func:`anticipate`.
 
@@ -111,6 +114,7 @@ class BalancedAnticipation(eqx.Module):
     desired_com_sustained: Float[Array, "2"]
 
 
+@needs_roles
 @compiled
 def balance_anticipation(character, motion: Motion, anticipation: Anticipation, params: RuleParams | None = None,
                          **options) -> BalancedAnticipation:
@@ -143,6 +147,7 @@ def balance_anticipation(character, motion: Motion, anticipation: Anticipation, 
     return BalancedAnticipation(first(0), first(1), sup(0), sup(1), targets[0], targets[1])
 
 
+@needs_roles
 @compiled
 def balanced_poses(character, motion: Motion, threat: Threat, params: RuleParams | None = None,
                    **options) -> tuple[Pose, Pose]:

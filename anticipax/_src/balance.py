@@ -42,6 +42,7 @@ from .maths import put_rows, safe_normalize, softmin, take_rows
 from .motion import Pose
 from .solver import solve
 from .support import Support, ground_pose
+from .rig import needs_roles
 
 __all__ = ["balance", "BalanceResult", "moving_fraction", "SOLVERS", "DEFAULT_SOLVER"]
 
@@ -266,6 +267,7 @@ def _bfgs_solve(character, prob, x0, tol, max_steps):
     return sol.value, sol.stats["num_steps"]
 
 
+@needs_roles
 def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0,
             hand_targets=None, hand_weights=None, initial_xz=None, *, solver: str = DEFAULT_SOLVER,
             max_steps: int = 24, com_tol_m: float = 1e-4, foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3,

@@ -16,8 +16,9 @@ from jaxtyping import Array, Float
 
 from . import quaternion as quat
 from .quaternion import quat_to_matrix_np
+from .rig import needs_roles
 
-__all__ = ["Body", "Shapes", "make_shapes", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "shape_inertia", "rest_frame",
+__all__ = ["Body", "Shapes", "make_shapes", "DE_LEVA_MALE", "Reference", "body_from_de_leva", "body_from_bones", "shape_inertia", "rest_frame",
            "REGIONS", "body_capsules", "capsule_segments"]
 
 
@@ -394,6 +395,47 @@ def body_from_de_leva(skeleton, rig, body_mass_kg: float = 70.0, reference: Refe
     )
 
 
+def body_from_bones(skeleton, body_mass_kg: float = 70.0, reference: Reference | None = None) -> Body:
+    """Mass properties for a skeleton without roles (no segment tables apply): ``body_mass_kg``
+    spread over the bones in proportion to their length, each a uniform rod (a cylinder of radius
+    5 % of its length) from its joint to the joint's children and End Sites. Feet, head and hands
+    are absent: their points are zero, stature is the reference pose's vertical extent."""
+    if not (np.isfinite(body_mass_kg) and body_mass_kg > 0):
+        raise ValueError(f"body_mass_kg must be a positive number of kilograms, got {body_mass_kg!r}")
+    ref = Reference(skeleton) if reference is None else reference
+    J = skeleton.num_joints
+    pos, ends = ref.p, np.asarray(ref.e, np.float64).reshape(-1, 3)
+    bones = [(int(p), pos[j]) for j, p in enumerate(skeleton.parents) if p >= 0]
+    bones += [(int(p), ends[e]) for e, p in enumerate(skeleton.end_site_parents)]
+    lengths = np.array([np.linalg.norm(b - pos[j]) for j, b in bones])
+    total = lengths.sum()
+    masses, com_w, inertia_w = np.zeros(J), np.zeros((J, 3)), np.zeros((J, 3, 3))
+    for (j, b), L in zip(bones, lengths):
+        if L <= 0:
+            continue
+        m, c, u, r = body_mass_kg * L / total, 0.5 * (pos[j] + b), (b - pos[j]) / L, 0.05 * L
+        I = m * (((3 * r * r + L * L) / 12.0) * (np.eye(3) - np.outer(u, u)) + 0.5 * r * r * np.outer(u, u))
+        if masses[j] > 0:  # several bones from one joint: combine (parallel axes)
+            cc = (masses[j] * com_w[j] + m * c) / (masses[j] + m)
+            inertia_w[j] = _shift(inertia_w[j], masses[j], com_w[j] - cc) + _shift(I, m, c - cc)
+            com_w[j], masses[j] = cc, masses[j] + m
+        else:
+            com_w[j], masses[j], inertia_w[j] = c, m, I
+    pts = np.concatenate([pos, ends])
+    stature = float(np.ptp(pts @ np.asarray([0.0, 1.0, 0.0] if ref.up is None else ref.up, np.float64)))
+    return Body(
+        masses_kg=masses,
+        com_local_m=np.array([ref.to_local(j, com_w[j] - pos[j]) for j in range(J)]),
+        inertia_local=np.array([ref.inertia_to_local(j, inertia_w[j]) for j in range(J)]),
+        foot_contacts_local_m=np.zeros((2, 4, 3)),
+        head_top_local_m=np.zeros(3),
+        hand_tips_local_m=np.zeros((2, 3)),
+        stature_m=np.asarray(stature, np.float64),
+        head_radius_m=np.asarray(0.0),
+        source=f"uniform rods by bone length (no roles), {body_mass_kg:g} kg",
+    )
+
+
 def _shift(I: np.ndarray, m: float, d: np.ndarray) -> np.ndarray:
     """Parallel-axis theorem: inertia about a point displaced by ``d`` from the COM."""
     return I + m * ((d @ d) * np.eye(3) - np.outer(d, d))
@@ -407,6 +449,7 @@ def _shift(I: np.ndarray, m: float, d: np.ndarray) -> np.ndarray:
 REGIONS = ("head", "torso", "arms", "legs")
 
 
+@needs_roles
 def body_capsules(character) -> tuple[list, np.ndarray, np.ndarray]:
     """The body as capsules for contact prediction (static description).
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
-from .body import Body, Reference, body_from_de_leva
+from .body import Body, Reference, body_from_bones, body_from_de_leva
 from .limits import JointLimits, anatomical_limits
-from .rig import Rig, detect_rig
+from .rig import Rig, RigError, detect_rig
 from .skeleton import Skeleton
 
 __all__ = ["Character", "make_character", "strip_metadata", "compiled", "upper_body_mask"]
@@ -40,7 +40,8 @@ class Character(eqx.Module):
         s = self.skeleton
         roles = self.rig.as_dict(s.names)
         lines = [
-            f"character {self.name!r}: {s.num_joints} joints, rig family {self.rig.family}",
+            f"character {self.name!r}: {s.num_joints} joints, rig family {self.rig.family}"
+            + ("" if self.rig.resolved else f" ({self.rig.unresolved})"),
             f"  mass {self.body.total_mass_kg:.1f} kg ({self.body.source}), stature {float(self.body.stature_m):.2f} m",
             f"  limits: {self.limits.source}",
             "  roles: " + ", ".join(f"{k}={v}" for k, v in roles.items() if v),
@@ -97,7 +98,9 @@ def make_character(skeleton: Skeleton, rig: Rig | dict | None = None, body: Body
                    file_positions_add: bool = False) -> Character:
     """Assemble a Character, detecting the rig from joint names and filling in de Leva masses
     (measured in ``reference``, a :class:`~anticipax.body.Reference` pose) and anatomical limits
-    where the caller gives none.
+    where the caller gives none. A skeleton whose roles cannot be resolved (and no ``rig``
+    mapping) gets a rig without roles (:meth:`~anticipax.Rig.none`) and masses by bone length:
+    FK, COM, saving and viewing work; what needs roles raises :class:`~anticipax.RigError`.
 
     Arguments:
         skeleton: the :class:`~anticipax.Skeleton`.
@@ -116,10 +119,16 @@ def make_character(skeleton: Skeleton, rig: Rig | dict | None = None, body: Body
     """
     if not isinstance(rig, Rig):
         pose = reference if reference is not None else Reference(skeleton)
-        rig = detect_rig(skeleton.names, skeleton.parents, mapping=rig, positions=pose.p,
-                         end_site_parents=skeleton.end_site_parents, end_positions=pose.e)
+        try:
+            rig = detect_rig(skeleton.names, skeleton.parents, mapping=rig, positions=pose.p,
+                             end_site_parents=skeleton.end_site_parents, end_positions=pose.e)
+        except RigError as e:
+            if rig is not None:  # a mapping that does not fit is the caller's error
+                raise
+            rig = Rig.none(str(e))
     if body is None:
-        body = body_from_de_leva(skeleton, rig, body_mass_kg, reference)
+        body = (body_from_de_leva(skeleton, rig, body_mass_kg, reference) if rig.resolved
+                else body_from_bones(skeleton, body_mass_kg, reference))
     if limits is None:
         limits = anatomical_limits(skeleton, rig)
     return Character(skeleton, rig, body, limits, name, file_scale_m, file_up, file_positions_add)

@@ -26,6 +26,7 @@ from .kinematics import com, com_ground, fk, signed_distance_to_support, support
 from .metrics import summary
 from .motion import cycle
 from .respond import load_response, respond
+from .rig import REQUIRED_ROLES
 from .threat import threat_from_spec
 from .timeline import response_window_s
 from .io.tune_config import read_tune_config
@@ -64,14 +65,16 @@ def _summary(character, motion) -> str:
 
 
     c = np.asarray(com(character, motion))
-    sp = support_polygon(character, motion)
-    margin = -np.asarray(signed_distance_to_support(com_ground(character, motion), sp))
     lines = [
         character.summary(),
         f"clip: {motion.num_frames} frames at {motion.fps:.2f} fps ({motion.duration_s:.2f} s)",
-        f"  COM height {c[:, 1].min():.3f} to {c[:, 1].max():.3f} m; static balance margin (COM inside the "
-        f"support polygon of both feet) {margin.min() * 100:.1f} to {margin.max() * 100:.1f} cm",
+        f"  COM height {c[:, 1].min():.3f} to {c[:, 1].max():.3f} m",
     ]
+    if character.rig.resolved:  # the support polygon needs the feet
+        sp = support_polygon(character, motion)
+        margin = -np.asarray(signed_distance_to_support(com_ground(character, motion), sp))
+        lines[-1] += (f"; static balance margin (COM inside the support polygon of both feet) "
+                      f"{margin.min() * 100:.1f} to {margin.max() * 100:.1f} cm")
     return "\n".join(lines)
 
 
@@ -389,6 +392,7 @@ def cmd_respond(args) -> int:
     _output_dir(args.out, "--out")
     _not_replacing(_response_outputs(args.out, ["response"], simulate=args.simulate), args.force)
     character, motion = _load(args.motion, args.clip, args.rig, args.body_mass)
+    character.rig.require("respond")
     params = None
     if args.params:
         params = load_params(args.params)
@@ -487,8 +491,10 @@ def cmd_rig(args) -> int:
     character, motion = _load(args.motion, "walk", args.rig, args.mass)
     names, rig = character.skeleton.names, character.rig
     how = {"structure": "from the skeleton's structure (no naming family matched)",
-           "custom": "from the rig file"}.get(rig.family, f"from the names ({rig.family} naming)")
+           "custom": "from the rig file", "none": "not resolved"}.get(rig.family, f"from the names ({rig.family} naming)")
     print(f"{args.motion}: {character.num_joints} joints; roles {how}")
+    if not rig.resolved:
+        print(f"  {rig.unresolved}")
     roles = rig.as_dict(names)
     width = max(len(r) for r in roles)
     for role, v in roles.items():
@@ -500,8 +506,9 @@ def cmd_rig(args) -> int:
     positions = np.asarray(fk(character, motion))[frame]
     written = [rig_plot(character, positions, png, title=f"{os.path.basename(args.motion)}, frame {frame}: roles "
                         f"{how}")]
-    if args.write:
-        write_bytes(args.write, (json.dumps(rig.as_mapping(names), indent=1) + "\n").encode())
+    if args.write:  # without roles, a template of the required ones to fill in
+        mapping = rig.as_mapping(names) if rig.resolved else {r: None for r in REQUIRED_ROLES}
+        write_bytes(args.write, (json.dumps(mapping, indent=1) + "\n").encode())
         written.append(args.write)
     print("wrote " + ", ".join(written))
     return 0
@@ -604,6 +611,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _enable_compilation_cache()
+    import warnings
+
+    def one_line(message, category, filename, lineno, file=None, line=None):  # what to know, not where in the code
+        print(f"anticipax {args.command}: warning: {message}", file=sys.stderr if file is None else file)
+
+    shown, warnings.showwarning = warnings.showwarning, one_line
     try:
         return args.func(args)
     except KeyboardInterrupt:
@@ -619,6 +632,8 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(e) if not isinstance(e, KeyError) else str(e.args[0])
         print(f"anticipax {args.command}: error: {msg}", file=sys.stderr)
         return 2
+    finally:
+        warnings.showwarning = shown
 
 
 if __name__ == "__main__":  # pragma: no cover

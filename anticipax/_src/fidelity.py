@@ -27,6 +27,7 @@ from .kinematics import fk, foot_contact_points
 from .limits import max_limit_excess
 from .motion import halt
 from .threat import threat_position
+from .rig import needs_roles
 
 __all__ = ["angular_speeds", "spikes", "fidelity", "SPIKE_SPEED_RPS", "SPIKE_RATIO", "FLAT_TOL_M"]
 
@@ -69,6 +70,7 @@ def _programs():
     return soles, joints, excess
 
 
+@needs_roles
 def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     """The measures of one response (not a batch) of ``character`` playing ``clip``: a dict of
     ``spikes`` (count outside the startle and the clip's own), ``spike_joints`` (their names),

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
+from .rig import needs_roles
 
 #: Trees at most this many levels deep have their forward kinematics written out level by level
 #: (the fastest, for every humanoid; its compile time grows faster than the depth); deeper ones
@@ -218,6 +219,7 @@ def sole_points(character, foot_rotations: Float[Array, "... 2 4"], foot_positio
     return jnp.broadcast_to(foot_positions[..., :, None, :], shape) + quat.rotate(q, jnp.broadcast_to(local, shape))
 
 
+@needs_roles
 @eqx.filter_jit
 def foot_contact_points(character, poses) -> Float[Array, "... 2 P 3"]:
     """World positions of each foot's sole contact points, ``(..., 2, P, 3)``, feet (left, right).
@@ -251,6 +253,7 @@ class SupportPolygon(eqx.Module):
         return jnp.sum(self.points * w[..., None], axis=-2) / jnp.maximum(jnp.sum(w, -1), 1.0)[..., None]
 
 
+@needs_roles
 @eqx.filter_jit
 def support_polygon(character, poses, planted: Bool[Array, "... 2"] | None = None) -> SupportPolygon:
     """Support polygon of a pose: the sole points of the ``planted`` feet (default both).

@@ -51,9 +51,9 @@ def anatomical_limits(skeleton: Skeleton, rig: Rig) -> JointLimits:
     deg = np.full(J, ANATOMICAL_LIMITS_DEG["other"])
     for j in rig.spine:
         deg[j] = ANATOMICAL_LIMITS_DEG["spine"]
-    deg[rig.pelvis] = ANATOMICAL_LIMITS_DEG["pelvis"]
-    deg[rig.neck] = ANATOMICAL_LIMITS_DEG["neck"]
-    deg[rig.head] = ANATOMICAL_LIMITS_DEG["head"]
+    for key in ("pelvis", "neck", "head"):
+        if getattr(rig, key) >= 0:  # a rig without roles has none
+            deg[getattr(rig, key)] = ANATOMICAL_LIMITS_DEG[key]
     for key, pair in (("clavicle", rig.clavicles), ("upper_arm", rig.upper_arms), ("forearm", rig.forearms),
                       ("hand", rig.hands), ("thigh", rig.thighs), ("shin", rig.shins), ("foot", rig.feet),
                       ("toe", rig.toes)):

@@ -45,6 +45,7 @@ from .support import Support, desired_com, plant_feet
 from .threat import Threat
 from .timeline import (Timeline, Weights, at_time, blend_offsets, foot_paths, hand_paths, make_timeline, response_window_s,
                        weights)
+from .rig import needs_roles
 
 __all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip",
            "RESPONSE_SOLVER"]
@@ -457,6 +458,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
 _respond_program = eqx.filter_jit(respond_window)
 
 
+@needs_roles
 def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
             window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12,
             com_tol_m: float = 1e-4) -> Response:

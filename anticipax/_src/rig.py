@@ -14,7 +14,7 @@ import re
 import equinox as eqx
 import numpy as np
 
-__all__ = ["Rig", "RigError", "ROLES", "REQUIRED_ROLES", "detect_rig", "rig_from_structure"]
+__all__ = ["Rig", "RigError", "RigWarning", "ROLES", "REQUIRED_ROLES", "detect_rig", "rig_from_structure"]
 
 SIDES = ("left", "right")
 LIMB_ROLES = ("clavicle", "upper_arm", "forearm", "hand", "thigh", "shin", "foot", "toe")
@@ -26,6 +26,10 @@ REQUIRED_ROLES = tuple(r for r in ROLES if r not in OPTIONAL_ROLES)
 
 class RigError(ValueError):
     """A rig whose roles cannot be resolved; the message lists the missing roles."""
+
+
+class RigWarning(UserWarning):
+    """A skeleton loaded without roles: what needs them will raise :class:`RigError`."""
 
 
 class Rig(eqx.Module):
@@ -48,6 +52,28 @@ class Rig(eqx.Module):
     feet: tuple[int, int] = eqx.field(static=True)
     toes: tuple[int, int] = eqx.field(static=True)
     family: str = eqx.field(static=True, default="custom")
+    #: why no roles could be resolved, for a rig without them (:meth:`none`); empty otherwise
+    unresolved: str = eqx.field(static=True, default="")
+
+    @classmethod
+    def none(cls, reason: str) -> "Rig":
+        """A rig without roles (a skeleton that is not a recognisable humanoid): FK, COM, saving
+        and viewing work on it; what needs roles raises :class:`RigError` with ``reason``."""
+        no = (-1, -1)
+        return cls(pelvis=-1, spine=(), neck=-1, head=-1, clavicles=no, upper_arms=no, forearms=no, hands=no,
+                   thighs=no, shins=no, feet=no, toes=no, family="none", unresolved=reason or "no roles given")
+
+    @property
+    def resolved(self) -> bool:
+        """Whether the rig has its roles (every rig but :meth:`none`'s)."""
+        return not self.unresolved
+
+    def require(self, what: str) -> None:
+        """Raise :class:`RigError` if the rig has no roles, naming ``what`` needs them."""
+        if self.unresolved:
+            raise RigError(f"{what} needs the character's roles ({', '.join(REQUIRED_ROLES)}), and this character "
+                           f"has none: {self.unresolved}. Load it with rig= a role mapping or rig file "
+                           "(`anticipax rig FILE.bvh --write rig.json` writes one to edit)")
 
     @property
     def arm_chains(self) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
@@ -94,6 +120,21 @@ class Rig(eqx.Module):
             v = self.role(r)
             out[r] = tuple(names[i] for i in v) if isinstance(v, tuple) else (names[v] if v >= 0 else None)
         return out
+
+
+def needs_roles(fn):
+    """``fn(character, ...)`` raising :class:`RigError` (naming ``fn``) for a character whose rig
+    has no roles, before any work: the edge of everything that speaks roles."""
+    import functools
+
+    @functools.wraps(fn)
+    def call(character, *args, **kwargs):
+        rig = getattr(character, "rig", None)
+        if rig is not None:
+            rig.require(f"{fn.__module__.rsplit('.', 1)[-1]}.{fn.__name__}" if fn.__name__.startswith("_") else fn.__name__)
+        return fn(character, *args, **kwargs)
+
+    return call
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,6 +239,8 @@ def _resolve(family: dict[str, tuple[str, ...]], norm: dict[str, int], parents) 
 def helper_joints(parents, pelvis: int) -> frozenset[int]:
     """The joints above the pelvis in the tree (a root at the floor, a "reference" or "Hips
     helper" joint): they carry the body but are no part of it, so they are not drawn as bones."""
+    if pelvis < 0:  # a rig without roles: every joint is drawn
+        return frozenset()
     above, j = set(), parents[pelvis]
     while j >= 0:
         above.add(int(j))
@@ -389,6 +432,15 @@ class _Tree:
         self.reach, self.heavy, self.tip = reach, heavy, tip
         self.leaves = [j for j in range(J) if not self.children[j]]
 
+    def descendants(self, j: int) -> list[int]:
+        """Every joint below ``j``."""
+        out, stack = [], list(self.children[j])
+        while stack:
+            k = stack.pop()
+            out.append(k)
+            stack.extend(self.children[k])
+        return out
+
     def branch_length(self, leaf: int) -> float:
         """Length of ``leaf``'s branch: from where it leaves a longer path (End Site included)."""
         j = leaf
@@ -495,6 +547,47 @@ def _swap(tree: _Tree, names, found: dict, left, limbs: tuple[str, ...]) -> bool
     return bool(hints) and all(hints)
 
 
+#: How much longer one leg (or arm) of a humanoid may be than the other, and how far from
+#: opposite (cosine) the head and the feet may lie as seen from the pelvis, for a tree to pass as one.
+LIMB_LENGTH_RATIO = 1.25
+HEAD_FEET_COS = -0.5
+#: and how far below the lowest point of the legs, as a fraction of head-to-feet height, any other
+#: joint of the body may reach
+LOWEST_SLACK = 0.1
+
+
+def _check_humanoid(tree: _Tree, found: dict) -> None:
+    """Raise :class:`RigError` unless the roles found look like a body: the legs (and the arms)
+    equally long within :data:`LIMB_LENGTH_RATIO`, and the head and the feet on opposite sides of
+    the pelvis in the pose (any frame, any up axis). A tree of random branches fails here."""
+    for limb, (mid, end) in (("legs", ("shin", "foot")), ("arms", ("forearm", "hand"))):
+        lengths = [tree.bone[found[mid][s]] + tree.bone[found[end][s]] for s in range(2)]
+        if min(lengths) <= 0 or max(lengths) > LIMB_LENGTH_RATIO * min(lengths):
+            raise RigError(f"cannot find a humanoid in the skeleton's tree: the two branches taken for the {limb} "
+                           f"measure {lengths[0]:.3g} and {lengths[1]:.3g} m (a body's differ by under "
+                           f"{(LIMB_LENGTH_RATIO - 1) * 100:.0f} %)")
+    p = tree.p
+    up = p[found["head"]] - p[found["pelvis"]]
+    feet = 0.5 * (p[found["foot"][0]] + p[found["foot"][1]])
+    down = feet - p[found["pelvis"]]
+    cos = float(up @ down) / max(float(np.linalg.norm(up) * np.linalg.norm(down)), 1e-12)
+    if cos > HEAD_FEET_COS:
+        raise RigError("cannot find a humanoid in the skeleton's tree: the branches taken for the head and the feet "
+                       f"are not on opposite sides of the pelvis in the pose read (cosine {cos:.2f}; a standing or "
+                       f"walking body's is near -1)")
+    # the feet end lowest: nothing of the body (the pelvis and below it) hangs far below them
+    height = float(np.linalg.norm(p[found["head"]] - feet))
+    axis = (p[found["head"]] - feet) / max(height, 1e-12)
+    below = [found["pelvis"], *tree.descendants(found["pelvis"])]
+    legs = {j for s in range(2) for j in (found["thigh"][s], *tree.descendants(found["thigh"][s]))}
+    lowest_leg = min(float(p[j] @ axis) for j in legs)
+    lowest = min(float(p[j] @ axis) for j in below)
+    if lowest < lowest_leg - LOWEST_SLACK * height:
+        raise RigError("cannot find a humanoid in the skeleton's tree: a branch reaches "
+                       f"{(lowest_leg - lowest) / height * 100:.0f} % of the body's height below the feet in the pose "
+                       "read (a body's feet are its lowest point)")
+
+
 def rig_from_structure(names, parents, positions, end_site_parents=(), end_positions=None) -> Rig:
     """Roles from the tree and a pose of it (``positions (J, 3)`` of the joints, ``end_positions``
     of the End Sites, in any right-handed frame): the five most prominent branches are the legs,
@@ -551,6 +644,7 @@ def rig_from_structure(names, parents, positions, end_site_parents=(), end_posit
         found[k] = (limbs[0][k], limbs[1][k])
     for k in ("clavicle", "upper_arm", "forearm", "hand"):
         found[k] = (limbs[2][k], limbs[3][k])
+    _check_humanoid(tree, found)
     left = _left(tree, found)
     for group in (("thigh", "shin", "foot", "toe"), ("upper_arm", "forearm", "hand", "clavicle")):
         if _swap(tree, names, found, left, group):

@@ -23,6 +23,7 @@ from .maths import safe_normalize
 from .motion import Motion, Pose, sample
 from .params import RuleParams
 from .threat import ThreatFeatures
+from .rig import needs_roles
 
 __all__ = ["Support", "plant_feet", "clip_floor", "desired_com", "ground_pose", "PLANT_SAMPLES", "FLOOR_SAMPLES"]
 
@@ -83,6 +84,7 @@ def _level(character, rot, pos, on_ground):
     return quat.normalize(quat.multiply(level, rot)), pivot + quat.rotate(level, pos - pivot)
 
 
+@needs_roles
 @compiled
 def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None) -> Support:
     """Plant both feet for a response at clip time ``t_s``, flat on the clip's floor
@@ -123,6 +125,7 @@ def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None)
     return Support(pos.at[:, 1].add(-drop), rot, ~held)
 
 
+@needs_roles
 def desired_com(character, support: Support, features: ThreatFeatures, params: RuleParams | None = None):
     """The balance target on the ground ``(x, z)``: the centre of support (mean of the planted
     soles' contact points), shifted ``params.brace_shift_m`` horizontally toward where the threat

@@ -25,6 +25,7 @@ from .kinematics import fk_transforms
 from .maths import point_segment, safe_normalize, segment_segment
 from .motion import Motion, halt, sample
 from .params import RuleParams
+from .rig import needs_roles
 
 __all__ = ["Threat", "ThreatFeatures", "threat_features", "body_frame", "threat_position",
            "threat_velocity", "aimed_threat", "aim", "DIRECTIONS", "TARGETS", "GRAVITY_MPS2", "threat_from_spec"]
@@ -190,6 +191,7 @@ def threat_velocity(threat: Threat, t_s) -> Float[Array, "... 3"]:
     return v + g * dt
 
 
+@needs_roles
 def body_frame(character, q_world, p_world) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
     """Origin (pelvis) and axes of the body frame: rows ``forward, up, right`` in world coordinates.
 
@@ -237,6 +239,7 @@ class ThreatFeatures(eqx.Module):
     will_hit: Bool[Array, "*b"]
 
 
+@needs_roles
 @compiled
 def threat_features(character, motion: Motion, threat: Threat, params=None) -> ThreatFeatures:
     """Features of ``threat`` for ``character`` playing ``motion`` (see the module docstring).
@@ -342,6 +345,7 @@ DIRECTIONS = {"front": 0.0, "front-right": 45.0, "right": 90.0, "back-right": 13
 TARGETS = {"head": 0.93, "chest": 0.72, "belly": 0.6, "knees": 0.3}
 
 
+@needs_roles
 def aimed_threat(character, motion: Motion, direction="front", target="chest", speed_mps=8.0, radius_m=0.1,
                  mass_kg=0.5, appear_time_s=0.3, flight_s=0.5, elevation_deg=0.0, thrown=False,
                  halted=True) -> Threat:
@@ -397,6 +401,7 @@ def aimed_threat(character, motion: Motion, direction="front", target="chest", s
                halt_over_s=None if over is None else num(over))
 
 
+@needs_roles
 @compiled
 def aim(character, motion: Motion, azimuth_deg, elevation_deg, height_m, speed_mps, flight_s, appear_time_s, thrown,
         radius_m, mass_kg, halt_over_s=None) -> Threat:

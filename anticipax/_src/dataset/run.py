@@ -21,6 +21,7 @@ from .layout import (Plan, context_bytes, decode_context, header_doc, is_finishe
                      write_manifest, write_shard)
 from .program import DEFAULT_LANES, build_program, cast_floats, compute_shard
 from .ray_backend import run_ray
+from ..rig import needs_roles
 
 
 @dataclasses.dataclass
@@ -59,6 +60,7 @@ class Report:
         return "\n".join(lines)
 
 
+@needs_roles
 def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size: int = 1024,
              chunk_size: int | None = None, lanes: int = DEFAULT_LANES, startle: bool = True,
              window_s: float | None = None, devices=None, shards=None, backend: str = "local",

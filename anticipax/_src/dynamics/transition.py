@@ -28,6 +28,7 @@ from ..threat import threat_position, threat_velocity
 from .model import Model, make_model
 from ..maths import smoothstep
 from .physics import Ball, SimParams, joint_index_tables, hinge_angles, initial_state, local_pose, local_rates, rollout
+from ..rig import needs_roles
 
 __all__ = ["SimulatedResponse", "simulate", "pose_to_q", "pose_velocity"]
 
@@ -116,6 +117,7 @@ def _yaw(angle):
     return quat.from_axis_angle(up, angle)
 
 
+@needs_roles
 def simulate(character, clip: Motion, response, sim_params: SimParams | None = None, *, model: Model | None = None,
              lead_s: float = 0.1, window_s: float = 0.6, blend_s: float = 0.4) -> SimulatedResponse:
     """The ``response`` (a kinematic :class:`~anticipax.Response` of ``character`` to a threat while

@@ -32,7 +32,7 @@ from .. import quaternion as quat
 from ..body import Reference, stance_sole_normals
 from .archive import write_text
 from ..character import Character, make_character
-from ..rig import RigError, detect_rig
+from ..rig import Rig, RigError, RigWarning, detect_rig
 from ..motion import Motion
 from ..skeleton import POSITION_CHANNELS, ROTATION_CHANNELS, make_skeleton
 
@@ -500,8 +500,19 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
         rig_ = detect_rig(skel.names, skel.parents, mapping=rig, positions=pose_p,
                           end_site_parents=skel.end_site_parents, end_positions=pose_e)
     except RigError as e:
-        raise BVHError(path, None, str(e)) from None
-    if position_channels == "auto" and np.linalg.norm(np.asarray(data.offsets[0])) * scale > 0.05 and T:
+        if rig is not None:  # the mapping given does not fit the file
+            raise BVHError(path, None, str(e)) from None
+        # not a humanoid the roles can be read from: load it anyway (FK, COM, save and view work);
+        # what needs the roles says so
+        rig_ = Rig.none(f"{path}: {e}")
+        import warnings
+
+        warnings.warn(f"{path}: no roles resolved, loaded without them (FK, COM, saving and viewing work; "
+                      f"responding needs roles){'' if up_arg != 'auto' else ', up axis taken as +Y'}: {e}",
+                      RigWarning, stacklevel=2)
+        if up_arg == "auto":
+            up_arg = "y"
+    if position_channels == "auto" and rig_.resolved and np.linalg.norm(np.asarray(data.offsets[0])) * scale > 0.05 and T:
         # Some exporters write root motion relative to the OFFSET. Take the reading that puts the
         # feet on the ground (nearest to the lowest point of the reference frame's sole).
         root_add, trans_add, _, _ = _channel_arrays(data, scale, add=True)
@@ -515,7 +526,7 @@ def load_bvh(path: str | os.PathLike, scale: float | str = "auto", up: str = "au
         rot[:, 0] = quat.multiply_np(np.broadcast_to(q, rot[:, 0].shape), rot[:, 0])
     # the soles square to the feet as they stand in the clip (a reference frame can catch a foot
     # at toe-off)
-    soles = stance_sole_normals(skel, rig_, rot, root, trans, float(data.frame_time)) if T >= 2 else None
+    soles = stance_sole_normals(skel, rig_, rot, root, trans, float(data.frame_time)) if T >= 2 and rig_.resolved else None
     if reference_frame == "rest" or T == 0:
         reference = Reference(skel, sole_up_local=soles)
     else:

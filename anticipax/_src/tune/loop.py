@@ -23,6 +23,7 @@ from ..params import RuleParams
 from ..timeline import response_window_s
 from .program import (DEFAULT_FREE, PARAM_NAMES, as_program_input, batch_loss, batched_examples, batched_threats,
                       default_bounds, params_from_vector, take_samples, tiled)
+from ..rig import needs_roles
 
 
 @dataclasses.dataclass
@@ -141,6 +142,7 @@ def _resolved_bounds(params0, free, bounds, window_margin_s):
     return b, p0
 
 
+@needs_roles
 def tune(character, motion, threats, objective: Objective, params0: RuleParams | None = None, *, examples=None,
          holdout=None, holdout_examples=None, free=DEFAULT_FREE, bounds=None, optimizer=None,
          learning_rate: float = 0.05, steps: int = 100, patience: int = 20, min_delta: float = 1e-4,
