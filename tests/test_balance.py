@@ -67,18 +67,17 @@ def test_sweep_meets_the_targets(balanced):
 
 def test_sweep_keeps_joint_limits(balanced):
     """Joint limits (widened to include the rule pose, as the rules' are) hold for >= 99 % of
-    balanced poses at every joint whose rule pose is inside them. On the CC rig the anatomical
-    defaults are about its crumpled rest pose, and the clip already has thighs and feet past them
-    (rotation vectors near 170 deg); there the limits say nothing, and how far those joints go on
-    (a placed foot turns its ankle to the landing orientation) is reported in
-    ``limit_excess_rad``."""
+    balanced poses at every joint whose rule pose is inside them, read as the limits read them (on
+    the branch nearest their centre, the reference pose's for the anatomical defaults of a BVH
+    rig). How far the others go on (a placed foot turns its ankle to the landing orientation) is
+    reported in ``limit_excess_rad``, checked here against an independent computation."""
     character, motion, threats, ant, bal = balanced
     from anticipax import quaternion as quat
 
     lo, hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
     for kind, rule_pose, res, _, _ in _kinds(ant, bal):
         excess = np.asarray(jax.vmap(lambda q, r: _per_joint_excess(character, q, r))(res.pose.rotations, rule_pose.rotations))
-        ref = np.asarray(quat.to_rotvec(rule_pose.rotations))
+        ref = np.asarray(quat.to_rotvec_near(rule_pose.rotations, jnp.broadcast_to(_centre(character), rule_pose.rotations.shape[:-1] + (3,))))
         inside = np.all((ref >= lo - 1e-9) & (ref <= hi + 1e-9), -1)  # (N, J)
         worst = np.where(inside, excess, 0.0).max(-1)
         assert np.mean(worst <= 1e-6) >= 0.99, f"{kind}: limits broken in {np.mean(worst > 1e-6):.1%}"
@@ -87,10 +86,16 @@ def test_sweep_keeps_joint_limits(balanced):
         np.testing.assert_allclose(np.asarray(res.limit_excess_rad), excess.max(-1), atol=1e-9)
 
 
+def _centre(character):
+    """The rotation vectors the character's limits are measured about, ``(J, 3)``."""
+    c = character.limits.centre
+    return jnp.zeros_like(jnp.asarray(character.limits.lo)) if c is None else jnp.asarray(c)
+
+
 def _per_joint_excess(character, rotations, reference):
     from anticipax import quaternion as quat
 
-    ref = quat.to_rotvec(reference)
+    ref = quat.to_rotvec_near(reference, jnp.broadcast_to(_centre(character), reference.shape[:-1] + (3,)))
     rv = quat.to_rotvec_near(rotations, ref)
     lo = jnp.minimum(jnp.asarray(character.limits.lo), ref)
     hi = jnp.maximum(jnp.asarray(character.limits.hi), ref)

@@ -61,8 +61,10 @@ def test_outputs_finite_and_limits_hold(sweep):
         assert np.all(np.isfinite(np.asarray(pose.rotations))) and np.all(np.isfinite(np.asarray(pose.root_position)))
     lim_lo, lim_hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
     for pose, clip in ((res.startle, res.clip_startle), (res.sustained, res.clip_sustained)):
-        # measured on the branch nearest the clip's (a joint near a half turn does not wrap)
-        rv_clip_all = quat.to_rotvec(clip.rotations)
+        # measured as the limits read them: the clip's on the branch nearest the limits' centre (the
+        # reference pose's), the pose's on the branch nearest the clip's (no wrap near a half turn)
+        centre = np.zeros_like(lim_lo) if character.limits.centre is None else np.asarray(character.limits.centre)
+        rv_clip_all = quat.to_rotvec_near(clip.rotations, jnp.broadcast_to(jnp.asarray(centre), clip.rotations.shape[:-1] + (3,)))
         rv = np.asarray(quat.to_rotvec_near(pose.rotations, rv_clip_all))[:, 1:]
         rv_clip = np.asarray(rv_clip_all)[:, 1:]
         lo = np.minimum(lim_lo[None, 1:], rv_clip) - 1e-9

@@ -192,6 +192,8 @@ class Reference:
         # each foot's sole normal in its joint's frame, where known (from the clip's stance,
         # :func:`stance_sole_normals`); else the soles are level in this pose
         self.sole_up_local = None if sole_up_local is None else np.asarray(sole_up_local, np.float64)
+        #: the pose's local rotations ``(J, 4)``, or None for the rest pose (every one the identity)
+        self.rotations = None if rotations is None else np.asarray(rotations, np.float64)
         self.q, self.p, self.e = skeleton.world_np(rotations, root_position, translations)
 
     def to_local(self, j: int, world_vec: np.ndarray) -> np.ndarray:

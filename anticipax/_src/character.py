@@ -129,6 +129,6 @@ def make_character(skeleton: Skeleton, rig: Rig | dict | None = None, body: Body
     if body is None:
         body = (body_from_de_leva(skeleton, rig, body_mass_kg, reference) if rig.resolved
                 else body_from_bones(skeleton, body_mass_kg, reference))
-    if limits is None:
-        limits = anatomical_limits(skeleton, rig)
+    if limits is None:  # about the pose the character stands in (a rig's rest rotations can be anything)
+        limits = anatomical_limits(skeleton, rig, None if reference is None else reference.rotations)
     return Character(skeleton, rig, body, limits, name, file_scale_m, file_up, file_positions_add)

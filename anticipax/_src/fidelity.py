@@ -21,10 +21,11 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .kinematics import fk, foot_contact_points
-from .limits import max_limit_excess
+from .limits import max_limit_excess, with_clip_range
 from .motion import halt
 from .threat import threat_position
 from .rig import needs_roles
@@ -79,7 +80,7 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     and feet), ``pelvis_drop_m`` (the largest drop of the pelvis below the clip's height in the
     window), ``peak_speed_ratio`` (the response's fastest joint over the clip's fastest, in the window),
     ``limit_excess_rad`` (the final motion's largest excursion past the limits widened by the clip's
-    own pose at that frame), ``skate_cm``, ``flat_fraction`` (of the hold's frames with both feet
+    range of motion and its own pose at that frame), ``skate_cm``, ``flat_fraction`` (of the hold's frames with both feet
     flat), ``flat`` (every hold frame flat), ``head_off_line_m`` (at contact, the response's
     distance from the threat's line less the clip's), ``block_error_m`` (the blocking hands'
     largest), ``converged`` and ``active``."""
@@ -134,7 +135,8 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     drop = np.asarray(fk_fn(character, clip))[i0:i0 + W, pelvis, 1] - np.asarray(fk_fn(character, response.motion))[
         i0:i0 + W, pelvis, 1]
     # the final motion against the limits widened by the clip's own pose at each frame
-    excess = float(np.max(np.asarray(excess_fn(character, response.motion.rotations, clip.rotations))[i0:i0 + W]))
+    widened = with_clip_range(character, jnp.asarray(clip.rotations))
+    excess = float(np.max(np.asarray(excess_fn(widened, response.motion.rotations, clip.rotations))[i0:i0 + W]))
     return {"active": active, "spikes": int(s.sum()), "spike_joints": sorted({names[j] for j in np.nonzero(s)[1]}),
             "spikes_by_phase": by_phase, "pelvis_drop_m": float(drop.max()),
             "peak_speed_ratio": peak, "limit_excess_rad": excess,

@@ -2,8 +2,10 @@
 defaults about the reference pose), and the checks and clamps every stage applies.
 
 Limits are on the local rotation vector (radians, the joint's frame), per component, ``lo, hi
-(J, 3)``; hinges use the component along their axis. A clip's own pose never counts as past a
-limit: the limits are widened to include it (:func:`widened_limits`).
+(J, 3)``, read on the branch nearest the limits' ``centre`` (the reference pose's, for anatomical
+limits about it); hinges use the component along their axis. A clip's own pose never counts as
+past a limit: the limits are widened to include the clip's range of motion
+(:func:`with_clip_range`) and each frame's own pose (:func:`widened_limits`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from .rig import Rig
 from .skeleton import Skeleton
 
 __all__ = ["JointLimits", "ANATOMICAL_LIMITS_DEG", "anatomical_limits", "widened_limits", "limit_excess",
-           "limit_violation", "enforce_limits", "max_limit_excess"]
+           "limit_violation", "enforce_limits", "max_limit_excess", "read_rotvec", "with_clip_range"]
 
 
 class JointLimits(eqx.Module):
@@ -34,6 +36,10 @@ class JointLimits(eqx.Module):
     hi: Float[Array, "J 3"]
     torque_nm: Float[Array, " J"]
     source: str = eqx.field(static=True)
+    #: the rotation vectors ``(J, 3)`` the limits are measured about (the reference pose's local
+    #: rotations, for limits about it): every rotation is read on the branch nearest them, so a
+    #: joint whose reference turns near a half turn does not wrap; None is the identity
+    centre: Float[Array, "J 3"] | None = None
 
 
 #: Documented anatomical defaults (degrees, symmetric about the rest pose, per rotation-vector
@@ -46,7 +52,9 @@ ANATOMICAL_LIMITS_DEG = {
 }
 
 
-def anatomical_limits(skeleton: Skeleton, rig: Rig) -> JointLimits:
+def anatomical_limits(skeleton: Skeleton, rig: Rig, reference_rotations=None) -> JointLimits:
+    """:data:`ANATOMICAL_LIMITS_DEG` per role, about ``reference_rotations (J, 4)`` (the local
+    rotations of the reference pose the character stands in; default the identity)."""
     J = skeleton.num_joints
     deg = np.full(J, ANATOMICAL_LIMITS_DEG["other"])
     for j in rig.spine:
@@ -61,13 +69,44 @@ def anatomical_limits(skeleton: Skeleton, rig: Rig) -> JointLimits:
             if j >= 0:
                 deg[j] = ANATOMICAL_LIMITS_DEG[key]
     rad = np.deg2rad(deg)[:, None] * np.ones((1, 3))
-    return JointLimits(-rad, rad, np.full(J, np.nan), "anatomical defaults (anticipax.character.ANATOMICAL_LIMITS_DEG)")
+    if reference_rotations is None:
+        return JointLimits(-rad, rad, np.full(J, np.nan), "anatomical defaults (anticipax.character.ANATOMICAL_LIMITS_DEG)")
+    centre = quat.to_rotvec_np(reference_rotations)
+    return JointLimits(centre - rad, centre + rad, np.full(J, np.nan),
+                       "anatomical defaults (anticipax.character.ANATOMICAL_LIMITS_DEG) about the reference pose", centre)
+
+
+def _centre(character, dtype):
+    c = character.limits.centre
+    return jnp.zeros(jnp.shape(character.limits.lo), dtype) if c is None else jnp.asarray(c, dtype)
+
+
+def read_rotvec(character, q_local, joints=None):
+    """The rotation vectors of local rotations ``q_local (..., J or n, 4)`` as the limits read
+    them: on the branch nearest the limits' centre (of ``joints``, static, when given)."""
+    c = _centre(character, q_local.dtype)
+    c = c if joints is None else take_rows(c, joints)
+    return quat.to_rotvec_near(q_local, jnp.broadcast_to(c, q_local.shape[:-1] + (3,)))
+
+
+def with_clip_range(character, clip_rotations):
+    """The character with its limits widened by the clip's own range of motion: per joint and
+    rotation-vector component, the smallest and largest the clip's local rotations
+    ``clip_rotations (T, J, 4)`` take (read about the limits' centre). A response is then held to
+    what the character's limits allow or the clip itself does."""
+    import dataclasses
+
+    rv = read_rotvec(character, clip_rotations)
+    lim = character.limits
+    lo = jnp.minimum(jnp.asarray(lim.lo, rv.dtype), jnp.min(rv, 0))
+    hi = jnp.maximum(jnp.asarray(lim.hi, rv.dtype), jnp.max(rv, 0))
+    return dataclasses.replace(character, limits=dataclasses.replace(lim, lo=lo, hi=hi))
 
 
 def limit_violation(character, joints, q_local):
     """How far (rad, summed over components) local rotations ``q_local (..., n, 4)`` of
     ``joints`` (static) lie outside their limits."""
-    rv = quat.to_rotvec(q_local)
+    rv = read_rotvec(character, q_local, joints)
     lo = take_rows(jnp.asarray(character.limits.lo, rv.dtype), joints)
     hi = take_rows(jnp.asarray(character.limits.hi, rv.dtype), joints)
     return jnp.sum(jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), -1)
@@ -77,7 +116,7 @@ def widened_limits(character, reference_rotations, rotations):
     """``(rv, lo, hi)``: the rotation vectors of ``rotations`` (on the branch nearest the
     reference's, so a joint near a half turn does not wrap) and the character's limits widened to
     include ``reference_rotations``, all ``(..., J, 3)``."""
-    rv_ref = quat.to_rotvec(reference_rotations)
+    rv_ref = read_rotvec(character, reference_rotations)
     rv = quat.to_rotvec_near(rotations, rv_ref)
     lo = jnp.minimum(jnp.asarray(character.limits.lo, rv.dtype), rv_ref)
     hi = jnp.maximum(jnp.asarray(character.limits.hi, rv.dtype), rv_ref)

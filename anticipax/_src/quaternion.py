@@ -306,6 +306,23 @@ def euler_to_quat_np(euler_deg: np.ndarray, order: str) -> np.ndarray:
     return q
 
 
+def to_rotvec_np(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (angle times unit axis, angle in [0, pi]) of wxyz quaternions, float64 numpy.
+
+    Arguments:
+        q: quaternions ``(..., 4)``.
+
+    Returns:
+        Rotation vectors ``(..., 3)``.
+    """
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., :1] < 0, -q, q)
+    s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    return q[..., 1:] * np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+
+
 def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
     """Rotation matrices of wxyz quaternions, float64 numpy.
 

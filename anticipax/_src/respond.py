@@ -31,10 +31,10 @@ from jaxtyping import Array, Bool, Float, Int
 from . import quaternion as quat
 from .anticipation import Anticipation, anticipate
 from .balance import BalanceResult, balance, moving_fraction
-from .character import strip_metadata
+from .character import strip_metadata, upper_body_mask
 from .ik import apply_offsets
 from .io.archive import load_tree, save_tree
-from .limits import enforce_limits, limit_excess
+from .limits import enforce_limits, limit_excess, with_clip_range
 from .maths import smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
@@ -389,13 +389,28 @@ def balance_frames(character, frames: Frames, feet: FeetPlan, params: RuleParams
                            frames.initial_xz)
 
 
+def _trunk_mask(character) -> np.ndarray:
+    """Static mask ``(J,)`` of the joints above the hips but for the arms from the shoulder down
+    (the spine, neck, head, clavicles): those the final clamp holds to their limits. The legs are
+    the balance solve's (their feet are planted), the arms the limit easing's (a box clamp on a
+    blocking arm far past its limits snaps between faces)."""
+    m = upper_body_mask(character)
+    for j in character.rig.upper_arms:
+        m[[j, *character.skeleton.descendants(j)]] = False
+    return m
+
+
 def finish(character, frames: Frames, solved: BalanceResult, feet: FeetPlan, w: Weights) -> tuple[Pose, BalanceResult]:
     """The response's frames: an arm the straight hand path would take past its joint limits goes
-    back toward its blended (limit-respecting) pose, smoothly with the excess, and frames outside
-    the response are the clip. Returns the frames and the balance outcomes with those arms."""
+    back toward its blended (limit-respecting) pose, smoothly with the excess, the trunk (spine,
+    neck, head, clavicles) is then clamped into its limits, and frames outside the response are
+    the clip. Returns the frames and the balance outcomes with those rotations."""
     arms = _despike(character, _arms_within_limits(character, frames.pose.rotations, solved.pose.rotations))
-    solved = eqx.tree_at(lambda o: o.pose.rotations, solved, arms)
     clip = feet.clip
+    # no trunk joint past its limits (the character's, widened by the clip's range and pose)
+    held = jax.vmap(lambda c, q: enforce_limits(character, c, q))(clip.rotations, arms)
+    held = jnp.where(jnp.asarray(_trunk_mask(character))[:, None], held, arms)
+    solved = eqx.tree_at(lambda o: o.pose.rotations, solved, held)
     pick = lambda x, y: jnp.where(jnp.reshape(w.engaged, w.engaged.shape + (1,) * (x.ndim - 1)), x, y)
     final = Pose(pick(solved.pose.root_position, clip.root_position), pick(solved.pose.rotations, clip.rotations),
                  clip.translations)
@@ -439,6 +454,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     """The response program, stage by stage (``motion`` may be padded past its ``n_frames`` real
     frames, by repeating the last). The Response it returns holds the window's motion only
     (``W`` frames from ``window_start``); :func:`respond` puts it into the whole clip."""
+    character = with_clip_range(character, motion.rotations)  # what the clip does is within limits
     t_a = jnp.asarray(threat.appear_time_s, jnp.result_type(motion.rotations))
     halted = halt(motion, t_a, params.plant_lookahead_s)  # the character stops to respond; the joints play on
     a = anticipate(character, halted, threat, params)  # the threat's features and the key poses

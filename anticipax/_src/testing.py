@@ -25,7 +25,7 @@ import functools
 import numpy as np
 
 from .kinematics import com_ground, foot_contact_points, signed_distance_to_support, support_from_soles
-from .limits import limit_excess
+from .limits import limit_excess, with_clip_range
 from .metrics import CONTACT_HEIGHT_M, sole_contacts
 from .quaternion import angle_between, identity
 
@@ -173,9 +173,9 @@ def assert_feet_planted(character, motion_or_response, tol_cm: float = 1.0, fram
 
 def assert_within_limits(character, motion_or_response, tol_rad: float = 1e-6, reference=None, frames=None) -> None:
     """Every limited joint's rotation lies inside the character's limits (widened to include
-    ``reference``, a motion of the same frames such as the clip a response was made from: its own
-    poses never count as past a limit; without one, widened only to include the rest pose), to
-    ``tol_rad``.
+    ``reference``, a motion of the same frames such as the clip a response was made from, frame by
+    frame and by its whole range of motion: its own poses never count as past a limit; without
+    one, widened only to include the rest pose), to ``tol_rad``.
 
     Arguments:
         character: the character.
@@ -198,6 +198,7 @@ def assert_within_limits(character, motion_or_response, tol_rad: float = 1e-6, r
         if np.shape(ref) != np.shape(rot):
             raise ValueError(f"assert_within_limits: reference rotations have shape {np.shape(ref)}, "
                              f"the motion {np.shape(rot)}")
+        character = with_clip_range(character, jnp.asarray(ref, rot.dtype))  # and the clip's own range
     excess = np.asarray(_frame_limit_excess(character, ref, rot)).max(axis=-1)  # (T, J)
     limited = np.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])
     excess = np.where(limited[None], excess, 0.0)

@@ -40,7 +40,8 @@ class Model(eqx.Module):
     (N m s/rad), ``dof_inertia (nv,)`` (the rest-pose inertia of the subtree below a joint about the
     joint, kg m^2), ``gain_inertia (nv,)`` (the inertia that scales a joint's PD gains: the subtree's,
     and for the legs, which carry the body, the rest of the body's), ``torque_limit (nv,)`` (N m, ``inf`` unlimited),
-    ``limit_lo``/``limit_hi (J, 3)`` (rotation-vector limits, as :class:`~anticipax.JointLimits`),
+    ``limit_lo``/``limit_hi (J, 3)`` (rotation-vector limits, as :class:`~anticipax.JointLimits`,
+    read near ``limit_centre``),
     ``shapes``, and the contact points ``point_local_m (P, 3)`` with radii ``point_radius_m (P,)``.
     """
 
@@ -66,6 +67,8 @@ class Model(eqx.Module):
     dof_joint: tuple[int, ...] = eqx.field(static=True)
     point_joint: tuple[int, ...] = eqx.field(static=True)
     name: str = eqx.field(static=True, default="model")
+    #: the rotation vectors the limits are read near (:attr:`~anticipax.JointLimits.centre`), or None
+    limit_centre: Float[Array, "J 3"] | None = None
 
     @property
     def num_joints(self) -> int:
@@ -302,4 +305,5 @@ def make_model(character, *, shapes: Shapes | None = None, armature_kgm2: float 
     return Model(skel, m, np.asarray(body.com_local_m, float), np.asarray(body.inertia_local, float), armature,
                  damping, dof_inertia, gain_inertia, torque, np.asarray(character.limits.lo, float),
                  np.asarray(character.limits.hi, float), shapes, pl, pr, tuple(types), tuple(q_start),
-                 tuple(v_start), nq, nv, tuple(dof_joint), pj, getattr(character, "name", "model"))
+                 tuple(v_start), nq, nv, tuple(dof_joint), pj, getattr(character, "name", "model"),
+                 None if character.limits.centre is None else np.asarray(character.limits.centre, float))
