@@ -79,8 +79,8 @@ def rng():
 
 def run_cli(*args, cwd, cache=None):
     """``anticipax ARGS`` in a subprocess, as a user runs it (persistent cache in ``cache``, by
-    default ``cwd/.cache``)."""
-    env = dict(os.environ, ANTICIPAX_CACHE=str(cache or pathlib.Path(cwd) / ".cache"))
+    default the session's: a program one command compiled, another finds there)."""
+    env = dict(os.environ, ANTICIPAX_CACHE=str(cache or _CACHE))
     return subprocess.run([sys.executable, "-m", "anticipax", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, env=env, timeout=600)
 
@@ -88,7 +88,7 @@ def run_cli(*args, cwd, cache=None):
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory):
     """``anticipax demo`` once per session: ``(folder it ran in, CompletedProcess)``; its output
-    is in ``folder/demo`` and its compilation cache in ``folder/.cache`` (later runs there reuse it)."""
+    is in ``folder/demo``, its compiled programs in the session's cache (later runs reuse them)."""
     root = tmp_path_factory.mktemp("demo-run")
     return root, run_cli("demo", "--out", root / "demo", cwd=root)
 
@@ -114,8 +114,10 @@ def cli(monkeypatch, capsys):
 #: Modules that run on one worker, in this order: the tuning notebook reuses the tuning program
 #: test_objectives compiled (the session's persistent cache), and the viewer tests reuse the
 #: session's ``anticipax demo`` run (a session fixture is made once per worker).
-_GROUPS = {"test_objectives": "tuning", "test_walkthrough_notebooks": "tuning", "test_cli": "demo",
-           "test_viz": "demo"}
+_GROUPS = {"test_objectives": "tuning", "test_cli": "demo", "test_viz": "demo"}
+#: Single tests in another module's group: the tuning notebook after test_objectives (the other
+#: notebooks share nothing with it and run in a group of their own, on whichever worker is free)
+_TEST_GROUPS = {"test_the_notebook_runs_and_ends_with_its_figures[tuning]": "tuning"}
 
 
 def pytest_xdist_auto_num_workers(config):
@@ -125,11 +127,13 @@ def pytest_xdist_auto_num_workers(config):
 
 
 #: The longest groups first (minutes on two cores), so that no worker starts one near the end.
-_FIRST = ("tuning", "demo", "test_dataset", "test_balance", "test_rules")
+_FIRST = ("tuning", "demo", "test_dataset", "test_walkthrough_notebooks", "test_balance", "test_rules")
 
 
 def pytest_collection_modifyitems(config, items):
     def group(item):
+        if item.name in _TEST_GROUPS:
+            return _TEST_GROUPS[item.name]
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else item.nodeid
         return _GROUPS.get(module, module)
 
