@@ -296,3 +296,21 @@ def test_a_deep_chain_and_a_large_tree_load_compile_fk_fast_and_need_roles_only_
         assert r.returncode == 0 and "COM height" in r.stdout, r.stderr
         r = run("respond", "--motion", path, "--out", tmp_path / "out", cwd=tmp_path)
         assert r.returncode == 2 and "respond needs the character's roles" in r.stderr.strip().splitlines()[-1], r.stderr
+
+
+def test_an_endless_look_ahead_still_sees_the_threat(default_character):
+    """``lookahead_s = 1e9`` (a dataset's ``[params]`` once made one where no threat was active):
+    the hit test solves each interval's closest approach, so a threat aimed at the head is still a
+    hit and one 5 m to the side a miss. The contact time is the closest approach within the
+    interval the threat crosses, against the body as it stands at the interval's start, so with
+    samples 1.5e7 s apart it comes 0.08 s after the default look-ahead's (bounded here by 0.1 s)."""
+    character, clip = default_character
+    th = ax.aimed_threat(character, clip, "front", "head", speed_mps=8.0, radius_m=0.1, appear_time_s=0.3,
+                         flight_s=0.5)
+    wide = eqx.tree_at(lambda t: t.position_m, th, th.position_m + jnp.asarray([0.0, 0.0, 5.0], th.position_m.dtype))
+    features = jax.jit(ax.threat_features)
+    base = features(character, clip, th, ax.RuleParams())
+    endless = features(character, clip, th, ax.RuleParams(lookahead_s=1e9))
+    assert bool(base.will_hit) and bool(endless.will_hit)
+    assert 0.0 <= float(endless.contact_time_s) - float(base.contact_time_s) <= 0.1
+    assert not bool(features(character, clip, wide, ax.RuleParams(lookahead_s=1e9)).will_hit)
