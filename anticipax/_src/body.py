@@ -410,7 +410,9 @@ def body_from_bones(skeleton, body_mass_kg: float = 70.0, reference: Reference |
     bones = [(int(p), pos[j]) for j, p in enumerate(skeleton.parents) if p >= 0]
     bones += [(int(p), ends[e]) for e, p in enumerate(skeleton.end_site_parents)]
     lengths = np.array([np.linalg.norm(b - pos[j]) for j, b in bones])
-    total = lengths.sum()
+    total = float(lengths.sum())
+    if not total > 0:
+        raise ValueError("body_from_bones: every bone of the skeleton has zero length; a body needs its bone lengths")
     masses, com_w, inertia_w = np.zeros(J), np.zeros((J, 3)), np.zeros((J, 3, 3))
     for (j, b), L in zip(bones, lengths):
         if L <= 0:
