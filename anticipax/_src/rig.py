@@ -131,7 +131,7 @@ def needs_roles(fn):
     def call(character, *args, **kwargs):
         rig = getattr(character, "rig", None)
         if rig is not None:
-            rig.require(f"{fn.__module__.rsplit('.', 1)[-1]}.{fn.__name__}" if fn.__name__.startswith("_") else fn.__name__)
+            rig.require(fn.__name__)
         return fn(character, *args, **kwargs)
 
     return call
@@ -432,15 +432,6 @@ class _Tree:
         self.reach, self.heavy, self.tip = reach, heavy, tip
         self.leaves = [j for j in range(J) if not self.children[j]]
 
-    def descendants(self, j: int) -> list[int]:
-        """Every joint below ``j``."""
-        out, stack = [], list(self.children[j])
-        while stack:
-            k = stack.pop()
-            out.append(k)
-            stack.extend(self.children[k])
-        return out
-
     def branch_length(self, leaf: int) -> float:
         """Length of ``leaf``'s branch: from where it leaves a longer path (End Site included)."""
         j = leaf
@@ -578,8 +569,9 @@ def _check_humanoid(tree: _Tree, found: dict) -> None:
     # the feet end lowest: nothing of the body (the pelvis and below it) hangs far below them
     height = float(np.linalg.norm(p[found["head"]] - feet))
     axis = (p[found["head"]] - feet) / max(height, 1e-12)
-    below = [found["pelvis"], *tree.descendants(found["pelvis"])]
-    legs = {j for s in range(2) for j in (found["thigh"][s], *tree.descendants(found["thigh"][s]))}
+    under = lambda top: [j for j in range(len(tree.parents)) if _is_ancestor(tree.parents, top, j)]  # top included
+    below = under(found["pelvis"])
+    legs = {j for s in range(2) for j in under(found["thigh"][s])}
     lowest_leg = min(float(p[j] @ axis) for j in legs)
     lowest = min(float(p[j] @ axis) for j in below)
     if lowest < lowest_leg - LOWEST_SLACK * height:

@@ -568,7 +568,7 @@ def _channel_needs(chans, t, offset, rot, scale):
 
     ``t (T, 3)`` the joint's local position in file units, ``offset (3,)`` its OFFSET, ``rot (T, 4)``
     its local rotation. Returns ``(missing channel names, lost metres, lost radians)``."""
-    missing, lost_m, lost_rad = [], 0.0, 0.0
+    missing, lost_rad = [], 0.0
     absent = [c for c, name in enumerate(POSITION_CHANNELS) if name not in chans]
     lost_m = max((float(np.max(np.abs(t[:, c] - offset[c]), initial=0.0)) * scale for c in absent), default=0.0)
     if lost_m > CHANNEL_LOSS_M:  # all three, as files write them, rather than an odd subset
