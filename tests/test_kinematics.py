@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
-from scipy.spatial import ConvexHull
 
 import anticipax as ax
 from anticipax import quaternion as quat
+from reference import support_sdf
 
 
 def _perturbed_pose(character, motion, frame, rng, scale=0.3):
@@ -63,19 +63,6 @@ def test_wrong_joint_count_is_a_clear_error(default_character):
         ax.fk(character, ax.Pose(motion.root_positions[0], motion.rotations[0, :14]))
 
 
-def _hull_sdf(point, pts):
-    """Reference: scipy's convex hull, distance to its edges, sign from the hull equations."""
-    hull = ConvexHull(pts)
-    verts = pts[hull.vertices]
-    d = np.inf
-    for a, b in zip(verts, np.roll(verts, -1, axis=0)):
-        ab = b - a
-        t = np.clip((point - a) @ ab / (ab @ ab), 0, 1)
-        d = min(d, np.linalg.norm(point - a - t * ab))
-    inside = np.all(hull.equations[:, :2] @ point + hull.equations[:, 2] <= 0)
-    return -d if inside else d
-
-
 def test_signed_distance_matches_scipy_hull(rng):
     for _ in range(200):
         n = rng.integers(3, 9)
@@ -86,7 +73,7 @@ def test_signed_distance_matches_scipy_hull(rng):
         for _ in range(5):
             p = rng.normal(size=2) * 0.3
             ours = float(ax.signed_distance_to_support(jnp.asarray(p), sp))
-            assert abs(ours - _hull_sdf(p, pts[mask])) < 1e-12
+            assert abs(ours - support_sdf(p, pts[mask])) < 1e-12
 
 
 def test_signed_distance_degenerate_supports():

@@ -1,6 +1,5 @@
 """Threat features and the anticipation rules over sweeps of threats on humanoid3d and the CMU rig."""
 
-import functools
 
 import equinox as eqx
 import jax
@@ -10,7 +9,6 @@ import pytest
 
 import anticipax as ax
 from anticipax import quaternion as quat
-from anticipax._src.motion import sample
 from anticipax import RuleParams
 from anticipax._src.rules import lean, recoil, turn
 from anticipax import anticipate
@@ -53,6 +51,39 @@ def test_features_of_a_ball_at_the_head(default_character):
     assert abs(float(f.size_rel_head) - 0.11 / character.body.head_radius_m) < 1e-12
     # relative to the pelvis, which walks toward it at about 1 m/s: 8.4 + 1
     assert 8.9 < float(f.speed_rel) * character.body.stature_m < 10.0
+
+
+@pytest.mark.parametrize("which", ["humanoid3d", "cmu", "bandai"])
+def test_features_match_a_brute_force_closest_approach(which):
+    """Every feature the body's motion decides (the closest gap, whether it hits, when, which
+    region, from which direction), for 48 threats of a sweep on three rigs, against a numpy
+    brute force over 8001 times of the look-ahead (tests/reference.py: its own sampling, forward
+    kinematics and capsule distances), within the tolerances the package's 64 samples allow."""
+    import conftest
+    from anticipax._src.threat import LOOKAHEAD_SAMPLES
+    from reference import assert_features_match
+
+    if which == "humanoid3d":
+        character, motion = ax.load_default()
+    elif which == "cmu":
+        character, motion = ax.load_bvh(conftest.shared_path("cmu-iclone", "002_01.bvh"))
+    else:
+        character, motion = ax.load_bvh(conftest.shared_path("bandai", "dataset-2_walk-turn-left_feminine_001.bvh"))
+    threats = make_sweep(character, motion, 48, seed=2)
+    # every third path moved sideways by 0.2-1.2 m: near misses and clear ones
+    pos, vel = np.array(threats.position_m), np.asarray(threats.velocity_mps)
+    side = np.cross(vel, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side, axis=-1, keepdims=True)
+    pos[::3] += np.linspace(0.2, 1.2, 16)[:, None] * side[::3]
+    threats = Threat(pos, vel, threats.radius_m, threats.mass_kg, threats.appear_time_s, threats.gravity)
+    params = RuleParams()
+    feats = jax.jit(jax.vmap(lambda th: threat_features(character, motion, th, params)))(threats)
+    hits = 0
+    for i in range(48):
+        one = lambda tree: jax.tree_util.tree_map(lambda x: x[i], tree)
+        assert_features_match(character, motion, one(threats), one(feats), params, LOOKAHEAD_SAMPLES, n=8001)
+        hits += bool(feats.will_hit[i])
+    assert 24 <= hits <= 44, hits  # the sweep has hits and misses both
 
 
 def test_outputs_finite_and_limits_hold(sweep):

@@ -268,7 +268,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     _, radii, region_of = body_capsules(character)
     c = threat_position(threat, ts)  # (N, 3)
     C = seg.shape[1]
-    closest, dist = point_segment(jnp.broadcast_to(c[:, None, :], (LOOKAHEAD_SAMPLES, C, 3)), seg[..., 0, :], seg[..., 1, :])
+    _, dist = point_segment(jnp.broadcast_to(c[:, None, :], (LOOKAHEAD_SAMPLES, C, 3)), seg[..., 0, :], seg[..., 1, :])
     surf = dist - jnp.asarray(radii, dtype)[None, :] - threat.radius_m  # (N, C) surface gaps
     d_k = jnp.min(surf, axis=-1)  # (N,)
     k_min = jnp.argmin(d_k)
@@ -299,9 +299,17 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     any_hit = sampled_hit | crossed
     k_use = jnp.where(use_i, i_use, jnp.where(any_hit, k_hit, k_min))
     t_c = jnp.where(use_i, t_between, jnp.where(any_hit, t_hit, ts[k_min]))
-    cap = jnp.where(use_i, cap_i, jnp.argmin(surf[k_use]))
     c_use = threat_position(threat, t_c)
-    target = jnp.where(use_i, point_segment(c_use, seg[k_use, cap, 0], seg[k_use, cap, 1])[0], closest[k_use, cap])
+    # the capsule reached: at a sampled contact, the body between the samples either side of it
+    # (interpolated to the contact time; the later sample alone can be a threat's travel past the
+    # first touch, inside another capsule); between samples, the body at the interval's start
+    w_seg = jnp.where(use_i | ~any_hit, 0.0, frac)
+    k_a = jnp.where(use_i, i_use, jnp.where(any_hit, k_prev, k_min))
+    k_b = jnp.where(use_i | ~any_hit, k_a, k_hit)
+    seg_c = seg[k_a] + w_seg * (seg[k_b] - seg[k_a])  # (C, 2, 3)
+    near, dist_c = point_segment(jnp.broadcast_to(c_use, (C, 3)), seg_c[:, 0], seg_c[:, 1])
+    cap = jnp.argmin(dist_c - jnp.asarray(radii, dtype))
+    target = near[cap]
     # relative velocity of the threat against the pelvis at contact
     dt_fd = jnp.asarray(motion.frame_time_s, dtype)
     pel = lambda t: fk_transforms(character, sample(motion, t))[1][character.rig.pelvis]
