@@ -13,6 +13,7 @@ import pytest
 import anticipax as ax
 from anticipax._src.motion import sample
 from anticipax import RuleParams
+import reference
 from helpers import sweep_results as _sweep_results
 
 from anticipax._src import balance as B, support as S
@@ -37,32 +38,45 @@ def _kinds(ant, bal):
 
 
 def test_sweep_meets_the_targets(balanced):
-    """>= 99 % of elements: projected COM within 1 mm of the target, every sole contact point
-    within 1 mm of where it is planted, head within 1 cm of its target; all finite; the
-    ``converged`` flag says exactly which met the solver's tolerances. Measured with the
-    kinematics module, not the solver's own numbers."""
+    """Every element converges in at most 3 steps with the projected COM within 0.1 mm of the
+    target, every sole contact point within 1e-14 m of where it is planted and the head within
+    0.1 mm of its target (docs/guide/balance.md); all finite; the ``converged`` flag says exactly
+    which met the solver's tolerances. Measured by the numpy reference (tests/reference.py), not
+    the solver's own numbers, which must agree with it."""
     character, motion, threats, ant, bal = balanced
     rig = character.rig
     for kind, rule_pose, res, support, target in _kinds(ant, bal):
         assert np.all(np.isfinite(np.asarray(res.pose.rotations))) and np.all(np.isfinite(np.asarray(res.pose.root_position)))
-        com_err = np.linalg.norm(np.asarray(ax.com_ground(character, res.pose)) - np.asarray(target), axis=-1)
-        soles = np.asarray(ax.foot_contact_points(character, res.pose))
-        foot_err = np.max(np.linalg.norm(soles - np.asarray(support.contact_points(character)), axis=-1), axis=(-1, -2))
+        qw, pw = reference.fk(character.skeleton, np.asarray(res.pose.root_position), np.asarray(res.pose.rotations))
+        com_err = np.linalg.norm(reference.com(character, qw, pw)[:, [0, 2]] - np.asarray(target), axis=-1)
+        soles = reference.soles(character, qw, pw)
+        want = _planted_soles(character, support)
+        foot_err = np.max(np.linalg.norm(soles - want, axis=-1), axis=(-1, -2))
         # the head's target: where the rules put it (stood on the support), moved with the pelvis
         stood = jax.vmap(lambda p, s: S.ground_pose(character, p, s))(rule_pose, support)
-        p_in, p_out = np.asarray(ax.fk(character, stood)), np.asarray(ax.fk(character, res.pose))
-        head_target = p_in[:, rig.head] + (p_out[:, rig.pelvis] - p_in[:, rig.pelvis])
-        head_err = np.linalg.norm(p_out[:, rig.head] - head_target, axis=-1)
-        for name, err, tol in (("COM", com_err, 1e-3), ("feet", foot_err, 1e-3), ("head", head_err, 1e-2)):
-            frac = np.mean(err <= tol)
-            assert frac >= 0.99, f"{kind}: {name} within {tol} m for only {frac:.1%} (worst {err.max():.4f} m)"
+        p_in = reference.fk(character.skeleton, np.asarray(stood.root_position), np.asarray(stood.rotations))[1]
+        head_target = p_in[:, rig.head] + (pw[:, rig.pelvis] - p_in[:, rig.pelvis])
+        head_err = np.linalg.norm(pw[:, rig.head] - head_target, axis=-1)
+        for name, err, tol in (("COM", com_err, 1e-4), ("feet", foot_err, 1e-14), ("head", head_err, 1e-4)):
+            assert err.max() <= tol, f"{kind}: {name} off by up to {err.max():.3g} m (tolerance {tol:g})"
         np.testing.assert_allclose(np.asarray(res.com_error_m), com_err, atol=1e-9)
         np.testing.assert_allclose(np.asarray(res.foot_error_m).max(-1), foot_err, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(res.head_error_m), head_err, atol=1e-9)
         conv = np.asarray(res.converged)
         assert np.array_equal(conv, (com_err <= 1e-4) & (foot_err <= 1e-4) & (np.asarray(res.head_error_m) <= 1e-3))
-        assert conv.mean() >= 0.99, f"{kind}: {conv.mean():.1%} converged"
+        assert conv.all(), f"{kind}: {conv.mean():.1%} converged"
         steps = np.asarray(res.steps)
-        assert steps.max() <= 24 and steps.mean() < 4, f"{kind}: steps mean {steps.mean()}, max {steps.max()}"
+        assert steps.max() <= 3, f"{kind}: steps mean {steps.mean()}, max {steps.max()}"
+
+
+def _planted_soles(character, support):
+    """Where the support plants the sole points ``(N, 2, P, 3)``: each foot's contact points at its
+    planted world transform (numpy)."""
+    q = np.asarray(support.rotations)  # (N, 2, 4)
+    p = np.asarray(support.positions_m)  # (N, 2, 3)
+    local = np.asarray(character.body.foot_contacts_local_m, np.float64)  # (2, P, 3)
+    P = local.shape[1]
+    return p[..., None, :] + reference.qrot(np.broadcast_to(q[..., None, :], q.shape[:-1] + (P, 4)), np.broadcast_to(local, p.shape[:-2] + local.shape))
 
 
 def test_sweep_keeps_joint_limits(balanced):
@@ -212,15 +226,16 @@ def test_solvers_agree():
 
 
 def test_float32_meets_the_same_targets():
-    """In float32 (inputs cast, strict promotion still on) 64 sweep problems meet 1 mm COM and feet
-    and 1 cm head, converged, against the float64 solution within 0.5 mm."""
+    """In float32 (inputs cast, strict promotion still on) 64 sweep problems meet 0.5 mm COM and
+    feet and 1 cm head (docs/guide/balance.md), converged, against the float64 solution within
+    0.5 mm."""
     character, poses, supports, targets, ref = _sub_batch("humanoid3d", 64)
     f32 = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
     res = jax.jit(jax.vmap(lambda p, s, d: B.balance(character, p, s, d, com_tol_m=5e-4, foot_tol_m=5e-4)))(
         f32(poses), f32(supports), f32(targets))
     assert res.pose.rotations.dtype == jnp.float32
-    assert np.mean(np.asarray(res.converged)) >= 0.99
-    assert np.all(np.asarray(res.com_error_m) <= 1e-3) and np.all(np.asarray(res.foot_error_m) <= 1e-3)
+    assert np.all(np.asarray(res.converged))
+    assert np.all(np.asarray(res.com_error_m) <= 5e-4) and np.all(np.asarray(res.foot_error_m) <= 5e-4)
     assert np.all(np.asarray(res.head_error_m) <= 1e-2)
     np.testing.assert_allclose(np.asarray(res.pose.root_position, np.float64), np.asarray(ref.pose.root_position), atol=5e-4)
 
@@ -262,3 +277,25 @@ def test_numpy_objective_agrees():
             x0 = np.asarray(pr.p0[character.rig.pelvis])[[0, 2]]
             for dx in [np.zeros(2), *rng.normal(0, 0.05, (3, 2))]:
                 np.testing.assert_allclose(np.asarray(resid(pr, jnp.asarray(x0 + dx))), nb.residuals(x0 + dx), atol=1e-9)
+
+
+def test_head_follow_zero_holds_the_head_in_the_world():
+    """``head_follow=0`` holds the head where the rules put it in the world (stood on the
+    support), not moved with the pelvis: on 64 sweep problems every converged element has its
+    head within 1 mm of that point (the numpy reference's FK) while its pelvis moved centimetres;
+    the others report their miss in ``head_error_m`` exactly; and some cannot hold it (the rules'
+    mid-stride poses: docs/guide/balance.md)."""
+    character, poses, supports, targets, _ = _sub_batch("humanoid3d", 64)
+    rig = character.rig
+    res = jax.jit(jax.vmap(lambda p, s, d: B.balance(character, p, s, d, head_follow=0.0)))(poses, supports, targets)
+    stood = jax.vmap(lambda p, s: S.ground_pose(character, p, s))(poses, supports)
+    p_in = reference.fk(character.skeleton, np.asarray(stood.root_position), np.asarray(stood.rotations))[1]
+    p_out = reference.fk(character.skeleton, np.asarray(res.pose.root_position), np.asarray(res.pose.rotations))[1]
+    head_err = np.linalg.norm(p_out[:, rig.head] - p_in[:, rig.head], axis=-1)
+    shift = np.linalg.norm((p_out[:, rig.pelvis] - p_in[:, rig.pelvis])[:, [0, 2]], axis=-1)
+    conv = np.asarray(res.converged)
+    np.testing.assert_allclose(np.asarray(res.head_error_m), head_err, atol=1e-9)
+    assert 0 < conv.sum() < 64, conv.sum()
+    assert head_err[conv].max() <= 1e-3, head_err[conv].max()
+    assert shift[conv].max() > 0.01, shift[conv].max()  # the pelvis moved; the head did not
+    assert np.all(np.isfinite(np.asarray(res.pose.rotations)))

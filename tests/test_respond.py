@@ -16,17 +16,18 @@ from anticipax._src.io.archive import ArchiveError
 from anticipax import RuleParams
 from anticipax._src.maths import minimum_jerk
 from anticipax._src.timeline import make_timeline, weights
+import reference
 from helpers import bvhio_world_positions, make_sweep
 
 N = {"humanoid3d": 96, "cmu": 48}
 WINDOW_S = 2.4  # covers the longest response of the default parameters (2.33 s)
-#: Peak joint angular speed may exceed the clip's own peak by this much (rad/s). The typical
-#: median excess is 6 rad/s on humanoid3d and 21 on the CMU rig (its knees in the return step, at
-#: 60 fps; the startle is reached in 80 ms, a block in as little as 0.2 s); the worst
-#: are blocking arms whose per-frame IK switches branch for two or three frames (measured up to
-#: 48 rad/s on humanoid3d, 54 on the CMU rig after the despike filter). README, "The response".
-PEAK_SPEED_BOUND_RPS = 60.0
-TYPICAL_SPEED_EXCESS_RPS = 25.0
+#: Peak joint angular speed may exceed the clip's own peak by this much (rad/s). The median
+#: excess is 6 rad/s on humanoid3d and 17 on the CMU rig (its knees in the return step, at 60 fps;
+#: the startle is reached in 80 ms, a block in as little as 0.2 s); the worst are blocking arms
+#: whose per-frame IK switches branch for two or three frames (measured up to 28 rad/s on
+#: humanoid3d, 51 on the CMU rig after the despike filter, a known defect). README, "The response".
+PEAK_SPEED_BOUND_RPS = 55.0
+TYPICAL_SPEED_EXCESS_RPS = {True: 8.0, False: 20.0}  # keyed by "is humanoid3d"
 
 
 def _stack(tree, n):
@@ -98,50 +99,53 @@ def test_balance_feet_block_and_smoothness(sweep):
     assert np.asarray(m.planted_frames)[active].min() > 0
     skate = np.asarray(m.foot_skate_cm)[active]
     # skate counts from the clip's own floor (these CMU soles stand 4-6 cm above y = 0, where a
-    # fixed 2 cm threshold never counted them). On the CMU rig the last frame or two of a return
-    # can slide a foot (4.2 cm once in 48) as its step makes up what its lag left; nine in ten
-    # responses stay under 0.6 cm (the any-rig issue asks 1 cm of every one)
+    # fixed 2 cm threshold never counted them), every sole point (heel and toe) while it touches
+    # it. On the CMU rig the last frame or two of a return can slide a foot (4.2 cm once in 48)
+    # as its step makes up what its lag left, a known defect (the any-rig issue asks 1 cm of
+    # every one); nine in ten responses stay under 0.6 cm. docs/guide/response.md states these.
     if character.name == "humanoid3d":
-        assert skate.max() < 1.0, skate.max()
+        assert skate.max() < 0.75, skate.max()
     else:
-        assert skate.max() < 4.5 and np.percentile(skate, 90) < 1.0, (skate.max(), np.percentile(skate, 90))
+        assert skate.max() < 4.5 and np.percentile(skate, 90) < 0.65, (skate.max(), np.percentile(skate, 90))
     reach = np.asarray(m.block_reachable) & active[:, None]
     assert reach.sum() >= 3
     err = np.asarray(m.block_error_m)[reach]
-    assert err.max() < 0.03, np.sort(err)[-3:]
+    assert err.max() < 0.005, np.sort(err)[-3:]
     excess = (np.asarray(m.peak_angular_velocity_rps) - np.asarray(m.clip_peak_angular_velocity_rps))[active]
     assert excess.max() <= PEAK_SPEED_BOUND_RPS, excess.max()
-    assert np.median(excess) <= TYPICAL_SPEED_EXCESS_RPS, np.median(excess)
+    assert np.median(excess) <= TYPICAL_SPEED_EXCESS_RPS[character.name == "humanoid3d"], np.median(excess)
     assert np.asarray(m.untouched_deviation_rad).max() <= 1e-9
     assert np.asarray(m.converged_fraction)[active].mean() >= 0.99
     assert np.all(np.isfinite(np.asarray(r.motion.rotations))) and np.all(np.isfinite(np.asarray(r.margin_m)))
 
 
 def test_per_frame_quantities_match_the_output_motion(sweep):
-    """COM, support and margin recomputed from the output motion by the kinematics module; planted
-    feet do not move; a blocking hand's path is a straight line from the startle to the block, and
-    the hand is on it once the path has its full weight."""
+    """COM, support and margin recomputed from the output motion by the numpy reference
+    (tests/reference.py: its own forward kinematics, COM and scipy's hull); planted feet do not
+    move; a blocking hand's path is a straight line from the startle to the block, and the hand is
+    on it once the path has its full weight. Every response of the sweep."""
     character, motion, threats, fn, params, r = sweep
     rig = character.rig
     active = np.flatnonzero(np.asarray(r.timeline.active))
-    straight, reached = [], []
-    for i in active[:12]:
+    straight, reached, eased = [], [], 0
+    for i in active:
         ri = _one(r, i)
         i0, W = int(ri.window_start), ri.frame_times_s.shape[0]
-        frames = ri.motion.slice(i0, i0 + W).poses
-        np.testing.assert_allclose(np.asarray(ax.com(character, frames)), np.asarray(ri.com_m), atol=1e-9)
+        qw, pw = reference.motion_fk(character, ri.motion, np.arange(i0, i0 + W))
+        np.testing.assert_allclose(reference.com(character, qw, pw), np.asarray(ri.com_m), atol=1e-9)
         planted = np.asarray(ri.planted)
-        poly = ax.support_polygon(character, frames)
-        margin = -np.asarray(ax.signed_distance_to_support(ax.com_ground(character, frames), poly))
-        np.testing.assert_allclose(margin[planted], np.asarray(ri.margin_m)[planted], atol=1e-9)
-        feet = np.asarray(ax.fk(character, frames))[:, list(rig.feet)]
-        assert np.abs(feet[planted] - feet[planted][:1]).max() < 1e-6
+        soles = reference.soles(character, qw, pw)[..., [0, 2]].reshape(W, -1, 2)
+        com_xz = reference.com(character, qw, pw)[:, [0, 2]]
+        margin = np.array([-reference.support_sdf(com_xz[k], soles[k]) for k in np.flatnonzero(planted)])
+        np.testing.assert_allclose(margin, np.asarray(ri.margin_m)[planted], atol=1e-9)
+        feet = pw[:, list(rig.feet)]
+        assert np.abs(feet[planted] - feet[planted][:1]).max(initial=0.0) < 1e-6
         # a blocking hand's path from the startle to the sustained pose is the chord between its
         # ends, and the hand is on it wherever the path has its full weight (before that the
         # hand is handed over from the joint-space blend)
         t = np.asarray(ri.frame_times_s)
         seg = (t >= float(ri.timeline.startle_s)) & (t <= float(ri.timeline.sustain_s))
-        hands = np.asarray(ax.fk(character, frames))[:, list(rig.hands)]
+        hands = pw[:, list(rig.hands)]
         path = np.asarray(ri.hand_targets_m)
         full = np.asarray(ri.weights.sustained) >= 0.999
         for s in range(2):
@@ -152,10 +156,19 @@ def test_per_frame_quantities_match_the_output_motion(sweep):
             rel = path[seg][:, s] - a
             straight.append(np.linalg.norm(rel - np.outer(rel @ d, d), axis=-1).max())
             on = full & (t <= float(ri.timeline.release_s))
+            # where the solved arm would pass its limits, the arm eases back toward the blended
+            # pose instead (README, "The response"): the hand leaves the path then, by design
+            if np.any(np.asarray(ri.outcomes.limit_excess_rad)[on] > 1e-9):
+                eased += 1
+                continue
             reached.append(np.linalg.norm(hands[on, s] - path[on, s], axis=-1).max(initial=0.0))
-    if straight:
-        assert max(straight) < 1e-6, max(straight)
-        assert max(reached) < 0.01, max(reached)
+    assert len(straight) >= 3, len(straight)  # the sweep has blocks to check
+    assert max(straight) < 1e-6, max(straight)
+    assert max(reached) < 0.01, max(reached)
+    # one humanoid3d block of the sweep's 18 has its arm eased from the frame after its contact: the
+    # solve's arm jumps 0.35 rad past its limits in one frame and the hand 15 cm off the path (a
+    # known defect of the per-frame arm solve, the any-rig issue's blocking-arm spikes)
+    assert eased <= 1, (eased, len(reached))
 
 
 def test_vmap_over_params():
@@ -294,3 +307,36 @@ def test_bad_options_are_clear():
         ax.aimed_threat(character, motion, direction="sideways")
     with pytest.raises(ValueError, match="threat speed out of range"):
         ax.aimed_threat(character, motion, speed_mps=-3.0)
+
+
+def test_arms_past_their_limits_ease_back_toward_the_blended_pose():
+    """An arm solve that passes the arm's limits by ``e`` rad is slerped back toward the blended
+    pose, keeping ``exp(-(e / 0.2)^2)`` of the solve (numpy, here): nothing at all within the
+    limits, 78 % at 0.1 rad, 37 % at 0.2, 0.2 % at 0.5; the other joints are the solve's."""
+    from anticipax import quaternion as quat
+    from anticipax._src.respond import _arms_within_limits
+
+    character, motion = ax.load_default()
+    rig = character.rig
+    blended = np.asarray(motion.rotations[:4], np.float64)
+    lo, hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
+    elbow = rig.forearms[0]
+    axis = int(np.argmax(np.abs(np.asarray(character.skeleton.hinge_axes)[elbow])))  # the elbow's hinge
+    solved = blended.copy()
+    over = np.array([-0.3, 0.1, 0.2, 0.5])  # -0.3: inside, 0.3 rad from the lower limit
+    rv = np.zeros((4, 3))
+    rv[:, axis] = lo[elbow, axis] - over
+    solved[:, elbow] = np.asarray(quat.from_rotvec(jnp.asarray(rv)))
+    solved[:, rig.thighs[0]] = np.asarray(quat.from_rotvec(jnp.asarray([0.3, 0.1, 0.0])))  # not an arm
+    out = np.asarray(jax.jit(lambda b, s: _arms_within_limits(character, b, s))(jnp.asarray(blended), jnp.asarray(solved)))
+    # the blended pose's own elbow is inside, so the limits are not widened
+    assert np.all(np.asarray(quat.to_rotvec(jnp.asarray(blended[:, elbow])))[:, axis] >= lo[elbow, axis])
+    keep = np.exp(-np.square(np.maximum(over, 0.0) / 0.2))
+    for k in range(4):
+        for j in (rig.upper_arms[0], elbow):
+            want = np.asarray(quat.slerp(jnp.asarray(blended[k, j]), jnp.asarray(solved[k, j]), jnp.asarray(keep[k])))
+            assert min(np.abs(out[k, j] - want).max(), np.abs(out[k, j] + want).max()) < 1e-9, (k, j, keep[k])
+    np.testing.assert_allclose(keep, [1.0, 0.7788, 0.3679, 0.0019], atol=1e-4)
+    others = [j for j in range(character.num_joints) if j not in (rig.upper_arms[0], elbow)]
+    np.testing.assert_allclose(out[:, others], solved[:, others], rtol=0, atol=1e-12)  # the other arm: slerp(., ., 1)
+    np.testing.assert_array_equal(out[:, rig.thighs[0]], solved[:, rig.thighs[0]])
