@@ -213,17 +213,16 @@ def test_match_of_a_response_with_itself_and_a_late_copy(setup):
 # ---------------------------------------------------------------------------------------------
 
 MARGIN_M = 0.08  # a balance margin the responses fall short of, so the balance term moves
-#: Fields whose reverse-mode derivative is known not to agree with central differences (a defect
-#: of the response, open): d/d plant_lookahead_s of the match and effort terms has the wrong sign
-#: on these threats, although the differences are steady from steps of 1e-3 down to 1e-5. It is
-#: not among tune()'s default free fields, and tune() warns when it is freed.
-KNOWN_WRONG = ("plant_lookahead_s",)
 
 
 def test_every_term_gradient_matches_finite_differences(setup):
-    """d term / d field for all four terms and all RuleParams fields, against central
-    differences of the same program's values (relative steps of 1e-4; 1e-5 gives the same
-    differences to 4 digits)."""
+    """d term / d field for all four terms and every RuleParams field, against central
+    differences of the same program's values at a relative step of 1e-5. The balance term is a
+    minimum over the frames with both feet held, whose first frame moves with
+    ``plant_lookahead_s``: a step of 1e-4 straddles that frame's entry (its differences jump to
+    2.2 against a derivative of -0.0125), 1e-5 does not. Each derivative agrees to 1 % of itself,
+    or 0.1 % of the term's largest derivative (the balance solves stop at 0.1 mm, so differences
+    carry that much noise); and where a difference is larger than that floor the signs agree."""
     s = setup
     P = len(PARAM_NAMES)
     theta = np.zeros(P)
@@ -236,7 +235,7 @@ def test_every_term_gradient_matches_finite_differences(setup):
         grads.append(np.asarray(g))
     grads = np.asarray(grads)  # (4, P)
     obj = Objective.protect(match=1.0, margin_m=MARGIN_M)
-    h = 1e-4
+    h = 1e-5
     fd = np.zeros_like(grads)
     for j in range(P):
         e = np.zeros(P)
@@ -244,15 +243,15 @@ def test_every_term_gradient_matches_finite_differences(setup):
         plus = np.asarray(_program(s, theta + e, obj, examples=examples)[2]).mean(0)
         minus = np.asarray(_program(s, theta - e, obj, examples=examples)[2]).mean(0)
         fd[:, j] = (plus - minus) / (2 * h)
-    # the balance solves stop at 0.1 mm (respond's tolerance) while the gradient is that of the
-    # exact solution: agreement to 0.3 % of each derivative, or 1 % of the term's largest
     failures = {}
     for k, term in enumerate(TERMS):
-        scale = np.abs(grads[k]).max()
+        scale = np.abs(fd[k]).max()
         assert scale > 0, term  # every term moves with some field
+        floor = 1e-3 * scale
         err = np.abs(grads[k] - fd[k])
         bad = [(PARAM_NAMES[j], grads[k, j], fd[k, j]) for j in range(P)
-               if err[j] > 3e-3 * abs(fd[k, j]) + 1e-2 * scale and PARAM_NAMES[j] not in KNOWN_WRONG]
+               if err[j] > 1e-2 * abs(fd[k, j]) + floor
+               or (abs(fd[k, j]) > floor and np.sign(grads[k, j]) != np.sign(fd[k, j]))]
         if bad:
             failures[term] = bad
     assert not failures, failures
@@ -313,15 +312,25 @@ def test_protect_tuned_on_training_threats_improves_held_out_ones(setup):
 def test_the_command_line_tunes_and_writes_its_files(setup, cli):
     s = setup
     out = s.root / "out"
-    rc, stdout, stderr = cli("tune", "--config", s.cfg_path, "--out", out, "--quiet")
+    rc, stdout, stderr = cli("tune", "--config", s.cfg_path, "--out", out, "--quiet", "--steps", "2")
     assert rc == 0, stderr
     for name in ("params.json", "tune_log.csv", "tune.png"):
         assert (out / name).stat().st_size > 0, name
     rows = (out / "tune_log.csv").read_text().splitlines()
-    assert rows[0].startswith("step,loss,grad_norm,holdout_loss") and len(rows) >= 2
+    assert rows[0].startswith("step,loss,grad_norm,holdout_loss") and len(rows) == 2 + 1 + 1  # header, steps 0-2
     params = ax.load_params(out / "params.json")
-    assert isinstance(params, ax.RuleParams)
     assert "best step" in stdout and "wrote" in stdout
+    # the same tuning through the API, from the same configuration (--steps 2 over its 3): the
+    # same parameters and the same logged losses
+    cfg = s.cfg
+    character, clip, threats, examples, holdout, holdout_examples = cfg.load()
+    options = dict(cfg.options, steps=2)
+    api = ax.tune(character, clip, threats, cfg.objective, cfg.params0, examples=examples, holdout=holdout,
+                  holdout_examples=holdout_examples, free=cfg.free, progress=False, **options)
+    for name in PARAM_NAMES:
+        assert abs(float(getattr(params, name)) - float(getattr(api.params, name))) <= 1e-9 * max(1.0, abs(float(getattr(api.params, name)))), name
+    logged = np.array([[float(x) for x in row.split(",")[:2]] for row in rows[1:]])
+    np.testing.assert_allclose(logged[:, 1], api.history["loss"], rtol=1e-6)
     # a parameter file drives a response from the command line: the tuned one, with a lean far from
     # the default's so that ignoring the file would show; the response is the API's with them
     mine = eqx.tree_at(lambda q: q.lean_max_deg, params, 0.25 * float(params.lean_max_deg))

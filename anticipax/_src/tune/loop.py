@@ -7,7 +7,6 @@ import dataclasses
 import math
 import sys
 import time
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -118,9 +117,6 @@ def _checked_settings(objective, motion, params0, free, steps, patience, learnin
                         ("batch_size", batch_size, batch_size is None or (isinstance(batch_size, int) and batch_size >= 1))):
         if not ok:
             raise ValueError(f"tune: {name} must be {'a positive integer' if name in ('steps', 'patience', 'batch_size') else 'a positive number'}; got {v!r}")
-    if "plant_lookahead_s" in free:
-        warnings.warn("tune: the gradient with respect to plant_lookahead_s does not agree with finite differences "
-                      "(a known defect); it is tuned anyway", stacklevel=3)
     return params0, free
 
 

@@ -22,8 +22,8 @@ PARAM_NAMES = tuple(f.name for f in dataclasses.fields(RuleParams))
 
 #: The fields :func:`tune` moves by default: the rules' gains, angles, reaches and phase lengths
 #: (their style); perception (look-ahead, miss margin, startle latency), thresholds and foot
-#: placement stay as given (``plant_lookahead_s``'s gradient is known not to agree with finite
-#: differences).
+#: placement stay as given (``plant_lookahead_s`` also sets the first frame with both feet held,
+#: so the balance term steps where that frame changes, between smooth stretches).
 DEFAULT_FREE = ("startle_neck_deg", "startle_trunk_deg", "startle_clavicle_deg", "startle_arm_pull",
                 "startle_knee_deg", "lean_max_deg", "lean_gain", "lean_pelvis_fraction", "turn_max_deg",
                 "turn_neck_max_deg", "turn_gain", "recoil_max", "recoil_gain", "recoil_mass_weight",
