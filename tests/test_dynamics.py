@@ -141,7 +141,8 @@ def _mj_rollout(model, mm, md, n):
 
 
 def test_free_flight_matches_mujoco_and_conserves_momentum(humanoid, rng):
-    """1 s of tumbling without gravity or contact (the dense solver): joint trajectories agree with MuJoCo to 1e-7,
+    """1 s of tumbling without gravity or contact (the default tree-sparse solve and the dense one):
+    joint trajectories agree with MuJoCo to 1e-7,
     and linear and angular momentum stay within 0.5 % of their size in both (semi-implicit Euler
     in joint coordinates conserves them only to O(dt): 0.2 % here)."""
     character, _, model = humanoid
@@ -150,12 +151,13 @@ def test_free_flight_matches_mujoco_and_conserves_momentum(humanoid, rng):
     dyn.to_mujoco_state(model, mm, md, q0, qd0)
     n = int(round(1.0 / DT))
     q_mj, qd_mj = _mj_rollout(model, mm, md, n)
-    params = dyn.SimParams(stiffness_per_s2=0.0, limit_stiffness=0.0, gravity_mps2=0.0, solver="cholesky")
     tq, tw = _hold(model, q0, n)
-    _, traj = jax.jit(lambda s: dyn.rollout(model, params, s, tq, tw, contact=False))(
-        dyn.initial_state(model, jnp.asarray(q0), jnp.asarray(qd0)))
-    q = np.asarray(traj.q)
-    assert np.abs(q - q_mj).max() < 1e-7
+    for solver in ("tree", "cholesky"):  # the default tree-sparse solve and the dense one
+        params = dyn.SimParams(stiffness_per_s2=0.0, limit_stiffness=0.0, gravity_mps2=0.0, solver=solver)
+        _, traj = jax.jit(lambda s: dyn.rollout(model, params, s, tq, tw, contact=False))(
+            dyn.initial_state(model, jnp.asarray(q0), jnp.asarray(qd0)))
+        q = np.asarray(traj.q)
+        assert np.abs(q - q_mj).max() < 1e-7, (solver, np.abs(q - q_mj).max())
     mom = jax.jit(jax.vmap(lambda q, qd: jnp.concatenate(dyn.momentum(model, q, qd))))
     h0 = np.asarray(jnp.concatenate(dyn.momentum(model, jnp.asarray(q0), jnp.asarray(qd0))))
     for h in (np.asarray(mom(traj.q, traj.qd)), np.asarray(mom(jnp.asarray(q_mj), jnp.asarray(qd_mj)))):
@@ -340,9 +342,13 @@ def _with_ball(state, ball_pos, ball_vel):
 
 
 def test_gradients_through_240_steps_match_finite_differences(humanoid):
-    """d(loss)/d(stiffness, damping ratio, ball velocity, initial joint velocities) through 240
-    steps (0.4 s) of a standing character struck by a ball agree with central differences to 1e-5
-    relative (float64)."""
+    """d(loss) / d(every SimParams field, the ball's velocity, initial joint velocities) through
+    240 steps (0.4 s) of a standing character struck by a ball agree with central differences to
+    1e-4 relative each (float64; measured 1e-5 at worst). The impact's hold and restore are set
+    off the step grid (0.1037 and 0.2113 s), where the servo's gain schedule has no kink at a
+    step."""
+    import dataclasses
+
     _, _, model = humanoid
     q0 = _rest_q(model)
     q0[1] = -_lowest(model, q0)
@@ -350,27 +356,37 @@ def test_gradients_through_240_steps_match_finite_differences(humanoid):
     tq, tw = _hold(model, q0, n)
     s0 = dyn.initial_state(model, jnp.asarray(q0))
     ball = dyn.Ball(0.1, 1.0, 0.0)
+    fields = [f.name for f in dataclasses.fields(dyn.SimParams) if f.name not in ("dt_s", "solver")]
+    base = eqx.tree_at(lambda p: (p.impact_hold_s, p.impact_restore_s), dyn.SimParams(),
+                       (jnp.asarray(0.1037), jnp.asarray(0.2113)))
+    p0 = jnp.asarray([float(getattr(base, f)) for f in fields])
+    F = len(fields)
 
     def loss(theta):
-        stiff, ratio, bv, qd_chest = theta[0], theta[1], theta[2:5], theta[5:8]
-        params = dyn.SimParams(stiffness_per_s2=stiff, damping_ratio=ratio)
+        vals = p0 * (1.0 + theta[:F])  # each field relative to its value
+        params = eqx.tree_at(lambda p: [getattr(p, f) for f in fields], base, [vals[i] for i in range(F)])
+        bv, qd_chest = theta[F:F + 3], theta[F + 3:F + 6]
         st = _with_ball(s0, jnp.array([0.8, 1.1, 0.1]), bv)
         st = eqx.tree_at(lambda s: s.qd, st, st.qd.at[6:9].set(qd_chest))
         fin, traj = dyn.rollout(model, params, st, tq, tw, ball)
         pelvis = traj.q[:, 0:3]
-        return jnp.sum((pelvis[-1] - q0[0:3]) ** 2) + 0.01 * jnp.sum(fin.ball_vel_mps ** 2) + jnp.mean(traj.q[:, 7:11] ** 2)
+        return (jnp.sum((pelvis[-1] - q0[0:3]) ** 2) + 0.01 * jnp.sum(fin.ball_vel_mps ** 2) + jnp.mean(traj.q[:, 7:11] ** 2)
+                + jnp.mean(pelvis[:, 1]))
 
-    theta = jnp.array([900.0, 1.0, -8.0, 0.0, 0.0, 0.3, -0.2, 0.1])
+    theta = jnp.concatenate([jnp.zeros(F), jnp.array([-8.0, 0.0, 0.0, 0.3, -0.2, 0.1])])
     f = jax.jit(loss)
     g = np.asarray(jax.jit(jax.grad(loss))(theta))
-    assert np.all(np.isfinite(g))
-    scale = np.array([10.0, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
+    assert np.all(np.isfinite(g)), [fields[i] for i in np.flatnonzero(~np.isfinite(g[:F]))]
+    step = np.concatenate([np.full(F, 1e-5), np.full(6, 1e-4)])
     fd = np.zeros_like(g)
     for i in range(len(theta)):
         e = np.zeros(len(theta))
-        e[i] = 1e-4 * scale[i] * 100
+        e[i] = step[i]
         fd[i] = (float(f(theta + e)) - float(f(theta - e))) / (2 * e[i])
-    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7 * np.abs(g).max())
+    assert np.all(np.abs(fd[:F]) > 0), [fields[i] for i in np.flatnonzero(fd[:F] == 0)]  # every field moves it
+    names = fields + ["ball vx", "ball vy", "ball vz", "qd x", "qd y", "qd z"]
+    bad = [(names[i], g[i], fd[i]) for i in range(len(g)) if abs(g[i] - fd[i]) > 1e-4 * abs(fd[i]) + 1e-9 * np.abs(fd).max()]
+    assert not bad, bad
 
 
 def test_an_archive_from_before_shapes_loads_and_still_simulates(humanoid, tmp_path):
