@@ -10,6 +10,7 @@ its subprocesses and Ray workers read, so they compile nothing."""
 import filecmp
 import json
 import os
+import types
 import pathlib
 import shutil
 import signal
@@ -28,7 +29,7 @@ from anticipax import DatasetError, generate, load_dataset, read_generate_config
 from anticipax._src.io.config import ConfigError
 from anticipax._src.motion import sample
 from anticipax._src.sampler import Sampler, draw
-from anticipax._src.threat import body_frame, threat_features, threat_position
+from anticipax._src.threat import body_frame, threat_position
 
 N, SHARD, LANES = 10, 8, 4
 DATASET_FILES = ("dataset.json", "context.npz", "manifest.jsonl", "shard-00000.npz", "shard-00000.sha256",
@@ -186,10 +187,13 @@ def test_json_config_and_cli_error(tmp_path, cli):
 
 def test_dataset_contents(reference, scene, config, cli, tmp_path):
     """The shards against independent computations: the threats are the sampler's (drawn again in
-    another program), the threat features those of :func:`threat_features` on the halted clip,
-    each frame's COM is the FK COM of the stored pose, the minimum margin is the stored margins'
+    another program), the threat features those of a numpy brute force on the halted clip
+    (tests/reference.py), each frame's COM the numpy reference's of the stored pose, the minimum margin is the stored margins'
     over planted frames, and the rebuilt whole motion is the clip outside the window. Filters
     select the right samples."""
+    from anticipax._src.threat import LOOKAHEAD_SAMPLES
+    import reference as numpy_reference  # (``reference`` here is the reference dataset's folder)
+
     character, clip = scene
     ds = load_dataset(reference, verify=True)
     assert len(ds) == N and ds.header["num_shards"] == 2 and ds.header["lanes"] == LANES
@@ -200,21 +204,25 @@ def test_dataset_contents(reference, scene, config, cli, tmp_path):
     np.testing.assert_allclose(ds.columns["params/lean_gain"], np.asarray(params.lean_gain), rtol=0, atol=1e-15)
     assert np.all(ds.arrays("params/hold_s") == 0.2)
     clip64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64) if isinstance(x, (np.ndarray, jax.Array)) and np.issubdtype(x.dtype, np.floating) else x, clip)
-    feats = jax.jit(lambda th, p: threat_features(character, ax.halt(clip64, th.appear_time_s, p.plant_lookahead_s), th, p))
-    for i in (0, 5, 9):
-        f = feats(jax.tree_util.tree_map(lambda x: x[i], threat), jax.tree_util.tree_map(lambda x: x[i], params))
+    for i in range(N):
         s = ds.sample(i)
-        for name in ("azimuth_rad", "elevation_rad", "time_to_contact_s", "closest_distance_m"):
-            np.testing.assert_allclose(s[f"features/{name}"], np.asarray(getattr(f, name)), rtol=0, atol=1e-9)
-        assert bool(s["features/will_hit"]) == bool(f.will_hit) and int(s["features/region"]) == int(f.region)
+        th = jax.tree_util.tree_map(lambda x: x[i], threat)
+        p = jax.tree_util.tree_map(lambda x: x[i], params)
+        # the stored features against the numpy brute force on the halted clip (the character
+        # stops to respond: ax.halt, the clip the features are measured on)
+        halted = ax.halt(clip64, th.appear_time_s, p.plant_lookahead_s)
+        f = types.SimpleNamespace(**{k: s[f"features/{k}"] for k in ("azimuth_rad", "elevation_rad", "closest_distance_m",
+                                                                     "will_hit", "region")},
+                                  contact_time_s=float(th.appear_time_s) + float(s["features/time_to_contact_s"]))
+        numpy_reference.assert_features_match(character, halted, th, f, p, LOOKAHEAD_SAMPLES, n=8001)
         if bool(s["timeline/active"]):
-            np.testing.assert_allclose(s["timeline/contact_s"], np.asarray(f.contact_time_s), atol=1e-9)
+            np.testing.assert_allclose(s["timeline/contact_s"], f.contact_time_s, atol=1e-9)
         motion = ds.motion(i)
         a, W = int(s["window_start"]), s["rotations"].shape[0]
         np.testing.assert_array_equal(motion.rotations[:a], np.asarray(clip64.rotations)[:a])
         np.testing.assert_array_equal(motion.root_positions[a + W:], np.asarray(clip64.root_positions)[a + W:] + s["root_shift_m"])
-        com = np.asarray(ax.com(character, ax.Pose(s["root_positions"], s["rotations"], None)))
-        np.testing.assert_allclose(com, s["com_m"], atol=1e-9)
+        qw, pw = numpy_reference.fk(character.skeleton, s["root_positions"], s["rotations"])
+        np.testing.assert_allclose(numpy_reference.com(character, qw, pw), s["com_m"], atol=1e-9)
         planted = s["planted"]
         if planted.any():
             np.testing.assert_allclose(float(s["metrics/min_margin_m"]), s["margin_m"][planted].min(), atol=1e-12)
@@ -236,18 +244,27 @@ def test_dataset_contents(reference, scene, config, cli, tmp_path):
         assert z["index"].tolist() == [8, 9] and z["rotations"].shape == (2, W, character.num_joints, 4)
 
 
-def test_same_bytes_with_two_devices_other_chunks_and_split_runs(reference, scene, config, tmp_path):
-    """Two host devices with chunks of two calls, one device with chunks of two calls, and a run
-    split into shard ranges (the second range first): every file identical to the reference."""
+def test_same_bytes_with_two_devices_other_chunks_and_split_runs(reference, scene, config, tmp_path, monkeypatch):
+    """Two host devices with chunks of two calls, one device with chunks of two calls (and
+    ``fsync``: every file it writes is flushed to the disk first), and a run split into shard
+    ranges (the second range first): every file identical to the reference."""
     character, clip = scene
     assert len(jax.devices()) == 2
     two = tmp_path / "two"
     generate(character, clip, config.sampler, N, two, shard_size=SHARD, lanes=LANES, chunk_size=8, progress=False)
     same_files(reference, two)
     chunks = tmp_path / "chunks"
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(os.readlink(f"/proc/self/fd/{fd}")), real_fsync(fd)))
     generate(character, clip, config.sampler, N, chunks, shard_size=SHARD, lanes=LANES, chunk_size=8,
-             devices=jax.devices()[:1], progress=False)
+             devices=jax.devices()[:1], progress=False, fsync=True)
+    monkeypatch.setattr(os, "fsync", real_fsync)
     same_files(reference, chunks)
+    # each shard and the manifest were flushed (under their temporary names, before the rename)
+    flushed = {os.path.basename(f) for f in synced}
+    for name in DATASET_FILES:
+        assert any(f.startswith(f".{name}.") for f in flushed), (name, sorted(flushed))
     split = tmp_path / "split"
     first = generate(character, clip, config.sampler, N, split, shard_size=SHARD, lanes=LANES, chunk_size=4,
                      devices=jax.devices()[:1], shards="1:2", progress=False)

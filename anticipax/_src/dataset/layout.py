@@ -166,9 +166,10 @@ def is_finished(out_dir, k, verify=True) -> bool:
     return True
 
 
-def prepare(out_dir, header, context, plan, repair, todo_range) -> tuple[list, set]:
+def prepare(out_dir, header, context, plan, repair, todo_range, fsync=False) -> tuple[list, set]:
     """Check the folder against this run: the same dataset (or none yet), corrupt shards stopped
-    (or set aside with ``repair``), leftovers of a stopped run removed, foreign files reported.
+    (or set aside with ``repair``), leftovers of a stopped run removed, foreign files reported;
+    the header and the context written (``fsync``: flushed to the disk first).
     Returns the notes and the shards found finished. Temporary files of this run's shards are a
     stopped run's; others may be a concurrent run's (``--shards`` jobs share a folder) and are
     removed only when stale."""
@@ -192,12 +193,12 @@ def prepare(out_dir, header, context, plan, repair, todo_range) -> tuple[list, s
         if ours:
             raise DatasetError(f"{out_dir} holds dataset files ({ours[0]} ...) but no {HEADER}: not resuming "
                                f"into an unknown dataset; choose another folder")
-        write_bytes(hpath, dump_json(header))
+        write_bytes(hpath, dump_json(header), fsync=fsync)
     cpath = os.path.join(out_dir, CONTEXT)
     if not os.path.exists(cpath) or sha256_file(cpath) != header["context_sha256"]:
         if os.path.exists(cpath):
             notes.append(f"{CONTEXT} did not match its checksum in {HEADER}: rewritten")
-        write_bytes(cpath, context)
+        write_bytes(cpath, context, fsync=fsync)
     corrupt, foreign, leftovers, live, finished = [], [], [], [], set()
     for name in sorted(os.listdir(out_dir)):
         m = _SHARD.match(name)

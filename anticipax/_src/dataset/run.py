@@ -143,7 +143,7 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     compile_s = time.perf_counter() - t0  # tracing counts as compiling
     arrays = {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in sorted(out_info.items())}
     header = header_doc(plan, sampler, startle, window_s, W, str(np.dtype(dtype)), context_sha, character, clip, arrays)
-    notes, finished = prepare(out_dir, header, context, plan, repair, todo_range)
+    notes, finished = prepare(out_dir, header, context, plan, repair, todo_range, fsync)
     kept = [k for k in todo_range if k in finished]
     todo = [k for k in todo_range if k not in kept]
     if kept and progress:
