@@ -417,3 +417,51 @@ def test_load_errors_are_clear(tmp_path):
         ax.load_bvh(p, up="w")
     with pytest.raises(ValueError, match="scale must be a positive number"):
         ax.load_bvh(p, scale=-1.0)
+
+
+def test_units_are_guessed_from_the_rest_pose(tmp_path, rng):
+    """The same 1.8 m humanoid written in metres, centimetres and millimetres loads with
+    ``scale="auto"`` as 1.0, 0.01 and 0.001 metres per unit, to the same world positions (bvhio's,
+    scaled, within 1e-6 m)."""
+    joints = _humanoid_hierarchy()
+    orders = ["ZXY"] * len(joints)
+    angles = rng.uniform(-20, 20, (4, 3 * len(joints)))
+    fk_m = None
+    for unit, per_cm in ((1.0, 0.01), (0.01, 1.0), (0.001, 10.0)):
+        scaled = [(n, par, tuple(per_cm * o for o in off)) for n, par, off in joints]
+        lines, C = _write_hierarchy(scaled, orders)
+        vals = np.concatenate([np.broadcast_to(per_cm * np.array([0.0, 95.0, 0.0]), (4, 3)), angles], 1)
+        assert vals.shape[1] == C
+        p = tmp_path / f"unit_{unit}.bvh"
+        p.write_text("\n".join(lines + ["MOTION", "Frames: 4", "Frame Time: 0.033333"]
+                               + [" ".join(f"{v:.6f}" for v in row) for row in vals]) + "\n")
+        character, motion = ax.load_bvh(p)
+        assert character.file_scale_m == unit, (unit, character.file_scale_m)
+        names, ref = bvhio_world_positions(p, range(4))
+        ours = np.asarray(ax.fk(character, motion))
+        np.testing.assert_allclose(ours, ref * unit, atol=1e-6)
+        if fk_m is None:
+            fk_m = ours
+        np.testing.assert_allclose(ours, fk_m, atol=1e-6)
+
+
+def test_reference_frame_sets_what_the_body_is_measured_in():
+    """``reference_frame=k``: the anatomical limits are measured about that frame's pose (their
+    centre is its rotations' rotation vectors, from scipy, to 1e-12) and the body's stature is
+    that frame's; ``"rest"`` is the hierarchy's own pose (limits about the identity); a frame
+    outside the clip is refused by name."""
+    from scipy.spatial.transform import Rotation
+
+    path = shared_path("cmu-iclone", "002_01.bvh")
+    statures = []
+    for rf in (0, 40, -1):
+        character, motion = ax.load_bvh(path, reference_frame=rf)
+        q = np.asarray(motion.rotations)[rf]
+        want = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_rotvec()
+        np.testing.assert_allclose(np.asarray(character.limits.centre), want, atol=1e-12)
+        statures.append(float(character.body.stature_m))
+    assert np.ptp(statures) > 1e-3, statures  # each frame's own
+    rest, _ = ax.load_bvh(path, reference_frame="rest")
+    assert rest.limits.centre is None
+    with pytest.raises(ValueError, match="reference_frame must be 'rest' or a frame index below"):
+        ax.load_bvh(path, reference_frame=10_000)

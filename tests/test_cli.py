@@ -124,3 +124,31 @@ def test_generate_without_a_config_uses_the_embedded_default(tmp_path):
     assert "no --config: using the embedded default" in r.stderr
     ds = ax.load_dataset(tmp_path / "d", verify=True)
     assert len(ds) == 16 and ds.header["sampler"]["seed"] == 5 and abs(ds.header["clip"]["fps"] - 30.0) < 0.01
+
+
+def test_respond_options_reach_the_response(tmp_path):
+    """``respond --direction 60 --elevation 20 --thrown --no-startle --params FILE``: the archive's
+    threat is the API's ``aimed_threat`` with those options (on the clip stored with it), its
+    parameters are the file's, the hold the file's hold, and the startle is left out."""
+    params = ax.RuleParams(hold_s=0.35, lean_gain=0.6)
+    ax.save_params(tmp_path / "p.json", params)
+    r = run("respond", "--direction", "60", "--target", "head", "--elevation", "20", "--thrown", "--no-startle",
+            "--params", tmp_path / "p.json", "--out", tmp_path / "o", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    resp, character, clip = ax.load_response(tmp_path / "o" / "response.npz", with_context=True)
+    want = ax.aimed_threat(character, clip, 60.0, "head", elevation_deg=20.0, thrown=True)
+    for name in ("position_m", "velocity_mps", "radius_m", "mass_kg", "appear_time_s", "gravity"):
+        np.testing.assert_allclose(np.asarray(getattr(resp.threat, name), np.float64),
+                                   np.asarray(getattr(want, name), np.float64), rtol=0, atol=1e-5, err_msg=name)
+    # thrown: it leaves upward of the straight path through the same points by g t / 2, and it
+    # comes from above (20 degrees)
+    straight = ax.aimed_threat(character, clip, 60.0, "head", elevation_deg=20.0)
+    lift = float(resp.threat.velocity_mps[1]) - float(straight.velocity_mps[1])
+    assert float(resp.threat.gravity) == 1.0 and abs(lift - 0.5 * 9.81 * 0.5) < 1e-4, lift
+    assert float(straight.velocity_mps[1]) < -0.3 * float(np.linalg.norm(np.asarray(straight.velocity_mps)))
+    for name in ("hold_s", "lean_gain"):
+        assert abs(float(getattr(resp.params, name)) - float(getattr(params, name))) < 1e-6, name
+    tl = resp.timeline
+    assert bool(tl.active) and not bool(tl.startle_on) and float(resp.metrics.startle_latency_s) == 0.0
+    held = float(tl.release_s) - max(float(tl.contact_s), float(tl.sustain_s))
+    assert abs(held - 0.35) < 1e-5, held
