@@ -215,6 +215,7 @@ def test_block_reaches_its_intercept(sweep):
     rig = character.rig
     q, p = jax.vmap(lambda pose: ax.fk_transforms(character, pose))(res.sustained)
     p = np.asarray(p)
+    assert (full & ~reach).sum() >= 5, (full & ~reach).sum()  # the sweep has unreachable blocks to check
     for s in range(2):
         bad = full[:, s] & ~reach[:, s]
         if not bad.any():
