@@ -76,17 +76,21 @@ def sample(motion, t, joints=None):
     return r, q, tr
 
 
+def with_ancestors(parents, joints):
+    """``joints`` and every joint above them, sorted."""
+    out = set()
+    for j in joints:
+        while j >= 0 and j not in out:
+            out.add(j)
+            j = parents[j]
+    return sorted(out)
+
+
 def fk(skeleton, root, rotations, translations=None, only=None):
     """World rotations ``(..., J, 4)`` and positions ``(..., J, 3)``, joint by joint in file order
     (each joint's parent comes before it in a BVH hierarchy). ``only``: joints wanted (with their
     ancestors); the others are left undefined."""
-    need = None
-    if only is not None:
-        need = set()
-        for j in only:
-            while j >= 0 and j not in need:
-                need.add(j)
-                j = skeleton.parents[j]
+    need = None if only is None else set(with_ancestors(skeleton.parents, only))
     rotations = np.asarray(rotations, np.float64)
     offsets = np.broadcast_to(np.asarray(skeleton.offsets_m, np.float64), rotations.shape[:-1] + (3,)) \
         if translations is None else np.asarray(translations, np.float64)
@@ -125,13 +129,19 @@ def com(character, qw, pw):
     return np.einsum("...jk,j->...k", seg, m) / m.sum()
 
 
-def soles(character, qw, pw):
-    """Sole contact points ``(..., 2, P, 3)`` of the feet (left, right)."""
-    feet = list(character.rig.feet)
+def sole_points(character, foot_q, foot_p):
+    """Sole contact points ``(..., 2, P, 3)`` of feet at world rotations ``foot_q (..., 2, 4)`` and
+    positions ``foot_p (..., 2, 3)`` (left, right)."""
     local = np.asarray(character.body.foot_contacts_local_m, np.float64)  # (2, P, 3)
-    q = qw[..., feet, :][..., None, :]
-    p = pw[..., feet, :][..., None, :]
+    q = np.asarray(foot_q, np.float64)[..., None, :]
+    p = np.asarray(foot_p, np.float64)[..., None, :]
     return p + qrot(np.broadcast_to(q, q.shape[:-2] + (local.shape[1], 4)), np.broadcast_to(local, p.shape[:-3] + local.shape))
+
+
+def soles(character, qw, pw):
+    """Sole contact points ``(..., 2, P, 3)`` of the feet (left, right) of a posed body."""
+    feet = list(character.rig.feet)
+    return sole_points(character, qw[..., feet, :], pw[..., feet, :])
 
 
 # --- the support polygon ---------------------------------------------------------------------------
@@ -179,24 +189,16 @@ def _capsules(character):
 
         ends, radii, region = body_capsules(character)
         ends = [[(j, None if off is None else np.asarray(off, np.float64)) for j, off in e] for e in ends]
-        joints = sorted({j for e in ends for j, _ in e} | {*character.rig.thighs, character.rig.pelvis})
-        ancestors = set()
-        for j in joints:
-            while j >= 0 and j not in ancestors:
-                ancestors.add(j)
-                j = character.skeleton.parents[j]
-        _CAPSULES[key] = (character, ends, np.asarray(radii, np.float64), np.asarray(region), joints, sorted(ancestors))
+        # the capsules' joints and the body frame's (pelvis, thighs), with the joints above them
+        need = with_ancestors(character.skeleton.parents,
+                              {j for e in ends for j, _ in e} | {*character.rig.thighs, character.rig.pelvis})
+        _CAPSULES[key] = (character, ends, np.asarray(radii, np.float64), np.asarray(region), need)
     return _CAPSULES[key][1:]
 
 
-def capsule_joints(character):
-    """The joints the body's capsules hang from, with the pelvis and thighs (the body frame)."""
-    return _capsules(character)[3]
-
-
 def _pose_at(character, motion, t):
-    """World transforms at times ``t``, of the capsules' joints and their ancestors only."""
-    need = _capsules(character)[4]
+    """World transforms at times ``t``, of the capsules' and the body frame's joints only."""
+    need = _capsules(character)[3]
     return fk(character.skeleton, *sample(motion, t, need), only=need)
 
 

@@ -50,7 +50,7 @@ def test_sweep_meets_the_targets(balanced):
         qw, pw = reference.fk(character.skeleton, np.asarray(res.pose.root_position), np.asarray(res.pose.rotations))
         com_err = np.linalg.norm(reference.com(character, qw, pw)[:, [0, 2]] - np.asarray(target), axis=-1)
         soles = reference.soles(character, qw, pw)
-        want = _planted_soles(character, support)
+        want = reference.sole_points(character, support.rotations, support.positions_m)  # where they are planted
         foot_err = np.max(np.linalg.norm(soles - want, axis=-1), axis=(-1, -2))
         # the head's target: where the rules put it (stood on the support), moved with the pelvis
         stood = jax.vmap(lambda p, s: S.ground_pose(character, p, s))(rule_pose, support)
@@ -67,16 +67,6 @@ def test_sweep_meets_the_targets(balanced):
         assert conv.all(), f"{kind}: {conv.mean():.1%} converged"
         steps = np.asarray(res.steps)
         assert steps.max() <= 3, f"{kind}: steps mean {steps.mean()}, max {steps.max()}"
-
-
-def _planted_soles(character, support):
-    """Where the support plants the sole points ``(N, 2, P, 3)``: each foot's contact points at its
-    planted world transform (numpy)."""
-    q = np.asarray(support.rotations)  # (N, 2, 4)
-    p = np.asarray(support.positions_m)  # (N, 2, 3)
-    local = np.asarray(character.body.foot_contacts_local_m, np.float64)  # (2, P, 3)
-    P = local.shape[1]
-    return p[..., None, :] + reference.qrot(np.broadcast_to(q[..., None, :], q.shape[:-1] + (P, 4)), np.broadcast_to(local, p.shape[:-2] + local.shape))
 
 
 def test_sweep_keeps_joint_limits(balanced):

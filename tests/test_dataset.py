@@ -261,7 +261,7 @@ def test_same_bytes_with_two_devices_other_chunks_and_split_runs(reference, scen
              devices=jax.devices()[:1], progress=False, fsync=True)
     monkeypatch.setattr(os, "fsync", real_fsync)
     same_files(reference, chunks)
-    # each shard and the manifest were flushed (under their temporary names, before the rename)
+    # every file of the dataset was flushed (under its temporary name, before the rename)
     flushed = {os.path.basename(f) for f in synced}
     for name in DATASET_FILES:
         assert any(f.startswith(f".{name}.") for f in flushed), (name, sorted(flushed))

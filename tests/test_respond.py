@@ -132,10 +132,11 @@ def test_per_frame_quantities_match_the_output_motion(sweep):
         ri = _one(r, i)
         i0, W = int(ri.window_start), ri.frame_times_s.shape[0]
         qw, pw = reference.motion_fk(character, ri.motion, np.arange(i0, i0 + W))
-        np.testing.assert_allclose(reference.com(character, qw, pw), np.asarray(ri.com_m), atol=1e-9)
+        com = reference.com(character, qw, pw)
+        np.testing.assert_allclose(com, np.asarray(ri.com_m), atol=1e-9)
         planted = np.asarray(ri.planted)
         soles = reference.soles(character, qw, pw)[..., [0, 2]].reshape(W, -1, 2)
-        com_xz = reference.com(character, qw, pw)[:, [0, 2]]
+        com_xz = com[:, [0, 2]]
         margin = np.array([-reference.support_sdf(com_xz[k], soles[k]) for k in np.flatnonzero(planted)])
         np.testing.assert_allclose(margin, np.asarray(ri.margin_m)[planted], atol=1e-9)
         feet = pw[:, list(rig.feet)]
@@ -319,7 +320,7 @@ def test_arms_past_their_limits_ease_back_toward_the_blended_pose():
     character, motion = ax.load_default()
     rig = character.rig
     blended = np.asarray(motion.rotations[:4], np.float64)
-    lo, hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
+    lo = np.asarray(character.limits.lo)
     elbow = rig.forearms[0]
     axis = int(np.argmax(np.abs(np.asarray(character.skeleton.hinge_axes)[elbow])))  # the elbow's hinge
     solved = blended.copy()

@@ -631,12 +631,12 @@ def _pd(model: Model, p: SimParams, q, qd, target_q, target_w, gain_scale):
 
 
 def _gain_scale(p: SimParams, t, hit_time):
-    since = t - hit_time
     # before the hit (hit_time is +inf) the ramp reads 0 s: the infinite time would make its
     # gradient with respect to impact_restore_s 0 * inf = NaN
-    since = jnp.where(jnp.isfinite(since), since, 0.0)
+    hit = jnp.isfinite(hit_time)
+    since = jnp.where(hit, t - hit_time, 0.0)
     ramp = jnp.clip((since - p.impact_hold_s) / jnp.maximum(p.impact_restore_s, 1e-6), 0.0, 1.0)
-    dropped = jnp.where(jnp.isfinite(t - hit_time) & (since >= 0), 1.0 - ramp, 0.0)
+    dropped = jnp.where(hit & (since >= 0), 1.0 - ramp, 0.0)
     return 1.0 - (1.0 - p.impact_drop) * dropped
 
 
