@@ -244,6 +244,69 @@ def test_dataset_contents(reference, scene, config, cli, tmp_path):
         assert z["index"].tolist() == [8, 9] and z["rotations"].shape == (2, W, character.num_joints, 4)
 
 
+def test_view_dataset_samples(reference, scene, cli, tmp_path):
+    """``anticipax view data --sample`` rebuilds each sample's whole motion from its shard and the
+    context: the scene's joints are the numpy FK of the clip with the stored window in it (1e-9 m),
+    its ghost the numpy capsules of the clip, its object on the stored threat's path while it flies,
+    its phases the stored timeline's. ``--sample`` takes indices, ranges and lists, ``--where``
+    filters as load_dataset does, bad choices are one-line errors; the page opens in headless
+    Chromium with the samples drawn by WebGL and no console error."""
+    import reference as numpy_reference  # (``reference`` here is the reference dataset's folder)
+    from browser import browser_page, open_viewer, panel
+
+    from anticipax._src.viz.files import dataset_scenes
+
+    character, clip = scene
+    ds = load_dataset(reference)
+    speed = ds.columns["drawn/speed_mps"]
+    cut = float(np.median(speed))
+    fast = np.flatnonzero(speed >= cut)
+    assert 0 < fast.size < N
+    for s, i in zip(dataset_scenes(ds, range(N)), range(N)):
+        z = ds.sample(i)
+        a, W = int(z["window_start"]), z["rotations"].shape[0]
+        rot, root = np.asarray(clip.rotations, np.float64).copy(), np.asarray(clip.root_positions, np.float64).copy()
+        root[a + W:] += z["root_shift_m"]
+        rot[a:a + W], root[a:a + W] = z["rotations"], z["root_positions"]
+        _, pw = numpy_reference.fk(character.skeleton, root, rot)
+        np.testing.assert_allclose(s.joints, pw, atol=1e-9)
+        qc, pc = numpy_reference.motion_fk(character, clip)
+        np.testing.assert_allclose(s.ghost, numpy_reference.capsule_ends(character, qc, pc)[0], atol=1e-9)
+        th = types.SimpleNamespace(**{k: z[f"threat/{k}"] for k in ("position_m", "velocity_mps", "appear_time_s", "gravity")})
+        flying = np.all(np.isfinite(s.ball), axis=1)
+        assert flying.any() and s.label == f"sample {i}" and s.hit == bool(z["timeline/active"])
+        np.testing.assert_allclose(s.ball[flying], numpy_reference.threat_position(th, s.times_s[flying]), atol=1e-9)
+        if s.hit:
+            names = {p.name: p for p in s.phases}
+            assert names["contact"].start_s == pytest.approx(float(z["timeline/contact_s"]), abs=1e-12)
+            assert names["recovery"].end_s == pytest.approx(float(z["timeline/end_s"]), abs=1e-12)
+
+    page = tmp_path / "samples.html"
+    rc, out, err = cli("view", reference, "--sample", "1,3:9", "--where", f"drawn/speed_mps={cut!r}:",
+                       "--where", "timeline/active=true", "--html", page)
+    assert rc == 0, err
+    chosen = [i for i in fast if (i == 1 or 3 <= i < 9) and ds.columns["timeline/active"][i]]
+    assert chosen
+    text = page.read_text()
+    assert [f"sample {i}" for i in chosen] == [t.split('"')[0] for t in text.split('"label":"')[1:]]
+    for args, words in ((["--sample", "99"], "'99' is not a sample index or range"),
+                        (["--sample", "4:2"], "'4:2' is not a sample index or range"),
+                        (["--where", "metrics/nope=1"], "no column 'metrics/nope'"),
+                        (["--where", "drawn/speed_mps"], "expected COLUMN=VALUE"),
+                        (["--where", "drawn/speed_mps=fast"], "'fast' is not a number, true or false"),
+                        (["--where", "drawn/speed_mps=1000:"], "no sample is chosen")):
+        rc, _, err = cli("view", reference, *args, "--html", tmp_path / "x.html")
+        assert rc == 2 and words in err and len(err.strip().splitlines()) == 1, (args, err)
+    assert not (tmp_path / "x.html").exists()
+    with browser_page() as (browser, errors, _):
+        open_viewer(browser, page)
+        assert browser.evaluate("window.anticipaxViewer.webgl")
+        assert browser.locator(".panel .title").all_inner_texts() == [f"sample {i}" for i in chosen[:3]]
+        browser.evaluate(f"window.anticipaxViewer.seek({float(ds.columns['timeline/contact_s'][chosen[0]])})")
+        assert np.abs(np.diff(panel(browser).reshape(-1, 3), axis=0)).sum(-1).mean() > 1.0  # not a blank panel
+    assert errors == []
+
+
 def test_same_bytes_with_two_devices_other_chunks_and_split_runs(reference, scene, config, tmp_path, monkeypatch):
     """Two host devices with chunks of two calls, one device with chunks of two calls (and
     ``fsync``: every file it writes is flushed to the disk first), and a run split into shard

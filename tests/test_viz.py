@@ -1,13 +1,13 @@
 """Seeing responses: the scene against kinematics and the response's own diagnostics, the convex
 hull against scipy, the PNG plots, ``anticipax view`` and ``anticipax plot``, and the standalone
-viewer page in headless Chromium (console clean, canvas drawn, scrubbing changes the picture).
+viewer page in headless Chromium (console clean, WebGL drawn and lit, scrubbing, the ghost and the
+camera change the picture) and its stills.
 
 The responses are the demo's (the ``demo_run`` fixture runs ``anticipax demo`` once per session)."""
 
 import dataclasses
 import io
 import os
-import shutil
 
 import numpy as np
 import pytest
@@ -17,7 +17,6 @@ import anticipax as ax
 from anticipax import viz
 from anticipax._src.threat import threat_position
 
-BACKGROUND = (0xF4, 0xF5, 0xF7)  # the viewer's panel background (viewer.js)
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +139,7 @@ def test_view_and_plot_commands(demo, loaded, tmp_path, cli):
     page = tmp_path / "two.html"
     assert cli("view", demo / "response_0.npz", demo / "response_1.npz", "--html", page)[0] == 0
     text = page.read_text()
-    assert "<script src" not in text and "http" not in text.split('id="anticipax-data"')[0].lower()
+    assert "<script src" not in text and "<link" not in text and "import(" not in text  # nothing fetched
     assert text.count('"label":') == 2
     rc, out, err = cli("view", demo, "--first", 1, "--limit", 1, "--html", page)  # the page exists: refused
     assert rc == 2 and "exists already; give --force" in err and page.read_text() == text
@@ -167,71 +166,132 @@ def test_view_and_plot_commands(demo, loaded, tmp_path, cli):
         assert words in err and len(err.strip().splitlines()) == 1, (args, err)
 
 
-def _chromium() -> str:
-    path = shutil.which("chromium") or shutil.which("chromium-browser")
-    if path is None:
-        if os.environ.get("ANTICIPAX_REQUIRE_BROWSER") == "1":
-            pytest.fail("ANTICIPAX_REQUIRE_BROWSER=1 but no chromium on PATH (.ci/run installs Debian's chromium)")
-        pytest.skip("needs Chromium for the browser test (Debian: apt-get install chromium; .ci/run installs it)")
-    return path
+#: the viewer's body colours, left, right and middle (viewer.js SIDE_COLOURS), and luma weights
+SIDES = np.array([[0x46, 0x6E, 0xC8], [0xE1, 0x78, 0x28], [0x78, 0x7C, 0x84]])
+LUMA = np.array([0.299, 0.587, 0.114])
 
 
-def _canvas_stats(page, selector, index=0):
-    """Share of a canvas's pixels that differ from the panel background, and the pixels."""
-    return page.evaluate(
-        """([sel, i, bg]) => {
-            const c = document.querySelectorAll(sel)[i];
-            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-            let n = 0;
-            for (let k = 0; k < d.length; k += 4)
-                if (Math.abs(d[k] - bg[0]) + Math.abs(d[k + 1] - bg[1]) + Math.abs(d[k + 2] - bg[2]) > 24) n++;
-            return n / (d.length / 4);
-        }""", [selector, index, list(BACKGROUND)])
+def test_the_ghost_is_the_clip(loaded, scenes):
+    """The ghost is the clip's own capsules (FK of the clip, as the body model places them), and
+    the page sends it for the frames where it is apart from the response: before the object
+    appears the two coincide (to float32 rounding) and nothing is sent."""
+    from anticipax._src.body import capsule_segments
+    from anticipax._src.viz.scene import _one_dtype
+
+    for (r, c, clip), s in zip(loaded, scenes):
+        c64, clip64 = _one_dtype((c, clip))
+        np.testing.assert_allclose(s.ghost, np.asarray(capsule_segments(c64, *ax.fk_transforms(c64, clip64))), atol=1e-12)
+        data = viz.scene_json(s)
+        a, b = data["ghost_from"], data["ghost_to"]
+        assert a > 0 and b > a and len(data["ghost"]) == (b - a) * s.capsules[0].size
+        assert s.times_s[a] > float(r.timeline.appear_s) - 1e-9
+        outside = np.r_[0:a, b:s.num_frames]
+        np.testing.assert_allclose(s.ghost[outside], s.capsules[outside], atol=1e-3)
+        assert np.abs(s.ghost[a] - s.capsules[a]).max() > 1e-3
 
 
 def test_viewer_page_in_headless_chromium(demo, scenes, tmp_path):
-    """The demo's page (three responses side by side) loads with no console errors, draws every
-    panel, and scrubbing the timeline or playing changes the picture; a one-per-page view of two
-    responses pages to the second."""
-    from playwright.sync_api import sync_playwright
+    """The demo's page (three responses side by side, under 1.5 MB) loads with the network off,
+    asks for nothing but itself and logs no error; every panel is drawn by WebGL (three.js, the
+    bundled revision) with lit, shaded bodies: against a flat-colour render of the same frame, each
+    body colour's pixels spread in brightness (luma standard deviation over 5 of 255, the flat
+    render's under 1) and few (under 20 %) keep the flat colour. Scrubbing the timeline and
+    playing change the picture; the clip's ghost and the camera toggle, the following camera
+    aiming at the pelvis of the frame shown and the fixed one at the impact; a one-per-page view
+    of two responses pages to the second."""
+    from browser import browser_page, open_viewer, panel
 
-    exe = _chromium()
+    from anticipax._src.viz.html import _asset
+
+    revision = _asset("vendor/three.min.js").split("three.js 0.", 1)[1].split(".", 1)[0]
+    assert (demo / "view.html").stat().st_size < 1.5e6
     viz.write_viewer(tmp_path / "paged.html", scenes[:2], per_page=1, title="paged")
-    flags = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-             "--disable-sync", "--no-first-run", "--disable-quic"]
-    errors = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=exe, args=flags, headless=True)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("console", lambda m: errors.append(m.text) if m.type in ("error", "warning") else None)
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto((demo / "view.html").as_uri())
-            page.wait_for_function("window.anticipaxViewer && window.anticipaxViewer.ready")
-            assert page.locator("#panels canvas").count() == 3
-            for i in range(3):
-                assert _canvas_stats(page, "#panels canvas", i) > 0.02  # skeleton, ground, support drawn
-            before = _pixels(page.locator("#panels canvas").first.screenshot())
-            box = page.locator("#timeline").bounding_box()
-            page.mouse.click(box["x"] + 0.45 * box["width"], box["y"] + 0.5 * box["height"])
-            t = page.evaluate("window.anticipaxViewer.time()")
-            assert t == pytest.approx(0.45 * page.evaluate("window.anticipaxViewer.duration()"), abs=0.05)
-            after = _pixels(page.locator("#panels canvas").first.screenshot())
-            assert np.mean(np.any(np.abs(before - after) > 0.1, axis=-1)) > 0.002
-            assert "frame" in page.locator(".panel .info").first.inner_text()
-            page.keyboard.press("Space")
-            page.wait_for_timeout(400)
-            page.keyboard.press("Space")
-            assert page.evaluate("window.anticipaxViewer.time()") > t + 0.1
-            page.goto((tmp_path / "paged.html").as_uri())
-            page.wait_for_function("window.anticipaxViewer && window.anticipaxViewer.ready")
-            assert page.locator(".panel .title").all_inner_texts() == ["response 0"]
-            page.click("#next")
-            assert page.locator(".panel .title").all_inner_texts() == ["response 1"]
-            assert "samples 2–2 of 2" in page.inner_text("#page")
-        finally:
-            browser.close()
+    v = "window.anticipaxViewer"
+    with browser_page() as (page, errors, requests):
+        open_viewer(page, demo / "view.html")
+        assert page.evaluate(f"{v}.webgl") and page.evaluate(f"{v}.three") == revision
+        assert page.locator("#panels canvas").count() == 3
+        page.evaluate(f"{v}.seek(0.1)")  # before the object appears: no ghost apart from the body
+        for i in range(3):
+            page.evaluate(f"{v}.setShading('flat')")
+            flat = panel(page, i)
+            page.evaluate(f"{v}.setShading('lit')")
+            lit = panel(page, i)
+            near = np.abs(flat[:, :, None, :] - SIDES).max(-1) <= 3  # (H, W, side)
+            assert near.any(-1).mean() > 0.01, i  # the body covers more than 1 % of the panel
+            seen = [k for k in range(3) if near[..., k].sum() >= 200]
+            assert len(seen) >= 2, (i, seen)
+            for k in seen:
+                m = near[..., k]
+                assert (flat[m] @ LUMA).std() < 1.0 and (lit[m] @ LUMA).std() > 5.0, (i, k)
+                assert np.mean(np.abs(lit[m] - SIDES[k]).max(-1) <= 3) < 0.2, (i, k)
+
+        page.evaluate(f"{v}.seek(0)")
+        before = panel(page)
+        box = page.locator("#timeline").bounding_box()
+        page.mouse.click(box["x"] + 0.45 * box["width"], box["y"] + 0.5 * box["height"])
+        t = page.evaluate(f"{v}.time()")
+        assert t == pytest.approx(0.45 * page.evaluate(f"{v}.duration()"), abs=0.05)
+        assert np.mean(np.any(np.abs(before - panel(page)) > 25, axis=-1)) > 0.002
+        assert "frame" in page.locator(".panel .info").first.inner_text()
+        page.keyboard.press("Space")
+        page.wait_for_timeout(400)
+        page.keyboard.press("Space")
+        assert page.evaluate(f"{v}.time()") > t + 0.1
+
+        s = scenes[0]
+        k = s.impact_frame + 6  # after the impact the response and the clip are apart
+        page.evaluate(f"{v}.seek({s.times_s[k]})")
+        shown = panel(page)
+        page.click("#ghost")
+        assert not page.is_checked("#ghost")
+        assert np.mean(np.any(np.abs(shown - panel(page)) > 25, axis=-1)) > 0.005
+        page.click("#ghost")
+
+        late = s.num_frames - 1  # the clip has walked on from the impact
+        page.evaluate(f"{v}.seek({s.times_s[late]})")
+        follow = panel(page)
+        pelvis = s.joints[late, s.pelvis]
+        aim = [pelvis[0], s.floor_m + 0.5 * s.stature_m, pelvis[2]]
+        np.testing.assert_allclose(page.evaluate(f"{v}.cameraTarget(0)"), aim, atol=1e-4)
+        page.click("#follow")
+        np.testing.assert_allclose(page.evaluate(f"{v}.cameraTarget(0)"), viz.scene_json(s)["target"], atol=1e-6)
+        assert np.hypot(*(np.subtract(aim, viz.scene_json(s)["target"])[[0, 2]])) > 0.3
+        assert np.mean(np.any(np.abs(follow - panel(page)) > 25, axis=-1)) > 0.01
+
+        open_viewer(page, tmp_path / "paged.html")
+        assert page.locator(".panel .title").all_inner_texts() == ["response 0"]
+        page.click("#next")
+        assert page.locator(".panel .title").all_inner_texts() == ["response 1"]
+        assert "samples 2–2 of 2" in page.inner_text("#page")
     assert errors == []
+    assert set(requests) == {(demo / "view.html").as_uri(), (tmp_path / "paged.html").as_uri()}
+
+
+def test_a_still_of_the_viewer(demo, tmp_path, cli, monkeypatch):
+    """``anticipax view --png`` renders the page at ``--time`` through headless Chromium: a PNG
+    of the size still_size gives, a different picture at another time, the controls hidden; with
+    no Chromium, a one-line error before any work."""
+    from browser import chromium, pixels
+
+    from anticipax._src.viz.still import still_size
+
+    chromium()
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    rc, out, err = cli("view", demo, "--png", a, "--time", 0.8)
+    assert rc == 0 and "wrote" in out, err
+    rc, _, err = cli("view", demo / "response_0.npz", "--png", b, "--time", 0.2)
+    assert rc == 0, err
+    pa, pb = pixels(str(a)), pixels(str(b))
+    assert pa.shape[:2] == still_size(3)[::-1] and pb.shape[:2] == still_size(1)[::-1]
+    body = np.abs(pa[:, :, None, :] - SIDES).max(-1).min(-1) <= 40  # shaded body colours
+    assert body.mean() > 0.005
+    rc, _, err = cli("view", demo, "--png", a, "--time", 0.8)
+    assert rc == 2 and "exists already" in err
+    monkeypatch.setenv("ANTICIPAX_CHROMIUM", "no-such-browser")
+    rc, _, err = cli("view", demo, "--png", tmp_path / "c.png")
+    assert rc == 2 and "ANTICIPAX_CHROMIUM='no-such-browser': no such program" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "c.png").exists()
 
 
 @pytest.mark.parametrize("rig", ["humanoid3d", "cmu-iclone", "bandai"])
@@ -270,3 +330,26 @@ def test_no_drawn_bone_is_longer_than_a_limb_segment(rig):
     if rig == "bandai":
         left_out = [j for j in np.flatnonzero(~bone) if parents[j] >= 0]
         assert left_out and max(lengths[:, j].max() for j in left_out) > longest
+
+
+def test_the_bundled_three_is_the_pinned_release():
+    """The three.js the page inlines is the release tools/three pins (package.json and its lock),
+    with three.js's MIT licence at its head, and it defines everything the viewer takes from it."""
+    import json
+    import pathlib
+    import re
+
+    from anticipax._src.viz.html import _asset
+
+    tools = pathlib.Path(__file__).parents[1] / "tools" / "three"
+    if not tools.is_dir():
+        pytest.skip("tools/three is in the repository, not in an installed package")
+    pinned = json.loads((tools / "package.json").read_text())["devDependencies"]["three"]
+    locked = json.loads((tools / "package-lock.json").read_text())["packages"]["node_modules/three"]["version"]
+    bundle, viewer = _asset("vendor/three.min.js"), _asset("viewer.js")
+    assert pinned == locked and bundle.startswith(f"/* three.js {pinned} (https://threejs.org)")
+    assert "The MIT License" in bundle[:2000] and "Copyright © 2010-" in bundle[:2000]
+    used = set(re.findall(r"THREE\.([A-Za-z0-9]+)", viewer))
+    entry = (tools / "entry.js").read_text()
+    exported = set(re.findall(r"\b([A-Z][A-Za-z0-9]+)\b", entry.split("export {", 1)[1].split("}", 1)[0]))
+    assert used and used <= exported, sorted(used - exported)

@@ -31,9 +31,10 @@ from .threat import threat_from_spec
 from .timeline import response_window_s
 from .io.tune_config import read_tune_config
 from .tune import tune as tune_params
-from .viz.files import response_files, scenes_from_files
+from .viz.files import dataset_scenes, is_dataset, response_files, scenes_from_files
 from .viz.html import write_viewer
 from .viz.plots import metrics_plot, plot_response, response_picture_paths, rig_plot, tuning_plot
+from .viz.still import find_chromium, render_still, still_size
 
 
 def _enable_compilation_cache() -> None:
@@ -327,11 +328,91 @@ def _pictures(archives, out_dir, labels=None) -> str:
     return "  pictures: " + ", ".join(files) + f"\n  viewer (open in a browser): {page}"
 
 
+def _sample_spec(spec: str, n: int) -> list[int]:
+    """``--sample``: indices, ranges ``a:b`` (``b`` excluded, either end open) and lists of them
+    (``3,8,20:24``), of a dataset of ``n`` samples."""
+    out = []
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            if ":" in part:
+                lo, hi = part.split(":", 1)
+                lo, hi = int(lo) if lo.strip() else 0, int(hi) if hi.strip() else n
+                if not 0 <= lo < hi <= n:
+                    raise ValueError
+                out += range(lo, hi)
+            else:
+                i = int(part)
+                if not 0 <= i < n:
+                    raise ValueError
+                out.append(i)
+        except ValueError:
+            raise ValueError(f"--sample {spec!r}: {part!r} is not a sample index or range a:b of this dataset's "
+                             f"0..{n - 1}") from None
+    return list(dict.fromkeys(out))
+
+
+def _where_spec(items) -> dict | None:
+    """``--where COLUMN=VALUE`` or ``COLUMN=LO:HI`` (either end open), as :func:`load_dataset`
+    takes them; values are numbers, ``true`` or ``false``."""
+    def value(text, item):
+        t = text.strip().lower()
+        if t in ("true", "false"):
+            return t == "true"
+        try:
+            return float(t) if any(c in t for c in ".en") else int(t)
+        except ValueError:
+            raise ValueError(f"--where {item!r}: {text!r} is not a number, true or false") from None
+
+    if not items:
+        return None
+    where = {}
+    for item in items:
+        name, eq, cond = item.partition("=")
+        if not eq or not name.strip():
+            raise ValueError(f"--where {item!r}: expected COLUMN=VALUE or COLUMN=LO:HI (metrics/min_margin_m=0:)")
+        if ":" in cond:
+            lo, hi = cond.split(":", 1)
+            where[name.strip()] = (value(lo, item) if lo.strip() else None, value(hi, item) if hi.strip() else None)
+        else:
+            where[name.strip()] = value(cond, item)
+    return where
+
+
+def _view_scenes(args) -> tuple[list, str]:
+    """The scenes ``anticipax view`` shows, and what they are (for the title): response archives,
+    or samples of one dataset folder."""
+    datasets = [p for p in args.responses if is_dataset(p)]
+    if not datasets:
+        if args.sample is not None or args.where:
+            raise ValueError("--sample and --where choose samples of a dataset folder; "
+                             f"{', '.join(args.responses)} holds response archives")
+        files = response_files(args.responses)
+        what = "responses"
+    elif len(args.responses) > 1:
+        raise ValueError(f"{datasets[0]}: a dataset is shown on its own (one folder, then --sample and --where)")
+    else:
+        ds = load_dataset(datasets[0], _where_spec(args.where))
+        files = ds.indices.tolist()
+        if args.sample is not None:
+            wanted = set(_sample_spec(args.sample, ds.header["n"]))
+            files = [i for i in files if i in wanted]
+        what = "samples"
+        if not files:
+            raise ValueError(f"{datasets[0]}: no sample is chosen by --sample and --where")
+    chosen = files[args.first:args.first + args.limit]
+    if not chosen:
+        raise ValueError(f"--first {args.first}: there are only {len(files)} {what}")
+    if len(chosen) < len(files):
+        print(f"showing {what} {args.first + 1} to {args.first + len(chosen)} of {len(files)} "
+              f"(--first and --limit choose others)")
+    return (dataset_scenes(ds, chosen) if datasets else scenes_from_files(chosen)), what
+
+
 def cmd_view(args) -> int:
     import math
     import tempfile
     import webbrowser
-
 
     if args.per_page < 1:
         raise ValueError(f"--per-page must be at least 1 (got {args.per_page})")
@@ -339,25 +420,29 @@ def cmd_view(args) -> int:
         raise ValueError(f"--first must be >= 0 and --limit >= 1 (got {args.first} and {args.limit})")
     if not (math.isfinite(args.time) and args.time >= 0):
         raise ValueError(f"--time must be a finite number of seconds >= 0 (got {args.time})")
-    if args.html:
-        _output_file(args.html, "--html")
-        _not_replacing([args.html], args.force)
-    files = response_files(args.responses)
-    chosen = files[args.first:args.first + args.limit]
-    if not chosen:
-        raise ValueError(f"--first {args.first}: there are only {len(files)} responses")
-    if len(chosen) < len(files):
-        print(f"showing responses {args.first + 1} to {args.first + len(chosen)} of {len(files)} "
-              f"(--first and --limit choose others)")
-    scenes = scenes_from_files(chosen)
+    outputs = [(f, flag) for f, flag in ((args.html, "--html"), (args.png, "--png")) if f]
+    for f, flag in outputs:
+        _output_file(f, flag)
+    _not_replacing([f for f, _ in outputs], args.force)
+    if args.png:
+        find_chromium()  # before any work
+    scenes, _ = _view_scenes(args)
     names = [os.path.basename(os.path.normpath(p)) for p in args.responses]
     title = args.title or "anticipax: " + ", ".join(names if len(names) < 4 else names[:3] + ["..."])
+    page = dict(title=title, per_page=args.per_page, start_s=args.time)
     if args.html:
-        print(f"wrote {write_viewer(args.html, scenes, title=title, per_page=args.per_page, start_s=args.time)}")
+        print(f"wrote {write_viewer(args.html, scenes, **page)}")
+    if args.png:
+        with tempfile.TemporaryDirectory(prefix="anticipax-view-") as tmp:
+            html_path = write_viewer(os.path.join(tmp, "still.html"), scenes, **page)
+            size = still_size(min(len(scenes), args.per_page))
+            print(f"wrote {render_still(html_path, args.png, size)} ({size[0]} x {size[1]}, t = {args.time:g} s"
+                  f"{'; the first page' if len(scenes) > args.per_page else ''})")
+    if outputs:
         return 0
     fd, path = tempfile.mkstemp(prefix="anticipax-view-", suffix=".html")
     os.close(fd)
-    write_viewer(path, scenes, title=title, per_page=args.per_page, start_s=args.time)
+    write_viewer(path, scenes, **page)
     opened = webbrowser.open("file://" + os.path.abspath(path))
     print(f"{'opened' if opened else 'no browser here: open'} {path}")
     return 0
@@ -564,15 +649,22 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--fsync", action="store_true", help="flush every file to the disk before it is renamed")
     g.add_argument("--quiet", action="store_true", help="no progress bar; print the summary only")
     g.set_defaults(func=cmd_generate)
-    v = sub.add_parser("view", help="show responses in the browser (or write one standalone HTML page)")
-    v.add_argument("responses", nargs="+", help="response archives (.npz), or folders of them to page through")
+    v = sub.add_parser("view", help="show responses or dataset samples in the browser (or write one standalone "
+                                    "HTML page, or a PNG still)")
+    v.add_argument("responses", nargs="+", help="response archives (.npz), folders of them to page through, or a "
+                                                "dataset folder")
     v.add_argument("--html", help="write a standalone page here instead of opening a browser")
+    v.add_argument("--png", help="render a still of the (first) page at --time to this PNG (needs Chromium)")
+    v.add_argument("--sample", help="of a dataset: samples to show, as 17, 3:9 or 1,4,9:12")
+    v.add_argument("--where", action="append", metavar="COLUMN=VALUE",
+                   help="of a dataset: keep the samples whose manifest column has this value or is within LO:HI "
+                        "(either end open), as load_dataset takes them; repeat for more (timeline/active=true)")
     v.add_argument("--per-page", type=int, default=3, help="responses side by side (default 3)")
     v.add_argument("--time", type=float, default=0.0, help="clip time to start at, s (default 0)")
     v.add_argument("--first", type=int, default=0, help="from a folder: the first response to show, from 0")
     v.add_argument("--limit", type=int, default=48, help="at most this many responses in one page (default 48)")
     v.add_argument("--title", help="page title")
-    v.add_argument("--force", action="store_true", help="replace the --html file if it exists")
+    v.add_argument("--force", action="store_true", help="replace the --html or --png file if it exists")
     v.set_defaults(func=cmd_view)
     pl = sub.add_parser("plot", help="PNG pictures of a response, or metric distributions of a folder of them "
                                       "or of a dataset")

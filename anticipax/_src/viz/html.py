@@ -1,5 +1,7 @@
-"""The browser viewer: one standalone HTML page (its script and style inlined, its data as JSON;
-nothing fetched, so it works offline and can be mailed or archived with the responses)."""
+"""The browser viewer: one standalone HTML page, drawn in 3-D by three.js (the package's pinned
+bundle, ``vendor/three.min.js``, built by ``tools/three/build.sh``), its scripts and style inlined and its
+data as JSON: nothing is fetched, so it works offline and can be mailed or archived with the
+responses."""
 
 from __future__ import annotations
 
@@ -40,6 +42,18 @@ def _summary(scene: Scene) -> str:
     return " · ".join(parts)
 
 
+def _ghost(scene: Scene) -> dict:
+    """The clip's capsules for the frames ``[ghost_from, ghost_to)`` where they are apart from the
+    response's by more than 1 mm (elsewhere the ghost would hide inside the body: not sent)."""
+    if scene.ghost is None:
+        return {"ghost": None, "ghost_from": 0, "ghost_to": 0}
+    apart = np.flatnonzero(np.max(np.abs(scene.ghost - scene.capsules), axis=(1, 2, 3)) > 1e-3)
+    if apart.size == 0:
+        return {"ghost": None, "ghost_from": 0, "ghost_to": 0}
+    a, b = int(apart[0]), int(apart[-1]) + 1
+    return {"ghost": _round(scene.ghost[a:b]), "ghost_from": a, "ghost_to": b}
+
+
 def scene_json(scene: Scene) -> dict:
     """What the page needs of one scene, as JSON-ready Python values (flat arrays, row-major).
 
@@ -57,10 +71,10 @@ def scene_json(scene: Scene) -> dict:
     return {
         "label": scene.label, "character": scene.character, "T": T,
         "dt": float(scene.times_s[1] - scene.times_s[0]) if T > 1 else 1 / 30,
-        "parents": [int(p) for p in scene.parents], "end_parents": [int(p) for p in scene.end_parents],
+        "pelvis": scene.pelvis, "parents": [int(p) for p in scene.parents], "end_parents": [int(p) for p in scene.end_parents],
         "bone_drawn": [bool(d) for d in scene.bone_drawn], "end_drawn": [bool(d) for d in scene.end_drawn],
         "joints": _round(scene.joints), "end_sites": _round(scene.end_sites), "capsules": _round(scene.capsules),
-        "radii": _round(scene.radii), "sides": [int(s) for s in scene.sides], "ball": ball,
+        "radii": _round(scene.radii), **_ghost(scene), "sides": [int(s) for s in scene.sides], "ball": ball,
         "ball_radius": round(scene.ball_radius, 4), "after_contact_frame": int(after[0]) if after.size else None,
         "com": _round(scene.com), "hulls": [_round(h) for h in scene.hulls], "margin": _round(scene.margin_m),
         "floor": round(scene.floor_m, 4), "stature": round(stature, 4),
@@ -109,7 +123,7 @@ def viewer_html(scenes: list[Scene], title: str = "anticipax", per_page: int = 3
 </head>
 <body>
 <header><h1>{html.escape(title)}</h1><span class="sub">{html.escape(sub)}</span>
-<span class="sub">drag to orbit · wheel to zoom · space to play · arrows to step</span></header>
+<span class="sub hint">drag to orbit · wheel to zoom · space to play · arrows to step</span></header>
 <div id="panels"></div>
 <div id="controls">
 <button id="play" type="button">Play</button>
@@ -118,13 +132,19 @@ def viewer_html(scenes: list[Scene], title: str = "anticipax", per_page: int = 3
 <label>speed <select id="speed"><option value="0.25">¼×</option><option value="0.5">½×</option>
 <option value="1" selected>1×</option></select></label>
 <label><input id="loop" type="checkbox" checked> loop</label>
+<label title="the clip as it was, without the response"><input id="ghost" type="checkbox" checked> clip ghost</label>
+<label title="the camera follows the pelvis, or stays where the impact is"><input id="follow" type="checkbox" checked> follow</label>
 </div>
 <canvas id="timeline" height="34"></canvas>
 <div id="legend">phases:{legend}<span style="background:#111;border-radius:5px"></span>projected COM
-<span style="background:rgba(44,160,44,0.4)"></span>support polygon</div>
+<span style="background:rgba(44,160,44,0.4)"></span>support polygon
+<span style="background:rgba(138,147,160,0.5)"></span>the clip (ghost)</div>
 <div id="pager"><button id="prev" type="button">◀ previous</button> <span id="page"></span>
 <button id="next" type="button">next ▶</button></div>
 <script id="anticipax-data" type="application/json">{payload}</script>
+<script>
+{_asset("vendor/three.min.js")}
+</script>
 <script>
 {_asset("viewer.js")}
 </script>

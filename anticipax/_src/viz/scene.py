@@ -21,7 +21,7 @@ from ..rig import helper_joints
 from ..body import body_capsules, capsule_segments
 from ..threat import threat_position
 
-__all__ = ["Phase", "Scene", "make_scene", "phases", "convex_hull"]
+__all__ = ["Phase", "Scene", "make_scene", "motion_scene", "phases", "convex_hull"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +98,8 @@ class Scene:
     ``ball (T, 3)`` (NaN while the object is not in flight), ``ball_radius``, ``after_contact (T,)``;
     ``floor_m`` the ground height under the feet, ``com (T, 2)`` the projected COM as ``(x, z)``,
     ``hulls`` the support polygon of every frame, ``margin_m (T,)`` (NaN where no foot bears weight), ``planted (T, 2)``; ``offsets_deg (T, J)``
-    each joint's rotation away from the clip (None without the clip); ``key`` marks each frame
+    each joint's rotation away from the clip and ``ghost (T, C, 2, 3)`` the clip's own capsules
+    (both None without the clip); ``key`` marks each frame
     ``0`` clip, ``1`` interpolated (inside the response), ``2`` the pose at impact.
     """
 
@@ -125,6 +126,7 @@ class Scene:
     margin_m: np.ndarray
     planted: np.ndarray
     offsets_deg: np.ndarray | None
+    ghost: np.ndarray | None
     key: np.ndarray
     phases: list
     hit: bool
@@ -190,12 +192,12 @@ def _one_dtype(tree):
 
 def make_scene(character, response, clip=None, label: str = "") -> Scene:
     """The scene of one (unbatched) response; ``clip``, the motion it was made from, adds the
-    per-joint offsets.
+    per-joint offsets and the clip's own bodies (drawn as a ghost).
 
     Arguments:
         character: the character.
         response: one :class:`~anticipax.Response`.
-        clip: the clip it was made on (adds the per-joint offsets), or None.
+        clip: the clip it was made on (adds the per-joint offsets and the ghost), or None.
         label: the scene's title.
 
     Returns:
@@ -203,11 +205,33 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
     """
     if np.ndim(response.window_start) != 0:
         raise ValueError("make_scene: one response at a time (this one is batched)")
-    if response.motion.rotations.shape[-2] != character.num_joints:
-        raise ValueError(f"make_scene: the response has {response.motion.rotations.shape[-2]} joints, the character "
+    return motion_scene(character, response.motion, response.threat, response.timeline, response.window_start,
+                        response.planted, response.metrics, clip=clip, label=label)
+
+
+def motion_scene(character, motion, threat, timeline, window_start, planted, metrics, clip=None,
+                 label: str = "") -> Scene:
+    """The scene of a whole output motion and what the response kept of it: the pieces of a
+    :class:`~anticipax.Response` that a picture needs (a dataset sample has these and no more).
+
+    Arguments:
+        character: the character.
+        motion: the whole output motion (the clip with the response in it).
+        threat: the :class:`~anticipax.Threat`.
+        timeline: the response's :class:`~anticipax.Timeline`.
+        window_start: the response window's first frame.
+        planted: ``(W,)`` the window's frames where the response holds both feet.
+        metrics: the response's :class:`~anticipax.metrics.Metrics`.
+        clip: the clip it was made on (adds the per-joint offsets and the ghost), or None.
+        label: the scene's title.
+
+    Returns:
+        The :class:`Scene`.
+    """
+    if motion.rotations.shape[-2] != character.num_joints:
+        raise ValueError(f"make_scene: the response has {motion.rotations.shape[-2]} joints, the character "
                          f"{character.name!r} {character.num_joints}: not the character it was made with")
-    character, response, clip = _one_dtype((character, response, clip))
-    m = response.motion
+    character, m, threat, tl, clip = _one_dtype((character, motion, threat, timeline, clip))
     T, dt = m.num_frames, m.frame_time_s
     times = np.arange(T) * dt
     q, p = fk_transforms(character, m)
@@ -215,30 +239,29 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
     ends = np.asarray(end_site_positions(character, m), float)
     caps = np.asarray(capsule_segments(character, q, p), float)
     _, radii, _ = body_capsules(character)
-    tl = response.timeline
 
     soles = np.asarray(foot_contact_points(character, m), float)  # (T, 2, P, 3)
     floor, on_ground = sole_contacts(soles)  # a foot outside the response bears weight where it touches
-    planted = on_ground.any(axis=-1)
-    w0, W = int(response.window_start), len(np.asarray(response.frame_times_s))
-    held = np.asarray(response.planted, bool)
-    planted[w0:w0 + W][held] = True  # the response holds both feet there
-    sdf = np.asarray(signed_distance_to_support(com_ground(character, m), support_from_soles(soles, planted)))
+    planted_feet = on_ground.any(axis=-1)
+    w0, held = int(window_start), np.asarray(planted, bool)
+    planted_feet[w0:w0 + len(held)][held] = True  # the response holds both feet there
+    sdf = np.asarray(signed_distance_to_support(com_ground(character, m), support_from_soles(soles, planted_feet)))
     margin = np.where(np.isfinite(sdf), -sdf, np.nan)
     ground = soles[..., [0, 2]]
-    hulls = [convex_hull(ground[t][planted[t]].reshape(-1, 2)) for t in range(T)]
+    hulls = [convex_hull(ground[t][planted_feet[t]].reshape(-1, 2)) for t in range(T)]
 
     key = np.zeros(T, np.int8)
     if bool(tl.active):
         key[(times > float(tl.appear_s)) & (times < float(tl.end_s))] = 1
         key[int(np.argmin(np.abs(times - float(tl.contact_s))))] = 2
-    offsets = None
+    offsets = ghost = None
     if clip is not None:
         if clip.rotations.shape != m.rotations.shape:
             raise ValueError(f"make_scene: the clip has shape {tuple(clip.rotations.shape)}, the response "
                              f"{tuple(m.rotations.shape)}: not the clip it was made from")
         offsets = np.degrees(np.asarray(angle_between(m.rotations, clip.rotations), float))
-    ball, after = _ball(response.threat, times, tl, joints, floor)
+        ghost = np.asarray(capsule_segments(character, *fk_transforms(character, clip)), float)
+    ball, after = _ball(threat, times, tl, joints, floor)
     parents = np.asarray(character.skeleton.parents)
     end_parents = np.asarray(character.skeleton.end_site_parents, int)
     bone_drawn, end_drawn = drawn_bones(character)
@@ -246,6 +269,7 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
         label=label, character=character.name, names=tuple(character.joint_names), times_s=times,
         joints=joints, parents=parents, end_sites=ends, end_parents=end_parents, bone_drawn=bone_drawn,
         end_drawn=end_drawn, pelvis=int(character.rig.pelvis), capsules=caps, radii=np.asarray(radii),
-        sides=_sides(character), ball=ball, ball_radius=float(response.threat.radius_m), after_contact=after,
-        floor_m=floor, com=np.asarray(com_ground(character, m), float), hulls=hulls, margin_m=margin, planted=planted,
-        offsets_deg=offsets, key=key, phases=phases(tl), hit=bool(tl.active), metrics=summary(response.metrics))
+        sides=_sides(character), ball=ball, ball_radius=float(threat.radius_m), after_contact=after,
+        floor_m=floor, com=np.asarray(com_ground(character, m), float), hulls=hulls, margin_m=margin,
+        planted=planted_feet, offsets_deg=offsets, ghost=ghost, key=key, phases=phases(tl), hit=bool(tl.active),
+        metrics=summary(metrics))
