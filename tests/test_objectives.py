@@ -23,6 +23,7 @@ from anticipax._src.io.config import ConfigError
 from anticipax._src.objectives import TERMS, Objective
 from anticipax import read_tune_config
 from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss, default_bounds
+from anticipax._src.tune.program import batch_terms
 from anticipax._src.tune.program import tiled
 
 N = 4  # threats per batch: training, held-out and the examples alike
@@ -67,15 +68,27 @@ def _one(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
-def _program(s, theta, objective, threats=None, examples=None):
-    """The tuning program at ``theta`` (relative to the default parameters)."""
+def _inputs(s, threats=None, examples=None):
+    """The tuning program's arguments after theta (relative to the default parameters)."""
     p0 = np.asarray([float(getattr(ax.RuleParams(), n)) for n in PARAM_NAMES])
     base = jnp.asarray(p0)
     scale = jnp.asarray(np.where(p0 != 0, np.abs(p0), 1.0))
     threats = as_program_input(s.aimed if threats is None else threats)
     examples = as_program_input(tiled(s.clip, N) if examples is None else examples)
-    return batch_loss(jnp.asarray(theta), base, scale, s.character, as_program_input(s.clip), threats, examples,
-                      objective, s.window_s, True)
+    return base, scale, s.character, as_program_input(s.clip), threats, examples
+
+
+def _program(s, theta, objective, threats=None, examples=None):
+    """The tuning program at ``theta`` (relative to the default parameters)."""
+    return batch_loss(jnp.asarray(theta), *_inputs(s, threats, examples), objective, s.window_s, True)
+
+
+@eqx.filter_jit
+def _mean_terms(thetas, base, scale, character, clip, threats, examples, objective, window_s):
+    """The program's forward half at each row of ``thetas (K, P)``: the terms averaged over the
+    threats, ``(K, 4)``; one call for all of a central-difference stencil."""
+    one = lambda th: batch_terms(th, base, scale, character, clip, threats, examples, objective, window_s, True)
+    return jax.vmap(one)(thetas).mean(1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -217,7 +230,8 @@ MARGIN_M = 0.08  # a balance margin the responses fall short of, so the balance 
 
 def test_every_term_gradient_matches_finite_differences(setup):
     """d term / d field for all four terms and every RuleParams field, against central
-    differences of the same program's values at a relative step of 1e-5. The balance term is a
+    differences of the program's forward half (the same ``respond`` and terms, every step of the
+    stencil in one batch) at a relative step of 1e-5. The balance term is a
     minimum over the frames with both feet held, whose first frame moves with
     ``plant_lookahead_s``: a step of 1e-4 straddles that frame's entry (its differences jump to
     2.2 against a derivative of -0.0125), 1e-5 does not. Each derivative agrees to 1 % of itself,
@@ -236,13 +250,9 @@ def test_every_term_gradient_matches_finite_differences(setup):
     grads = np.asarray(grads)  # (4, P)
     obj = Objective.protect(match=1.0, margin_m=MARGIN_M)
     h = 1e-5
-    fd = np.zeros_like(grads)
-    for j in range(P):
-        e = np.zeros(P)
-        e[j] = h
-        plus = np.asarray(_program(s, theta + e, obj, examples=examples)[2]).mean(0)
-        minus = np.asarray(_program(s, theta - e, obj, examples=examples)[2]).mean(0)
-        fd[:, j] = (plus - minus) / (2 * h)
+    steps = np.concatenate([theta + h * np.eye(P), theta - h * np.eye(P)])  # (2P, P)
+    values = np.asarray(_mean_terms(jnp.asarray(steps), *_inputs(s, examples=examples), obj, s.window_s))
+    fd = ((values[:P] - values[P:]) / (2 * h)).T  # (4, P)
     failures = {}
     for k, term in enumerate(TERMS):
         scale = np.abs(fd[k]).max()

@@ -61,6 +61,18 @@ def params_from_vector(vec) -> RuleParams:
     return RuleParams(**{n: vec[i] for i, n in enumerate(PARAM_NAMES)})
 
 
+def batch_terms(theta, base, scale, character, clip, threats, examples, objective, window_s, startle=True):
+    """The tuning program's forward half: the objective's terms ``(N, 4)`` for each of the ``N``
+    threats at the parameters ``base + scale * theta`` (see :func:`batch_loss`), no gradient."""
+    params = params_from_vector(base + scale * theta)
+
+    def one(threat, example):
+        r = respond(character, clip, threat, params, startle=startle, window_s=window_s)
+        return objective.terms(character, clip, r, example)
+
+    return jax.vmap(one)(threats, examples)
+
+
 @eqx.filter_jit
 def batch_loss(theta, base, scale, character, clip, threats, examples, objective, window_s, startle=True):
     """The tuning program: ``(loss, gradient with respect to theta, terms (N, 4))`` of the
@@ -70,13 +82,7 @@ def batch_loss(theta, base, scale, character, clip, threats, examples, objective
     response window."""
 
     def loss(th):
-        params = params_from_vector(base + scale * th)
-
-        def one(threat, example):
-            r = respond(character, clip, threat, params, startle=startle, window_s=window_s)
-            return objective.terms(character, clip, r, example)
-
-        terms = jax.vmap(one)(threats, examples)
+        terms = batch_terms(th, base, scale, character, clip, threats, examples, objective, window_s, startle)
         return jnp.mean(terms @ objective.weights.astype(terms.dtype)), terms
 
     (value, terms), grad = jax.value_and_grad(loss, has_aux=True)(theta)
