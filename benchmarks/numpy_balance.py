@@ -4,7 +4,8 @@ implementation that ``tests/test_balance.py`` checks the JAX residuals against.
 
 One problem at a time: ``problem`` holds numpy arrays for the fields of
 ``anticipax.balance._Problem`` (the input pose's world transforms, planted feet, targets, poles,
-reaches and softness).
+reaches and softness): :func:`numpy_problem` builds it from the pose, the support and the targets
+(numpy FK and the method's constants), :func:`problem_dict` copies the package's.
 """
 
 from __future__ import annotations
@@ -196,6 +197,49 @@ class NumpyBalance:
     def cost(self, xz):
         r = self.residuals(xz)
         return 0.5 * float(r @ r)
+
+
+#: the method's constants (anticipax/_src/balance.py): a planted leg stops this share of its
+#: length short of straight; the pelvis height meets the legs' and the spine's reach this softly
+#: (share of stature); a knee's bend pole leans toward its toes by this share of stature
+LEG_REACH_MARGIN, SOFTNESS, KNEE_TOE_BIAS = 0.003, 0.001, 0.02
+
+
+def _perp(x, a, b):
+    """Component of ``x - a`` perpendicular to the line ``a -> b``."""
+    axis = unit(b - a)
+    r = x - a
+    return r - axis * (r @ axis)
+
+
+def numpy_problem(character, rotations, root_position, translations, feet_pos, feet_rot, target_com, head_base,
+                  head_follow) -> dict:
+    """The pelvis search's problem for one pose (already stood on its support) from scratch: the
+    pose's world transforms by numpy FK; the head's bend pole, perpendicular to the pelvis-head
+    line through the chest; each knee's pole, perpendicular to its hip-foot line through the knee
+    and leaning toward its toes; the legs' and the trunk's reach from their segment lengths."""
+    rig, body = character.rig, character.body
+    q0, p0, _ = character.skeleton.world_np(rotations, root_position, translations)
+    chest, H = rig.spine[-1], float(body.stature_m)
+    local = np.asarray(body.foot_contacts_local_m, float)  # (2, P, 3): heel points, then toe points
+    feet_rot = np.asarray(feet_rot, float)
+    toe = [qrot(feet_rot[s], 0.5 * (local[s, 2] + local[s, 3]) - 0.5 * (local[s, 0] + local[s, 1])) for s in range(2)]
+    poles, reach = [], []
+    for s in range(2):
+        th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
+        poles.append(_perp(p0[sh], p0[th], p0[ft]) + KNEE_TOE_BIAS * H * unit(toe[s]))
+        length = np.linalg.norm(p0[sh] - p0[th]) + np.linalg.norm(p0[ft] - p0[sh])
+        reach.append(length * (1.0 - LEG_REACH_MARGIN))
+    trunk = np.linalg.norm(p0[chest] - p0[rig.pelvis]) + np.linalg.norm(p0[rig.head] - p0[chest])
+    return {
+        "rotations": np.asarray(rotations, float), "root_position": np.asarray(root_position, float),
+        "translations": None if translations is None else np.asarray(translations, float),
+        "q0": q0, "p0": p0, "feet_pos": np.asarray(feet_pos, float), "feet_rot": feet_rot,
+        "target_com": np.asarray(target_com, float), "head_base": np.asarray(head_base, float),
+        "head_follow": np.asarray(head_follow, float), "head_pole": _perp(p0[chest], p0[rig.pelvis], p0[rig.head]),
+        "knee_poles": np.stack(poles), "knee_forward": np.stack([unit(t) for t in toe]), "leg_reach": np.asarray(reach),
+        "trunk_reach": np.asarray(trunk - 2e-4), "softness": np.asarray(SOFTNESS * H),
+    }
 
 
 def problem_dict(prob) -> dict:

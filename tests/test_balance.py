@@ -242,31 +242,58 @@ def test_bad_arguments_are_named(default_character):
         B.balance(character, pose, sup, jnp.zeros(3))
 
 
-def test_numpy_objective_agrees():
-    """The JAX residuals equal an independent numpy implementation (benchmarks/numpy_balance.py)
-    at the start and at pelvis positions around it, to 1e-9 m."""
+def test_numpy_objective_and_search_agree():
+    """Against an independent numpy implementation (benchmarks/numpy_balance.py), built from the
+    pose, the support and the targets with numpy FK: the search's problem (poles, reaches, the
+    input's world transforms) equals the package's to 1e-12; the JAX residuals equal the numpy
+    ones at the start and at pelvis positions around it, to 1e-9 m; and scipy's least squares on
+    the numpy residuals finds the pelvis the package's search finds, within 0.3 mm (both stop at
+    0.1 mm of COM), wherever the package's search (the sweep's, balance_anticipation's) met its
+    COM tolerance, and the numpy COM there is within that tolerance."""
     import pathlib
     import sys
 
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-    from numpy_balance import NumpyBalance, problem_dict
+    from scipy.optimize import least_squares
 
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    from numpy_balance import NumpyBalance, numpy_problem, problem_dict
+
+    follow = 1.0  # as the sweep's balance_anticipation has it (RuleParams.head_follow)
     for which in ("humanoid3d", "cmu"):
-        character, poses, supports, targets, _ = _sub_batch(which, 6)
+        character, poses, supports, targets, solved = _sub_batch(which, 6)
+        rig = character.rig
 
         def problem(p, s, d):
             stood = S.ground_pose(character, p, s)
-            return B._make_problem(character, stood, s, d, ax.fk(character, stood)[character.rig.head], jnp.asarray(0.6))
+            return stood, B._make_problem(character, stood, s, d, ax.fk(character, stood)[rig.head], jnp.asarray(follow))
 
-        probs = jax.jit(jax.vmap(problem))(poses, supports, targets)
+        stood, probs = jax.jit(jax.vmap(problem))(poses, supports, targets)
         rng = np.random.default_rng(0)
         resid = jax.jit(lambda pr, x: B._residuals(character, pr, x)[0])
+        converged = 0
         for i in range(6):
-            pr = jax.tree_util.tree_map(lambda x: x[i], probs)
-            nb = NumpyBalance(character, problem_dict(pr))
-            x0 = np.asarray(pr.p0[character.rig.pelvis])[[0, 2]]
+            one = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x[i]), tree)
+            pose, sup, pr = one(stood), one(supports), jax.tree_util.tree_map(lambda x: x[i], probs)
+            tr = None if pose.translations is None else pose.translations
+            head = reference.fk(character.skeleton, pose.root_position, pose.rotations, tr)[1][rig.head]
+            mine = numpy_problem(character, pose.rotations, pose.root_position, tr, sup.positions_m, sup.rotations,
+                                 np.asarray(targets[i]), head, follow)
+            theirs = problem_dict(pr)
+            for key, value in mine.items():
+                if value is not None:
+                    np.testing.assert_allclose(value, theirs[key], rtol=0, atol=1e-12, err_msg=f"{which} {i} {key}")
+            nb = NumpyBalance(character, mine)
+            x0 = mine["p0"][rig.pelvis][[0, 2]]
             for dx in [np.zeros(2), *rng.normal(0, 0.05, (3, 2))]:
                 np.testing.assert_allclose(np.asarray(resid(pr, jnp.asarray(x0 + dx))), nb.residuals(x0 + dx), atol=1e-9)
+            if float(solved.com_error_m[i]) <= 1e-4:
+                converged += 1
+                fit = least_squares(nb.residuals, x0, xtol=1e-12, ftol=1e-12, gtol=1e-12)
+                out = one(solved.pose)
+                xz = reference.fk(character.skeleton, out.root_position, out.rotations, tr)[1][rig.pelvis][[0, 2]]
+                assert np.linalg.norm(xz - fit.x) <= 3e-4, (which, i, xz, fit.x)
+                assert np.linalg.norm(nb.residuals(xz)) <= 1e-4 + 1e-9, (which, i)
+        assert converged >= 4, (which, converged)
 
 
 def test_head_follow_zero_holds_the_head_in_the_world():
