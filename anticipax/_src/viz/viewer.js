@@ -118,6 +118,7 @@
     sun.shadow.mapSize.set(1024, 1024);
     const reach = Math.max(1.5, 1.4 * scene.stature);
     Object.assign(sun.shadow.camera, { left: -reach, right: reach, top: reach, bottom: -reach, near: 0.1, far: 12 * reach });
+    sun.shadow.camera.updateProjectionMatrix();
     world.add(sky, sun, sun.target);
 
     const floor = scene.floor;
