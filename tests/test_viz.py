@@ -6,7 +6,6 @@ camera change the picture) and its stills.
 The responses are the demo's (the ``demo_run`` fixture runs ``anticipax demo`` once per session)."""
 
 import dataclasses
-import io
 import os
 
 import numpy as np
@@ -115,9 +114,10 @@ def test_scene_agrees_with_kinematics_and_the_response(loaded, scenes):
 
 
 def _pixels(png) -> np.ndarray:
-    import matplotlib.image
+    """A PNG's pixels, 0 to 1."""
+    from browser import pixels
 
-    return matplotlib.image.imread(io.BytesIO(png) if isinstance(png, bytes) else png)[..., :3]
+    return pixels(png) / 255.0
 
 
 def test_plots_are_pictures_that_differ_between_responses(scenes, tmp_path):
@@ -341,9 +341,7 @@ def test_the_bundled_three_is_the_pinned_release():
 
     from anticipax._src.viz.html import _asset
 
-    tools = pathlib.Path(__file__).parents[1] / "tools" / "three"
-    if not tools.is_dir():
-        pytest.skip("tools/three is in the repository, not in an installed package")
+    tools = pathlib.Path(__file__).parents[1] / "tools" / "three"  # beside tests/ in the repository
     pinned = json.loads((tools / "package.json").read_text())["devDependencies"]["three"]
     locked = json.loads((tools / "package-lock.json").read_text())["packages"]["node_modules/three"]["version"]
     bundle, viewer = _asset("vendor/three.min.js"), _asset("viewer.js")

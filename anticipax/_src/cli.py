@@ -359,10 +359,12 @@ def _where_spec(items) -> dict | None:
         t = text.strip().lower()
         if t in ("true", "false"):
             return t == "true"
-        try:
-            return float(t) if any(c in t for c in ".en") else int(t)
-        except ValueError:
-            raise ValueError(f"--where {item!r}: {text!r} is not a number, true or false") from None
+        for number in (int, float):
+            try:
+                return number(t)
+            except ValueError:
+                pass
+        raise ValueError(f"--where {item!r}: {text!r} is not a number, true or false")
 
     if not items:
         return None
@@ -379,9 +381,9 @@ def _where_spec(items) -> dict | None:
     return where
 
 
-def _view_scenes(args) -> tuple[list, str]:
-    """The scenes ``anticipax view`` shows, and what they are (for the title): response archives,
-    or samples of one dataset folder."""
+def _view_scenes(args) -> list:
+    """The scenes ``anticipax view`` shows: of response archives, or of samples of one dataset
+    folder."""
     datasets = [p for p in args.responses if is_dataset(p)]
     if not datasets:
         if args.sample is not None or args.where:
@@ -406,7 +408,7 @@ def _view_scenes(args) -> tuple[list, str]:
     if len(chosen) < len(files):
         print(f"showing {what} {args.first + 1} to {args.first + len(chosen)} of {len(files)} "
               f"(--first and --limit choose others)")
-    return (dataset_scenes(ds, chosen) if datasets else scenes_from_files(chosen)), what
+    return dataset_scenes(ds, chosen) if datasets else scenes_from_files(chosen)
 
 
 def cmd_view(args) -> int:
@@ -426,7 +428,7 @@ def cmd_view(args) -> int:
     _not_replacing([f for f, _ in outputs], args.force)
     if args.png:
         find_chromium()  # before any work
-    scenes, _ = _view_scenes(args)
+    scenes = _view_scenes(args)
     names = [os.path.basename(os.path.normpath(p)) for p in args.responses]
     title = args.title or "anticipax: " + ", ".join(names if len(names) < 4 else names[:3] + ["..."])
     page = dict(title=title, per_page=args.per_page, start_s=args.time)

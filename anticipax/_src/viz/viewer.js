@@ -221,10 +221,14 @@
       camera.lookAt(tgt);
       sun.position.set(tgt.x + 1.5 * reach, tgt.y + 3.0 * reach, tgt.z + 1.0 * reach);
       sun.target.position.copy(tgt);
-      world.traverse((o) => { if (o.userData.materials) o.material = o.userData.materials[state.shading]; });
       renderer.render(world, camera);
       return tgt;
     }
+
+    function shade() {  // the lit or flat twin of every material, as state.shading says
+      world.traverse((o) => { if (o.userData.materials) o.material = o.userData.materials[state.shading]; });
+    }
+    shade();
 
     function resize(w, h) {
       renderer.setSize(w, h, false);
@@ -236,7 +240,7 @@
       renderer.dispose();
       renderer.forceContextLoss();
     }
-    return { update, resize, dispose, target };
+    return { update, resize, dispose, target, shade };
   }
 
   // ---- the timeline --------------------------------------------------------------------------------
@@ -384,6 +388,7 @@
   function setShading(mode) {
     if (mode !== "lit" && mode !== "flat") throw new Error(`shading is "lit" or "flat", not ${mode}`);
     state.shading = mode;
+    for (const p of panelList) if (p.view) p.view.shade();
     draw();
   }
 
