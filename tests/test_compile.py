@@ -1,5 +1,5 @@
-"""Compile time as users meet it: another clip of the same rig runs the compiled response
-without compiling again, and the gradient of a response with respect to its parameters (forward
+"""Compile time as users meet it: another clip of the same rig, or a parameter set to a Python
+number, runs the compiled response without compiling again, and the gradient of a response with respect to its parameters (forward
 mode through the whole pipeline, the balance solves' implicit derivatives included) agrees with
 central differences in float64."""
 
@@ -49,10 +49,33 @@ def test_another_clip_of_the_rig_does_not_recompile(default_character):
     assert _COUNTER.seconds < 0.5, f"{_COUNTER.n} compilations, {_COUNTER.seconds:.2f} s, for another clip"
 
 
+def test_a_parameter_set_to_a_number_does_not_recompile(default_character):
+    """A field that ``eqx.tree_at`` sets to a Python number (bypassing RuleParams' converter)
+    reaches the program as an argument, not a constant: two values run the default parameters'
+    compiled program, and give the responses of those values."""
+    character, walk = default_character
+    a = ax.cycle(walk, 3.0)
+    ta = ax.aimed_threat(character, a, "front-left", "head")
+    ax.respond(character, a, ta)  # compiles (or finds) the program
+    lean = [eqx.tree_at(lambda q: q.lean_max_deg, ax.RuleParams(), v) for v in (5.0, 40.0)]
+    assert all(type(p.lean_max_deg) is float for p in lean)
+    _COUNTER.n, _COUNTER.seconds, _COUNTER.on = 0, 0.0, True
+    try:
+        r = [ax.respond(character, a, ta, p) for p in lean]
+    finally:
+        _COUNTER.on = False
+    assert _COUNTER.seconds < 0.5, f"{_COUNTER.n} compilations, {_COUNTER.seconds:.2f} s, for a parameter's value"
+    same = ax.respond(character, a, ta, ax.RuleParams(lean_max_deg=40.0))
+    np.testing.assert_array_equal(np.asarray(r[1].motion.rotations), np.asarray(same.motion.rotations))
+    assert np.abs(np.asarray(r[0].motion.rotations) - np.asarray(r[1].motion.rotations)).max() > 1e-3
+
+
 def test_response_gradient_matches_central_differences(default_character):
     """d(the pelvis path and the left shoulder's rotation over the window) / d(brace_shift_m,
     lean_max_deg, turn_max_deg): forward mode against central differences (h = 1e-6), float64, every
-    frame's balance solved to 1e-12 m, to 1e-4 relative to the largest derivative."""
+    frame's balance solved to 1e-12 m, to 1e-4 relative to the largest derivative (they agree to
+    1e-6). The balance search is the default secant one: the derivative is implicit, taken at the
+    solution whatever the steps, and its program is half the Gauss-Newton one's."""
     character, clip = default_character
     clip = ax.cycle(clip, 3.0)
     threat = ax.aimed_threat(character, clip, "front-left", "head", speed_mps=6.0, radius_m=0.15, appear_time_s=0.4)
@@ -64,7 +87,7 @@ def test_response_gradient_matches_central_differences(default_character):
     def out(theta):
         p = eqx.tree_at(lambda q: tuple(getattr(q, n) for n in names), base,
                         tuple(getattr(base, n) + theta[k] for k, n in enumerate(names)))
-        r = ax.respond(character, clip, threat, p, window_s=window, solver="gauss-newton", max_steps=40,
+        r = ax.respond(character, clip, threat, p, window_s=window, solver="broyden", max_steps=40,
                        com_tol_m=1e-12)
         return jnp.concatenate([r.motion.root_positions.ravel(), r.motion.rotations[:, rig.upper_arms[0]].ravel()])
 

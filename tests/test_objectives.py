@@ -23,7 +23,6 @@ from anticipax._src.io.config import ConfigError
 from anticipax._src.objectives import TERMS, Objective
 from anticipax import read_tune_config
 from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss, default_bounds
-from anticipax._src.tune.program import batch_terms
 from anticipax._src.tune.program import tiled
 
 N = 4  # threats per batch: training, held-out and the examples alike
@@ -81,14 +80,6 @@ def _inputs(s, threats=None, examples=None):
 def _program(s, theta, objective, threats=None, examples=None):
     """The tuning program at ``theta`` (relative to the default parameters)."""
     return batch_loss(jnp.asarray(theta), *_inputs(s, threats, examples), objective, s.window_s, True)
-
-
-@eqx.filter_jit
-def _mean_terms(thetas, base, scale, character, clip, threats, examples, objective, window_s):
-    """The program's forward half at each row of ``thetas (K, P)``: the terms averaged over the
-    threats, ``(K, 4)``; one call for all of a central-difference stencil."""
-    one = lambda th: batch_terms(th, base, scale, character, clip, threats, examples, objective, window_s, True)
-    return jax.vmap(one)(thetas).mean(1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -230,8 +221,7 @@ MARGIN_M = 0.08  # a balance margin the responses fall short of, so the balance 
 
 def test_every_term_gradient_matches_finite_differences(setup):
     """d term / d field for all four terms and every RuleParams field, against central
-    differences of the program's forward half (the same ``respond`` and terms, every step of the
-    stencil in one batch) at a relative step of 1e-5. The balance term is a
+    differences of the terms the same program returns (its primal half) at a relative step of 1e-5. The balance term is a
     minimum over the frames with both feet held, whose first frame moves with
     ``plant_lookahead_s``: a step of 1e-4 straddles that frame's entry (its differences jump to
     2.2 against a derivative of -0.0125), 1e-5 does not. Each derivative agrees to 1 % of itself,
@@ -251,7 +241,9 @@ def test_every_term_gradient_matches_finite_differences(setup):
     obj = Objective.protect(match=1.0, margin_m=MARGIN_M)
     h = 1e-5
     steps = np.concatenate([theta + h * np.eye(P), theta - h * np.eye(P)])  # (2P, P)
-    values = np.asarray(_mean_terms(jnp.asarray(steps), *_inputs(s, examples=examples), obj, s.window_s))
+    # the terms at each step, from the program already compiled for the gradients (its primal
+    # half is the forward program: no second program to compile)
+    values = np.asarray([np.asarray(_program(s, step, obj, examples=examples)[2]).mean(0) for step in steps])
     fd = ((values[:P] - values[P:]) / (2 * h)).T  # (4, P)
     failures = {}
     for k, term in enumerate(TERMS):
@@ -349,8 +341,11 @@ def test_the_command_line_tunes_and_writes_its_files(setup, cli):
                              "head", "--out", s.root / "resp")
     assert rc == 0, stderr
     r, character, clip = ax.load_response(s.root / "resp" / "response.npz", with_context=True)
-    same = ax.respond(character, clip, r.threat, mine)
-    default = ax.respond(character, clip, r.threat, ax.RuleParams())  # the same program as the line above
+    # the window the command took from the parameters, given to both: the command's compiled
+    # program serves the two calls (the window is static; the parameters are arguments)
+    window_s = ax.response_window_s(mine)
+    same = ax.respond(character, clip, r.threat, mine, window_s=window_s)
+    default = ax.respond(character, clip, r.threat, ax.RuleParams(), window_s=window_s)
     got = np.asarray(r.motion.rotations)
     np.testing.assert_allclose(got, np.asarray(same.motion.rotations), atol=1e-6)
     assert np.abs(got - np.asarray(default.motion.rotations)).max() > 1e-2

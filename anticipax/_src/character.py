@@ -7,6 +7,7 @@ import numpy as np
 
 from .body import Body, Reference, body_from_bones, body_from_de_leva
 from .limits import JointLimits, anatomical_limits
+from .params import RuleParams
 from .rig import Rig, RigError, detect_rig
 from .skeleton import Skeleton
 
@@ -59,15 +60,20 @@ def upper_body_mask(character) -> np.ndarray:
 
 def compiled(fn):
     """``fn(character, ...)`` compiled on its own (``eqx.filter_jit``: arrays are arguments,
-    everything else static), with the character's metadata stripped (:func:`strip_metadata`), so
+    everything else static), with the character's metadata stripped (:func:`strip_metadata`) and
+    :class:`~anticipax.RuleParams` made arrays (:meth:`~anticipax.RuleParams.arrays`), so
     one program serves every character of a topology and every call after the first costs a
     dispatch. Nested in another program it is traced inline once per signature."""
     import functools
 
     jitted = eqx.filter_jit(fn)
 
+    as_args = lambda a: a.arrays() if isinstance(a, RuleParams) else a
+
     @functools.wraps(fn)
     def call(character, *args, **kwargs):
+        args = tuple(map(as_args, args))
+        kwargs = {k: as_args(v) for k, v in kwargs.items()}
         return jitted(strip_metadata(character) if isinstance(character, Character) else character, *args, **kwargs)
 
     call.jitted = jitted

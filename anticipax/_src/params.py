@@ -76,6 +76,13 @@ class RuleParams(eqx.Module):
     startle_min_gap_s: Float[Array, ""] = eqx.field(default=0.1, converter=_as_float)
     step_height_m: Float[Array, ""] = eqx.field(default=0.06, converter=_as_float)
 
+    def arrays(self) -> "RuleParams":
+        """The same parameters with every field an array. A field set to a Python number by
+        ``eqx.tree_at`` (which bypasses the converters) would reach a compiled program as a
+        constant, and each new value would compile it again; the entry points call this first.
+        Traced fields are left as they are."""
+        return jax.tree_util.tree_map(lambda x: x if isinstance(x, jax.Array) else _as_float(x), self)
+
     @classmethod
     def stack(cls, params) -> "RuleParams":
         """One batch ``(B,)`` of a list of parameter sets, for ``jax.vmap`` (then pass

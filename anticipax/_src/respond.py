@@ -512,7 +512,7 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     W = window_frames(motion, params, window_s)
     if solver not in ("gauss-newton", "broyden", "bfgs"):
         raise ValueError(f"respond: solver must be gauss-newton, broyden or bfgs; got {solver!r}")
-    params = RuleParams() if params is None else params
+    params = RuleParams() if params is None else params.arrays()
     response = _respond_program(strip_metadata(character), pad_clip(motion), jnp.asarray(motion.num_frames, jnp.int32),
                                 threat, params, startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps),
                                 com_tol_m=float(com_tol_m))
