@@ -39,6 +39,7 @@ from ._src.support import Support, desired_com, plant_feet  # noqa: E402
 from ._src.timeline import Timeline  # noqa: E402
 from ._src.metrics import Metrics  # noqa: E402
 from ._src.respond import Response, load_response, respond  # noqa: E402
+from ._src.programs import keep_traced_programs  # noqa: E402
 from ._src.timeline import response_window_s  # noqa: E402
 from ._src.dynamics.transition import SimulatedResponse, simulate  # noqa: E402
 from ._src.dynamics.physics import SimParams  # noqa: E402
@@ -70,8 +71,8 @@ __all__ = [
     "BalancedAnticipation", "Support", "balance", "balance_anticipation", "balanced_poses", "desired_com",
     "plant_feet",
     # the response
-    "Timeline", "Metrics", "Response", "load_response", "respond", "response_window_s", "SimulatedResponse",
-    "simulate", "SimParams", "to_mjcf",
+    "Timeline", "Metrics", "Response", "load_response", "respond", "keep_traced_programs", "response_window_s",
+    "SimulatedResponse", "simulate", "SimParams", "to_mjcf",
     # datasets and tuning
     "Sampler", "Dataset", "DatasetError", "generate", "load_dataset", "read_generate_config", "Objective",
     "TuneResult", "tune", "read_tune_config", "load_params", "save_params", "ArchiveError", "ConfigError",

@@ -20,7 +20,9 @@ constant). The first process compiles them into an empty cache folder; a second 
 traces, lowers and compiles the same programs with that folder and reports, per program, the
 persistent cache's hits (``jax.monitoring``'s ``/jax/compilation_cache/cache_hits`` events) and
 its compile seconds. A ``second clip`` row times ``respond`` again on another clip of the same
-rig (the run clip instead of the walk), to show whether switching clip recompiles.
+rig (the run clip instead of the walk), to show whether switching clip recompiles, and a last
+line times a new process's first response with a warm cache, with and without kept programs
+(:func:`anticipax.keep_traced_programs`, which skips tracing).
 """
 
 from __future__ import annotations
@@ -194,6 +196,45 @@ def second_clip(x64):
     return {"first call s": t1 - t0, "other clip s": t2 - t1, "again s": t3 - t2}
 
 
+_WARM = """
+import sys, time
+t0 = time.perf_counter()
+import jax
+import anticipax as ax
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+if sys.argv[2] == "kept":
+    ax.keep_traced_programs(sys.argv[1] + "/anticipax-programs")
+character, walk = ax.load_default()
+clip = ax.cycle(walk, 3.8)
+th = ax.aimed_threat(character, clip, "front-left", "head", 8.0, 0.11, 0.45, 0.3, 0.5)
+t1 = time.perf_counter()
+jax.block_until_ready(ax.respond(character, clip, th))
+print(time.perf_counter() - t1, time.perf_counter() - t0)
+"""
+
+
+def warm_start(x64, repeats=3):
+    """A new process's first ``ax.respond`` (and its whole run, from launch) with a warm
+    persistent cache, plain and with kept programs (``ax.keep_traced_programs``): medians of
+    ``repeats`` processes after one that fills the cache."""
+    import statistics
+
+    cache = tempfile.mkdtemp(prefix="anticipax-warm-bench-")
+    env = dict(os.environ, JAX_ENABLE_X64="1" if x64 else "0")
+    out = {}
+    for mode in ("plain", "kept"):
+        runs = []
+        for k in range(repeats + 1):
+            p = subprocess.run([sys.executable, "-c", _WARM, cache, mode], capture_output=True, text=True, env=env)
+            if p.returncode != 0:
+                raise RuntimeError(p.stderr[-2000:])
+            if k:  # the first fills the cache (and the kept program)
+                runs.append([float(x) for x in p.stdout.split()])
+        out[mode] = (statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs))
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
@@ -233,6 +274,12 @@ def main():
         sc = second_clip(args.x64)
         print(f"\nax.respond called plainly (no jax.jit): first call {sc['first call s']:.1f} s; another clip of the "
               f"same rig {sc['other clip s']:.2f} s; the same call again {sc['again s'] * 1e3:.0f} ms")
+        if not args.no_second:
+            w = warm_start(args.x64)
+            print(f"a new process, warm persistent cache (median of 3): first ax.respond {w['plain'][0]:.2f} s "
+                  f"({w['plain'][1]:.2f} s from launch); with kept programs (ax.keep_traced_programs, what the CLI "
+                  f"does) {w['kept'][0]:.2f} s ({w['kept'][1]:.2f} s from launch): "
+                  f"{w['plain'][0] / w['kept'][0]:.1f}x faster")
 
 
 if __name__ == "__main__":

@@ -1,14 +1,22 @@
 """Compile time as users meet it: another clip of the same rig, or a parameter set to a Python
-number, runs the compiled response without compiling again, and the gradient of a response with respect to its parameters (forward
+number, runs the compiled response without compiling again; a new process runs a kept program
+without tracing it; and the gradient of a response with respect to its parameters (forward
 mode through the whole pipeline, the balance solves' implicit derivatives included) agrees with
 central differences in float64."""
+
+import json
+import os
+import subprocess
+import sys
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import anticipax as ax
+from anticipax._src import programs
 from anticipax._src.respond import bucket_frames
 
 
@@ -105,3 +113,55 @@ def test_response_gradient_matches_central_differences(default_character):
         assert err <= 1e-4 * scale, f"{n}: forward mode {err:.3g} from central differences (scale {scale:.3g})"
         # a wrong sign or a zero derivative fails: the derivatives agree in direction too
         assert np.dot(J[:, k], fd[:, k]) > 0.99 * np.linalg.norm(J[:, k]) * np.linalg.norm(fd[:, k])
+
+
+_KEPT = """
+import json, sys
+import jax, numpy as np
+import anticipax as ax
+traced = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, fun_name=None, **kw: traced.append(fun_name)
+    if event == "/jax/core/compile/jaxpr_trace_duration" and duration > 0.2 else None)
+ax.keep_traced_programs(sys.argv[1])
+character, walk = ax.load_default()
+clip = ax.cycle(walk, 3.0)
+r = ax.respond(character, clip, ax.aimed_threat(character, clip, "front-left", "head"))
+np.save(sys.argv[2], np.asarray(r.motion.rotations))
+print(json.dumps(traced))
+"""
+
+
+def _kept_run(tmp_path, name):
+    env = dict(os.environ, JAX_ENABLE_X64="1")  # the session's float64, and its compilation cache
+    out = tmp_path / f"{name}.npy"
+    p = subprocess.run([sys.executable, "-c", _KEPT, str(tmp_path / "programs"), str(out)], capture_output=True,
+                       text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.splitlines()[-1]), np.load(out), p.stderr
+
+
+def test_a_new_process_runs_a_kept_program_without_tracing(default_character, tmp_path):
+    """``keep_traced_programs``: the first process traces the response and keeps it; a second
+    runs it without tracing it and gives the same bits as this process's
+    ordinary program; a program an older source kept is removed; a damaged file is named in a
+    warning (and traced again)."""
+    character, walk = default_character
+    clip = ax.cycle(walk, 3.0)
+    plain = np.asarray(ax.respond(character, clip, ax.aimed_threat(character, clip, "front-left", "head")).motion.rotations)
+    response = {"kept_respond_window", "respond_window"}  # the kept program's trace, the ordinary one's
+    (tmp_path / "programs").mkdir()
+    older = tmp_path / "programs" / "respond-00000000-0.jaxexport"
+    older.write_bytes(b"kept by an older source of the package")
+    traced, first, _ = _kept_run(tmp_path, "first")
+    assert "kept_respond_window" in traced, traced
+    kept = sorted((tmp_path / "programs").glob("respond-*.jaxexport"))
+    assert len(kept) == 1 and kept[0] != older, kept  # the older source's program is removed
+    traced, second, _ = _kept_run(tmp_path, "second")
+    assert not response & set(traced), f"a warm process traced {traced}"
+    np.testing.assert_array_equal(first, plain)
+    np.testing.assert_array_equal(second, plain)
+    damaged = tmp_path / "damaged.jaxexport"
+    damaged.write_bytes(kept[0].read_bytes()[:1000])
+    with pytest.warns(RuntimeWarning, match=f"{damaged.name}: a stored program could not be read"):
+        assert programs._load(damaged) is None  # so the caller traces it again and replaces the file

@@ -35,11 +35,13 @@ from .viz.files import dataset_scenes, is_dataset, response_files, scenes_from_f
 from .viz.html import write_viewer
 from .viz.plots import metrics_plot, plot_response, response_picture_paths, rig_plot, tuning_plot
 from .viz.still import find_chromium, render_still, still_size
+from . import programs
+from .programs import keep_traced_programs
 
 
 def _enable_compilation_cache() -> None:
     """Persist compiled programs across runs (``$ANTICIPAX_CACHE`` or ``~/.cache/anticipax/jax``;
-    ``ANTICIPAX_CACHE=off`` runs without)."""
+    ``ANTICIPAX_CACHE=off`` runs without), and the traced ones beside them (:mod:`.programs`)."""
     import jax
 
     path = os.environ.get("ANTICIPAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "anticipax", "jax")
@@ -49,6 +51,7 @@ def _enable_compilation_cache() -> None:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+        keep_traced_programs(os.path.join(path, "anticipax-programs"))  # no tracing on a warm start
     except OSError:
         pass  # a read-only home: run without the cache
 
@@ -123,7 +126,8 @@ def _responder(character, motion, startle: bool, params=None):
 
 class _CacheWatch:
     """Counts the persistent compilation cache's hits and misses (``jax.monitoring`` events), so
-    the command line can say whether a first call compiled or read its program from the cache."""
+    the command line can say whether a first call compiled or read its program from the cache,
+    and whether it ran a kept program (no tracing; :mod:`.programs`)."""
 
     def __init__(self):
         import jax
@@ -139,12 +143,13 @@ class _CacheWatch:
 
     def since(self, mark) -> str:
         hits, misses = self.hits - mark[0], self.misses - mark[1]
+        kept = "kept program, " if programs.counts["loaded"] > mark[2] else ""
         if hits and not misses:
-            return "from the compilation cache"
-        return "compile" if misses or not hits else "compile, partly cached"
+            return kept + "from the compilation cache"
+        return kept + ("compile" if misses or not hits else "compile, partly cached")
 
     def mark(self):
-        return (self.hits, self.misses)
+        return (self.hits, self.misses, programs.counts["loaded"])
 
 
 _WATCH = None

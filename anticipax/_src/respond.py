@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from . import programs
 from . import quaternion as quat
 from .anticipation import Anticipation, anticipate
 from .balance import BalanceResult, balance, moving_fraction
@@ -513,7 +514,7 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     if solver not in ("gauss-newton", "broyden", "bfgs"):
         raise ValueError(f"respond: solver must be gauss-newton, broyden or bfgs; got {solver!r}")
     params = RuleParams() if params is None else params.arrays()
-    response = _respond_program(strip_metadata(character), pad_clip(motion), jnp.asarray(motion.num_frames, jnp.int32),
-                                threat, params, startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps),
-                                com_tol_m=float(com_tol_m))
+    args = (strip_metadata(character), pad_clip(motion), jnp.asarray(motion.num_frames, jnp.int32), threat, params)
+    static = dict(startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps), com_tol_m=float(com_tol_m))
+    response = programs.run("respond", respond_window, args, static, _respond_program)
     return _assemble(motion, response)
