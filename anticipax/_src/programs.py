@@ -47,10 +47,16 @@ counts = {"loaded": 0, "kept": 0}
 
 
 def keep_traced_programs(folder) -> None:
-    """Keep traced programs in ``folder`` (created if needed); ``None`` stops keeping them.
+    """Keep the traced programs of :func:`~anticipax.respond` in ``folder`` (created if needed),
+    so that a later process with the same folder runs them without tracing (see
+    ``docs/guide/cli.md``; the command line keeps them beside its compilation cache). ``None``
+    stops keeping them.
 
     Arguments:
         folder: a folder path, or ``None``.
+
+    Returns:
+        None.
     """
     global _folder
     if folder is None:
