@@ -221,8 +221,8 @@ MARGIN_M = 0.08  # a balance margin the responses fall short of, so the balance 
 
 def test_every_term_gradient_matches_finite_differences(setup):
     """d term / d field for all four terms and every RuleParams field, against central
-    differences of the terms the same program returns (its primal half) at a relative step of 1e-5. The balance term is a
-    minimum over the frames with both feet held, whose first frame moves with
+    differences of the terms the same program returns (its primal half) at a relative step of
+    1e-5. The balance term is a minimum over the frames with both feet held, whose first frame moves with
     ``plant_lookahead_s``: a step of 1e-4 straddles that frame's entry (its differences jump to
     2.2 against a derivative of -0.0125), 1e-5 does not. Each derivative agrees to 1 % of itself,
     or 0.1 % of the term's largest derivative (the balance solves stop at 0.1 mm, so differences

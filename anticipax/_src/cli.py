@@ -36,7 +36,6 @@ from .viz.html import write_viewer
 from .viz.plots import metrics_plot, plot_response, response_picture_paths, rig_plot, tuning_plot
 from .viz.still import find_chromium, render_still, still_size
 from . import programs
-from .programs import keep_traced_programs
 
 
 def _enable_compilation_cache() -> None:
@@ -51,7 +50,7 @@ def _enable_compilation_cache() -> None:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-        keep_traced_programs(os.path.join(path, "anticipax-programs"))  # no tracing on a warm start
+        programs.keep_traced_programs(os.path.join(path, "anticipax-programs"))  # no tracing on a warm start
     except OSError:
         pass  # a read-only home: run without the cache
 

@@ -34,6 +34,7 @@ import warnings
 
 import equinox as eqx
 import jax
+import jaxlib
 import numpy as np
 
 __all__ = ["keep_traced_programs", "run", "counts"]
@@ -42,8 +43,8 @@ _FORMAT = 1
 _folder: pathlib.Path | None = None
 _programs: dict = {}  # key -> (callable on the input leaves, output structure), for this process
 _source: str | None = None
-#: programs read from the folder and programs traced and kept in it, by this process
-counts = {"loaded": 0, "kept": 0}
+#: programs this process read from the folder (the command line reports it)
+counts = {"loaded": 0}
 
 
 def keep_traced_programs(folder) -> None:
@@ -81,23 +82,21 @@ def _source_digest() -> str:
 
 
 def _key(name, treedef, static, leaves, kwargs) -> str | None:
-    import jaxlib
-
     with np.printoptions(threshold=sys.maxsize, precision=17):  # static arrays in full, never "..."
-        text = _describe(name, treedef, static, leaves, kwargs, jaxlib.__version__)
+        text = "\n".join([
+            f"format {_FORMAT}", _source_digest(), jax.__version__, jaxlib.__version__, eqx.__version__,
+            jax.default_backend(), str(bool(jax.config.jax_enable_x64)), name, repr(sorted(kwargs.items())),
+            str(treedef), repr(jax.tree_util.tree_flatten(static)),
+            repr([(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves]),
+        ])
     if " at 0x" in text:  # an object described by its address: no key that a new process would find
         return None
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _describe(name, treedef, static, leaves, kwargs, jaxlib_version) -> str:
-    parts = [
-        f"format {_FORMAT}", _source_digest(), jax.__version__, jaxlib_version, eqx.__version__,
-        jax.default_backend(), str(bool(jax.config.jax_enable_x64)), name, repr(sorted(kwargs.items())),
-        str(treedef), repr(jax.tree_util.tree_flatten(static)),
-        repr([(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves]),
-    ]
-    return "\n".join(parts)
+def _prefix(name: str) -> str:
+    """The start of the file names this source of the package keeps ``name``'s programs under."""
+    return f"{name}-{_source_digest()[:8]}-"
 
 
 class _Pickler(pickle.Pickler):
@@ -168,7 +167,6 @@ def _export(path: pathlib.Path, fn, treedef, static, leaves, kwargs):
         return None
     try:
         _save(path, exported, out_trees[0])
-        counts["kept"] += 1
     except Exception as e:  # a read-only or full folder: this process still uses the program
         warnings.warn(f"{path}: could not keep the traced program ({e})", RuntimeWarning, stacklevel=3)
     return jax.jit(exported.call), out_trees[0]
@@ -177,9 +175,8 @@ def _export(path: pathlib.Path, fn, treedef, static, leaves, kwargs):
 def _forget_older(name: str) -> None:
     """Remove the programs that an earlier source of this package kept under ``name`` (no
     process of this source can use them; each edit or upgrade would otherwise add a file)."""
-    current = f"{name}-{_source_digest()[:8]}-"
     for p in _folder.glob(f"{name}-*.jaxexport"):
-        if not p.name.startswith(current):
+        if not p.name.startswith(_prefix(name)):
             try:
                 p.unlink()
             except OSError:
@@ -201,7 +198,7 @@ def run(name: str, fn, args: tuple, kwargs: dict, program):
         return program(*args, **kwargs)
     entry = _programs.get(key)
     if entry is None:
-        path = _folder / f"{name}-{_source_digest()[:8]}-{key[:32]}.jaxexport"
+        path = _folder / f"{_prefix(name)}{key[:32]}.jaxexport"
         entry = _load(path)
         if entry is None:
             entry = _export(path, fn, treedef, static, leaves, kwargs)
