@@ -288,7 +288,10 @@ def assert_features_match(character, motion, threat, features, params, samples, 
         c = threat_position(threat, np.asarray([t_c]))[0]
         gaps = _point_segment_distance(c, seg_c[:, 0], seg_c[:, 1]) - radii - float(threat.radius_m)
         r = int(features.region)
-        assert r == reg or gaps[region_of == r].min() - gaps.min() <= bound, \
+        # a graze (the deepest overlap within the tolerance of none) may be first touched on
+        # another capsule in another interval, as the package holds the body at each interval's start
+        graze = gaps.min() >= -bound
+        assert r == reg or graze or gaps[region_of == r].min() - gaps.min() <= bound, \
             f"region {r}, brute force {reg} (gaps {gaps[region_of == r].min():.4f} and {gaps.min():.4f} m)"
     az, el = incoming_direction(character, motion, threat, float(features.contact_time_s))
     da = abs(float(features.azimuth_rad) - az)

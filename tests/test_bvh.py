@@ -465,3 +465,42 @@ def test_reference_frame_sets_what_the_body_is_measured_in():
     assert rest.limits.centre is None
     with pytest.raises(ValueError, match="reference_frame must be 'rest' or a frame index below"):
         ax.load_bvh(path, reference_frame=10_000)
+
+
+@pytest.mark.parametrize("path", [("cmu-iclone", "002_01.bvh"), ("bandai", "dataset-2_walk_normal_001.bvh"),
+                                  ("bandai", "dataset-2_walk-turn-left_feminine_001.bvh")])
+def test_stature_and_head_follow_the_body_not_a_zero_length_end_site(tmp_path, path):
+    """The stature and the head's size fit human proportions on every rig family: stature over leg
+    length (hip to ankle) 1.7-2.0 (Drillis-Contini give 1 / (0.530 - 0.039) = 2.04 to the ankle
+    joint; these rigs' legs, measured to theirs, give 1.78-1.87) and head radius 4-7 % of the
+    stature. The Bandai takes close the head with a zero-length End Site, which had been taken for
+    the vertex (stature 1.36 m, head radius 2.4 cm: every threat three times too big for it).
+    Given a head End Site a real distance up, the vertex is that End Site, to 1e-9 m."""
+    from scipy.spatial.transform import Rotation
+
+    from anticipax._src.body import Reference
+    from anticipax._src.kinematics import fk_transforms
+    from anticipax._src.motion import sample
+
+    character, motion = ax.load_bvh(shared_path(*path))
+    rig, skel = character.rig, character.skeleton
+    ref = Reference(skel)
+    leg = np.mean([np.linalg.norm(ref.p[rig.thighs[s]] - ref.p[rig.shins[s]])
+                   + np.linalg.norm(ref.p[rig.shins[s]] - ref.p[rig.feet[s]]) for s in range(2)])
+    H = float(character.body.stature_m)
+    assert 1.7 <= H / leg <= 2.0, (H, leg)
+    assert 0.04 <= float(character.body.head_radius_m) / H <= 0.07, (float(character.body.head_radius_m), H)
+    if path[0] != "bandai":
+        return
+    # the same file with the head's End Site 20 cm straight above the joint in the frame the body
+    # is measured in (frame 0): that End Site is the vertex
+    q0, _ = fk_transforms(character, sample(motion, 0.0))
+    up = Rotation.from_quat(np.asarray(q0[rig.head])[[1, 2, 3, 0]]).inv().apply([0.0, 0.2, 0.0])  # head's frame
+    lines = open(shared_path(*path)).read().splitlines()
+    k = next(i for i, s in enumerate(lines) if s.strip() == f"JOINT {skel.names[rig.head]}")
+    e = next(i for i in range(k, len(lines)) if lines[i].strip() == "End Site") + 2
+    assert lines[e].strip() == "OFFSET 0.0 0.0 0.0"
+    lines[e] = "\t" + "OFFSET " + " ".join(f"{100.0 * x:.9f}" for x in up)  # the file is in centimetres
+    (tmp_path / "top.bvh").write_text("\n".join(lines) + "\n")
+    topped, _ = ax.load_bvh(tmp_path / "top.bvh")
+    np.testing.assert_allclose(np.asarray(topped.body.head_top_local_m), up, atol=1e-9)

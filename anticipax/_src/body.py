@@ -130,6 +130,9 @@ HEAD_HEIGHT_H = 0.130
 #: Height of a rig's head joint (skull base, C1, level with the ear canal) as a fraction of stature:
 #: half the chin-to-vertex height below the vertex, plus the C1 offset, about 0.91 H.
 HEAD_JOINT_H = 0.91
+#: The least rise of an End Site above the head joint, as a fraction of the joint's height, for it
+#: to be taken as the vertex: a third of the skull base's (1 - HEAD_JOINT_H) / HEAD_JOINT_H.
+MIN_VERTEX_RISE = (1.0 - HEAD_JOINT_H) / HEAD_JOINT_H / 3.0
 
 
 def _axisym_inertia(mass: float, axis: np.ndarray, r_trans: float, r_long: float) -> np.ndarray:
@@ -301,7 +304,12 @@ def sole_geometry(ref: Reference, rig) -> tuple[np.ndarray, float, np.ndarray]:
     up = up_pose
     ground_h = min(lows)
     head_h = float(pos[rig.head] @ up)
-    tops = [float(ref.e[k] @ up) for k, par in enumerate(ref.skeleton.end_site_parents) if par == rig.head]
+    # an End Site of the head is its vertex only if it stands clear of the joint: exporters that
+    # close every chain with a zero-length End Site (the Bandai Namco takes) would otherwise put
+    # the vertex at the skull base
+    rise = lambda x: float(x @ up) - head_h
+    tops = [float(ref.e[k] @ up) for k, par in enumerate(ref.skeleton.end_site_parents)
+            if par == rig.head and rise(ref.e[k]) >= MIN_VERTEX_RISE * (head_h - ground_h)]
     if tops:
         top = max(tops)
     else:
