@@ -21,17 +21,32 @@ from anticipax._src.respond import bucket_frames
 
 
 class _Compiles:
-    """Counts XLA backend compilations while active (jax.monitoring's compile-duration events)."""
+    """What JAX traced, lowered and compiled while active (jax.monitoring's duration events): the
+    step, the function's name and the seconds, for each."""
+
+    STEPS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+             "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+             "/jax/core/compile/backend_compile_duration": "compile"}
 
     def __init__(self):
-        self.n, self.seconds = 0, 0.0
+        self.seen = []
         self.on = False
         jax.monitoring.register_event_duration_secs_listener(self._listen)
 
-    def _listen(self, event, duration, **kwargs):
-        if self.on and event == "/jax/core/compile/backend_compile_duration":
-            self.n += 1
-            self.seconds += duration
+    def _listen(self, event, duration, fun_name="?", **kwargs):
+        if self.on and event in self.STEPS:
+            self.seen.append((self.STEPS[event], fun_name, duration))
+
+    def start(self):
+        self.seen, self.on = [], True
+
+    def assert_no_response_program(self, what):
+        """The response program (``respond_window``) was neither traced nor lowered again (a
+        persistent-cache hit would still trace it), and nothing compiled that took long enough to
+        be a copy of it: what may compile is a copy of new arrays onto the device (milliseconds
+        each). Judged by name, so that a loaded machine cannot fail it."""
+        assert not any("respond" in name for _, name, _ in self.seen), f"{what}: {self.seen}"
+        assert all(d < 2.0 for step, _, d in self.seen if step == "compile"), f"{what}: {self.seen}"
 
 
 _COUNTER = _Compiles()
@@ -46,15 +61,13 @@ def test_another_clip_of_the_rig_does_not_recompile(default_character):
     ta = ax.aimed_threat(character, a, "front-left", "head")
     tb = ax.aimed_threat(character, b, "right", "chest", speed_mps=10.0)
     ax.respond(character, a, ta)  # compiles (or loads) the program
-    _COUNTER.n, _COUNTER.seconds, _COUNTER.on = 0, 0.0, True
+    _COUNTER.start()
     try:
         r = ax.respond(character, b, tb)
     finally:
         _COUNTER.on = False
     assert bool(r.timeline.active)
-    # the response program (seconds to compile) is not compiled again; what may compile is a copy
-    # of the new clip's arrays onto the device (milliseconds each)
-    assert _COUNTER.seconds < 0.5, f"{_COUNTER.n} compilations, {_COUNTER.seconds:.2f} s, for another clip"
+    _COUNTER.assert_no_response_program("another clip")
 
 
 def test_a_parameter_set_to_a_number_does_not_recompile(default_character):
@@ -67,12 +80,12 @@ def test_a_parameter_set_to_a_number_does_not_recompile(default_character):
     ax.respond(character, a, ta)  # compiles (or finds) the program
     lean = [eqx.tree_at(lambda q: q.lean_max_deg, ax.RuleParams(), v) for v in (5.0, 40.0)]
     assert all(type(p.lean_max_deg) is float for p in lean)
-    _COUNTER.n, _COUNTER.seconds, _COUNTER.on = 0, 0.0, True
+    _COUNTER.start()
     try:
         r = [ax.respond(character, a, ta, p) for p in lean]
     finally:
         _COUNTER.on = False
-    assert _COUNTER.seconds < 0.5, f"{_COUNTER.n} compilations, {_COUNTER.seconds:.2f} s, for a parameter's value"
+    _COUNTER.assert_no_response_program("a parameter's value")
     same = ax.respond(character, a, ta, ax.RuleParams(lean_max_deg=40.0))
     np.testing.assert_array_equal(np.asarray(r[1].motion.rotations), np.asarray(same.motion.rotations))
     assert np.abs(np.asarray(r[0].motion.rotations) - np.asarray(r[1].motion.rotations)).max() > 1e-3
