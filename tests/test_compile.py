@@ -37,14 +37,18 @@ class _Compiles:
         if self.on and event in self.STEPS:
             self.seen.append((self.STEPS[event], fun_name, duration))
 
-    def start(self):
+    def __enter__(self):
         self.seen, self.on = [], True
+        return self
+
+    def __exit__(self, *exc):
+        self.on = False
 
     def assert_no_response_program(self, what):
         """The response program (``respond_window``) was neither traced nor lowered again (a
-        persistent-cache hit would still trace it), and nothing compiled that took long enough to
-        be a copy of it: what may compile is a copy of new arrays onto the device (milliseconds
-        each). Judged by name, so that a loaded machine cannot fail it."""
+        persistent-cache hit would still trace it), and nothing compiled for anywhere near its
+        seconds (about 20): what may compile is a copy of new arrays onto the device (milliseconds
+        each). Judged by name first, so that a loaded machine's slower copies do not fail it."""
         assert not any("respond" in name for _, name, _ in self.seen), f"{what}: {self.seen}"
         assert all(d < 2.0 for step, _, d in self.seen if step == "compile"), f"{what}: {self.seen}"
 
@@ -61,11 +65,8 @@ def test_another_clip_of_the_rig_does_not_recompile(default_character):
     ta = ax.aimed_threat(character, a, "front-left", "head")
     tb = ax.aimed_threat(character, b, "right", "chest", speed_mps=10.0)
     ax.respond(character, a, ta)  # compiles (or loads) the program
-    _COUNTER.start()
-    try:
+    with _COUNTER:
         r = ax.respond(character, b, tb)
-    finally:
-        _COUNTER.on = False
     assert bool(r.timeline.active)
     _COUNTER.assert_no_response_program("another clip")
 
@@ -80,11 +81,8 @@ def test_a_parameter_set_to_a_number_does_not_recompile(default_character):
     ax.respond(character, a, ta)  # compiles (or finds) the program
     lean = [eqx.tree_at(lambda q: q.lean_max_deg, ax.RuleParams(), v) for v in (5.0, 40.0)]
     assert all(type(p.lean_max_deg) is float for p in lean)
-    _COUNTER.start()
-    try:
+    with _COUNTER:
         r = [ax.respond(character, a, ta, p) for p in lean]
-    finally:
-        _COUNTER.on = False
     _COUNTER.assert_no_response_program("a parameter's value")
     same = ax.respond(character, a, ta, ax.RuleParams(lean_max_deg=40.0))
     np.testing.assert_array_equal(np.asarray(r[1].motion.rotations), np.asarray(same.motion.rotations))
