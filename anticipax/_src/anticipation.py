@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import quaternion as quat
 from .balance import BalanceResult, balance
 from .character import compiled
 from .ik import offset_pose
@@ -80,7 +81,7 @@ def anticipate(character, motion: Motion, threat: Threat, params: RuleParams | N
     st, sus = pick(st, clip_s), pick(sus, clip_c)
     _, p_sus = fk_transforms(character, sus)
     hands = p_sus[jnp.asarray(character.rig.hands)]
-    err = jnp.linalg.norm(hands - info.targets, axis=-1)
+    err = quat.safe_norm(hands - info.targets, axis=-1)
     info = eqx.tree_at(lambda i: (i.error_m, i.limited), info, (err, info.reachable & (err > 0.02) & hit))
     return Anticipation(st, sus, clip_s, clip_c, t_s, t_c, feats, info, hands)
 

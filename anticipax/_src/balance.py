@@ -363,14 +363,14 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         out, head_target = _build(character, prob, jnp.where(ok, x, x0))
     # the outcome, measured on the final pose
     q, p = fk_transforms(character, out)
-    com_err = jnp.linalg.norm(ground(com(character, out)) - desired_com)
+    com_err = quat.safe_norm(ground(com(character, out)) - desired_com)
     soles = foot_contact_points(character, out)
-    foot_err = jnp.max(jnp.linalg.norm(soles - support.contact_points(character), axis=-1), axis=-1)
-    head_err = jnp.linalg.norm(p[rig.head] - head_target)
+    foot_err = jnp.max(quat.safe_norm(soles - support.contact_points(character), axis=-1), axis=-1)
+    head_err = quat.safe_norm(p[rig.head] - head_target)
     excess = max_limit_excess(character, out.rotations, pose.rotations)
     if prob.arms:
         hands = jnp.asarray(rig.hands)
-        hand_err = jnp.where(prob.hand_weights > 0, jnp.linalg.norm(p[hands] - prob.hand_targets, axis=-1), 0.0)
+        hand_err = jnp.where(prob.hand_weights > 0, quat.safe_norm(p[hands] - prob.hand_targets, axis=-1), 0.0)
         # a target beyond the arm's reach is missed by design (the arm points at it)
         ua, fa = jnp.asarray(rig.upper_arms), jnp.asarray(rig.forearms)
         arm = jnp.linalg.norm(p[fa] - p[ua], axis=-1) + jnp.linalg.norm(p[hands] - p[fa], axis=-1)

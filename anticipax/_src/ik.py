@@ -107,7 +107,7 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     a = jnp.linalg.norm(u, axis=-1)
     b = jnp.linalg.norm(f, axis=-1)
     to_t = target - root
-    dist = jnp.linalg.norm(to_t, axis=-1)
+    dist = quat.safe_norm(to_t, axis=-1)
     lo = jnp.abs(a - b) + reach_margin
     hi = a + b - reach_margin
     reachable = (dist <= hi) & (dist >= lo)

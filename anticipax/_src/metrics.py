@@ -134,7 +134,7 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
         height = s[..., 1] - floor  # (W, 2, P)
         touching = (height[1:] <= CONTACT_HEIGHT_M) & (height[:-1] <= CONTACT_HEIGHT_M)
         g = ground(s)  # (W, 2, P, 2)
-        return touching, jnp.linalg.norm(g[1:] - g[:-1], axis=-1)
+        return touching, quat.safe_norm(g[1:] - g[:-1], axis=-1)
 
     touching, move = sliding(soles)
     clip_touching, clip_move = sliding(clip_soles)
@@ -152,7 +152,7 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
     # through its intercept (half the hand spacing to the side)
     rel = hands - block.targets
     perp = rel - path_dir[None] * jnp.sum(rel * path_dir[None], -1, keepdims=True)
-    block_err = jnp.linalg.norm(perp, axis=-1)
+    block_err = quat.safe_norm(perp, axis=-1)
     ua, fa = jnp.asarray(rig.upper_arms), jnp.asarray(rig.forearms)
     arm = jnp.linalg.norm(p[fa] - p[ua], axis=-1) + jnp.linalg.norm(hands - p[fa], axis=-1)
     reachable = ((jnp.linalg.norm(block.targets - p[ua], axis=-1) <= arm) & block.reachable & ~block.limited

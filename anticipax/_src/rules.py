@@ -175,7 +175,7 @@ def _face_away_yaw(character, q, p, axes, feats, params):
     face = axes[0]
     toward = -feats.threat_dir_world
     t_h = toward - up * toward[1]
-    h = jnp.minimum(jnp.linalg.norm(t_h), 1.0)
+    h = jnp.minimum(quat.safe_norm(t_h), 1.0)
     t_h = safe_normalize(t_h)
     gamma = jnp.arctan2(jnp.sum(up * jnp.cross(face, t_h)), jnp.sum(face * t_h))  # face -> threat
     required = jnp.pi - jnp.abs(gamma)
@@ -318,7 +318,7 @@ def block(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     offsets, res = _limbs_ik(character, q, p, offsets, rig.arm_chains, targets, poles, weights,
                              rotations=pose.rotations)
     _, p_new = fk_transforms(character, offset_pose(pose, offsets))
-    ik_err = jnp.linalg.norm(p_new[jnp.asarray(rig.hands)] - targets, axis=-1)
+    ik_err = quat.safe_norm(p_new[jnp.asarray(rig.hands)] - targets, axis=-1)
     reach = res.reachable
     return offsets, BlockInfo(targets, weights, reach, ik_err, ik_err, jnp.zeros(2, bool))
 

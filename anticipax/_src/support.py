@@ -143,7 +143,7 @@ def desired_com(character, support: Support, features: ThreatFeatures, params: R
     params = RuleParams() if params is None else params
     centre = support.polygon(character).centre
     toward = -ground(features.threat_dir_world)
-    n = jnp.linalg.norm(toward, axis=-1, keepdims=True)
+    n = quat.safe_norm(toward, axis=-1, keepdims=True)
     toward = jnp.where(n > 1e-6, toward / jnp.maximum(n, 1e-6), 0.0)
     shift = params.brace_shift_m * jnp.where(features.will_hit, 1.0, 0.0)
     return centre + shift[..., None] * toward
