@@ -18,6 +18,7 @@ import pytest
 import anticipax as ax
 from anticipax._src import programs
 from anticipax._src.respond import bucket_frames
+from anticipax._src.xla import DIFFERENTIATED
 
 
 class _Compiles:
@@ -112,7 +113,9 @@ def test_response_gradient_matches_central_differences(default_character):
 
     theta = jnp.zeros(len(names))
     # one program: its primal output gives the central differences, its tangent the derivative
-    jvp = jax.jit(lambda t, v: jax.jvp(out, (t,), (v,)))
+    # at XLA's default optimisation, as the tuning program (the suite compiles at level 0, where
+    # these tangents came out NaN: anticipax._src.xla.DIFFERENTIATED)
+    jvp = jax.jit(lambda t, v: jax.jvp(out, (t,), (v,)), compiler_options=DIFFERENTIATED)
     J = np.stack([np.asarray(jvp(theta, jnp.eye(len(names))[k])[1]) for k in range(len(names))], -1)
     h = 1e-6
     f = lambda t: np.asarray(jvp(t, jnp.zeros_like(t))[0])
@@ -143,8 +146,10 @@ print(json.dumps(traced))
 """
 
 
-def _kept_run(tmp_path, name):
+def _kept_run(tmp_path, name, xla_flags=None):
     env = dict(os.environ, JAX_ENABLE_X64="1")  # the session's float64, and its compilation cache
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
     out = tmp_path / f"{name}.npy"
     p = subprocess.run([sys.executable, "-c", _KEPT, str(tmp_path / "programs"), str(out)], capture_output=True,
                        text=True, env=env, timeout=600)
@@ -176,3 +181,20 @@ def test_a_new_process_runs_a_kept_program_without_tracing(default_character, tm
     damaged.write_bytes(kept[0].read_bytes()[:1000])
     with pytest.warns(RuntimeWarning, match=f"{damaged.name}: a stored program could not be read"):
         assert programs._load(damaged) is None  # so the caller traces it again and replaces the file
+
+
+def test_the_suites_quick_compile_computes_what_the_default_compiles(default_character, tmp_path):
+    """The suite compiles with LLVM's optimisation off (conftest; the command line's demo,
+    respond and tune do too): a new process compiling the same response at XLA's default level
+    gives the same motion, to 1e-9 rad in float64 (the HLO is the same program; the machine code
+    may order or fuse floating-point operations otherwise)."""
+    from anticipax._src.xla import QUICK_FLAGS
+
+    character, walk = default_character
+    clip = ax.cycle(walk, 3.0)
+    quick = np.asarray(ax.respond(character, clip, ax.aimed_threat(character, clip, "front-left", "head")).motion.rotations)
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in QUICK_FLAGS)
+    assert "xla_backend_optimization_level" not in flags, flags
+    _, default, _ = _kept_run(tmp_path, "default", xla_flags=flags)
+    assert np.all(np.isfinite(default))
+    np.testing.assert_allclose(default, quick, rtol=0, atol=1e-9)

@@ -5,6 +5,14 @@ than the legacy ones, for the same speed of the compiled code (measured by
 ``benchmarks/compile.py``), so ``--xla_cpu_use_fusion_emitters=false`` is added to
 ``XLA_FLAGS`` unless the flag is set already, JAX has started its backend already (then the
 setting would not apply), or ``ANTICIPAX_XLA_DEFAULTS=0``.
+
+:func:`quick_compile` is for a process that compiles more than it runs (the command line's
+``demo`` and ``respond``, a test suite): it turns LLVM's optimisation off
+(``--xla_backend_optimization_level=0``), which takes about a third of the compiler's CPU time of
+XLA's default level 3 on a response program, for code that runs about three times slower. The
+programs (their HLO) are the same; only the machine code differs. ``anticipax generate``, which
+runs its program over many batches, keeps the default, and so do the programs that differentiate
+whole responses (:data:`DIFFERENTIATED`).
 """
 
 from __future__ import annotations
@@ -12,12 +20,39 @@ from __future__ import annotations
 import os
 
 FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+#: what :func:`quick_compile` adds
+QUICK_FLAGS = ("--xla_backend_optimization_level=0",)
+#: compiler options of the programs that differentiate whole responses (the tuning program): XLA's
+#: default optimisation, level 3, whatever ``XLA_FLAGS`` say. At level 0, forward tangents of the
+#: response came out NaN inside ``jit(anticipate)`` where the same operations run one by one gave
+#: finite ones (jax_debug_nans; XLA CPU, jax 0.10.2): a difference of the generated code, which
+#: these programs are kept clear of
+DIFFERENTIATED = {"xla_backend_optimization_level": 3}
 
 
 def apply_defaults() -> bool:
     """Add :data:`FLAGS` to ``XLA_FLAGS`` where they can still take effect; returns whether they did."""
     if os.environ.get("ANTICIPAX_XLA_DEFAULTS", "1") == "0":
         return False
+    return _add(FLAGS)
+
+
+def quick_compile() -> bool:
+    """Add :data:`QUICK_FLAGS` to ``XLA_FLAGS`` (LLVM's optimisation off) where they can still take
+    effect: before JAX starts its backend, and where neither ``XLA_FLAGS`` sets the level already
+    nor ``ANTICIPAX_XLA_DEFAULTS=0``. Returns whether the process compiles quick (also when
+    ``XLA_FLAGS`` asked for it)."""
+    if os.environ.get("ANTICIPAX_XLA_DEFAULTS", "1") != "0":
+        _add(QUICK_FLAGS)
+    return is_quick()
+
+
+def is_quick() -> bool:
+    """Whether ``XLA_FLAGS`` turns LLVM's optimisation off."""
+    return any(f in os.environ.get("XLA_FLAGS", "").split() for f in QUICK_FLAGS)
+
+
+def _add(flags) -> bool:
     try:
         from jax._src import xla_bridge
 
@@ -26,7 +61,7 @@ def apply_defaults() -> bool:
     except (ImportError, AttributeError):  # another jax: leave its flags alone
         return False
     current = os.environ.get("XLA_FLAGS", "")
-    add = [f for f in FLAGS if f.split("=")[0] not in current]
+    add = [f for f in flags if f.split("=")[0] not in current]
     if add:
         os.environ["XLA_FLAGS"] = " ".join([current, *add]).strip()
     return True

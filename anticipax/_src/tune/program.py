@@ -15,6 +15,7 @@ from ..motion import Motion
 from ..params import RuleParams
 from ..respond import respond
 from ..threat import Threat
+from ..xla import DIFFERENTIATED
 
 
 PARAM_NAMES = tuple(f.name for f in dataclasses.fields(RuleParams))
@@ -73,13 +74,16 @@ def batch_terms(theta, base, scale, character, clip, threats, examples, objectiv
     return jax.vmap(one)(threats, examples)
 
 
-@eqx.filter_jit
+@eqx.filter_jit(compiler_options=DIFFERENTIATED)
 def batch_loss(theta, base, scale, character, clip, threats, examples, objective, window_s, startle=True):
     """The tuning program: ``(loss, gradient with respect to theta, terms (N, 4))`` of the
     parameters ``base + scale * theta`` (vectors in :class:`~anticipax.RuleParams` field order),
     the loss being ``objective`` averaged over the ``N`` threats (``examples``: one motion per
     threat, batched; :func:`tune` passes the clip where there are none). ``window_s``: the
-    response window."""
+    response window.
+
+    A top-level program (not for use inside another ``jit``): it compiles at XLA's default
+    optimisation whatever ``XLA_FLAGS`` say (:data:`anticipax._src.xla.DIFFERENTIATED`)."""
 
     def loss(th):
         terms = batch_terms(th, base, scale, character, clip, threats, examples, objective, window_s, startle)
