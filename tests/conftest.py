@@ -14,6 +14,12 @@ import tempfile
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
 
+# LLVM's optimisation off: the suite compiles far more than it runs (a response program that runs
+# in milliseconds takes 20-45 s of compiler CPU at XLA's default level 3, about 15 s at level 0,
+# whose code runs about 3x slower); the HLO programs, and so what they compute, are the same
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ["XLA_FLAGS"] + " --xla_backend_optimization_level=0").strip()
+
 import jax  # noqa: E402
 
 # a persistent compilation cache for the session, shared with the processes it starts (the
