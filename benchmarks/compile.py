@@ -2,7 +2,11 @@
 the program (StableHLO lines), and whether a second process finds it in the persistent
 compilation cache.
 
-    python benchmarks/compile.py [--x64] [--programs respond,batch,...] [--no-second]
+    python benchmarks/compile.py [--x64] [--quick] [--programs respond,batch,...] [--no-second]
+
+``--quick`` compiles as the command line's ``demo`` and ``respond`` do, with LLVM's
+optimisation off (``anticipax._src.xla.quick_compile``); the ``run ms`` column (median of three
+runs of the compiled program) shows what that costs.
 
 Programs (humanoid3d, its walk repeated to 3.8 s, float32 unless --x64):
 
@@ -119,8 +123,9 @@ def _programs(names):
     return out
 
 
-def _measure(fn, args):
-    """trace, lower, compile seconds, StableHLO lines, and the compiled program's output."""
+def _measure(fn, args, options=None):
+    """trace, lower, compile seconds (with XLA ``options``), StableHLO lines, and the compiled
+    program's run time."""
     import equinox as eqx
     import jax
 
@@ -133,10 +138,16 @@ def _measure(fn, args):
     t2 = time.perf_counter()
     lines = lowered.as_text().count("\n")
     t3 = time.perf_counter()
-    compiled = lowered.compile()
+    compiled = lowered.compile(options)
     t4 = time.perf_counter()
     jax.block_until_ready(compiled(dyn_args))
-    return {"trace s": t1 - t0, "lower s": t2 - t1, "compile s": t4 - t3, "lines": lines}
+    runs = []
+    for _ in range(3):
+        t5 = time.perf_counter()
+        jax.block_until_ready(compiled(dyn_args))
+        runs.append(time.perf_counter() - t5)
+    return {"trace s": t1 - t0, "lower s": t2 - t1, "compile s": t4 - t3, "lines": lines,
+            "run ms": 1e3 * sorted(runs)[1]}
 
 
 def _hits():
@@ -157,6 +168,8 @@ def _hits():
 def run(names, cache, x64):
     import jax
 
+    from anticipax._src.xla import DIFFERENTIATED
+
     jax.config.update("jax_enable_x64", x64)
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -167,7 +180,8 @@ def run(names, cache, x64):
     for name in names:
         before = dict(counts)
         fn, args = progs[name]
-        r = _measure(fn, args)
+        # the tuning program compiles at XLA's default whatever the flags (xla.DIFFERENTIATED)
+        r = _measure(fn, args, DIFFERENTIATED if name == "gradient" else None)
         r["cache hits"] = counts["hits"] - before["hits"]
         results[name] = r
         print(json.dumps({name: r}), file=sys.stderr, flush=True)
@@ -239,6 +253,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
     ap.add_argument("--programs", default=",".join(PROGRAMS), help="comma-separated, of: " + ", ".join(PROGRAMS))
+    ap.add_argument("--quick", action="store_true", help="LLVM's optimisation off, as the CLI's demo and respond")
     ap.add_argument("--no-second", action="store_true", help="skip the second process (cache check)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -246,6 +261,10 @@ def main():
     bad = [n for n in names if n not in PROGRAMS]
     if bad:
         ap.error(f"unknown programs {bad}; choose from {PROGRAMS}")
+    if args.quick:
+        from anticipax._src.xla import quick_compile
+
+        quick_compile()  # XLA_FLAGS, inherited by the second process
     if args.child:
         print(json.dumps(run(names, args.child, args.x64)))
         return
@@ -266,7 +285,8 @@ def main():
     for name in names:
         r, s = first[name], second.get(name, {})
         rows.append({"program": name, "trace s": f"{r['trace s']:.2f}", "lower s": f"{r['lower s']:.2f}",
-                     "compile s": f"{r['compile s']:.1f}", "StableHLO lines": f"{r['lines']:,}",
+                     "compile s": f"{r['compile s']:.1f}", "run ms": f"{r['run ms']:.1f}",
+                     "StableHLO lines": f"{r['lines']:,}",
                      "2nd process: cache hits": str(s.get("cache hits", "-")),
                      "2nd process: compile s": f"{s['compile s']:.2f}" if s else "-"})
     print(table(rows, list(rows[0])))

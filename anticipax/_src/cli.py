@@ -35,7 +35,7 @@ from .viz.files import dataset_scenes, is_dataset, response_files, scenes_from_f
 from .viz.html import write_viewer
 from .viz.plots import metrics_plot, plot_response, response_picture_paths, rig_plot, tuning_plot
 from .viz.still import find_chromium, render_still, still_size
-from . import programs
+from . import programs, xla
 
 
 def _enable_compilation_cache() -> None:
@@ -145,7 +145,8 @@ class _CacheWatch:
         kept = "kept program, " if programs.counts["loaded"] > mark[2] else ""
         if hits and not misses:
             return kept + "from the compilation cache"
-        return kept + ("compile" if misses or not hits else "compile, partly cached")
+        compiled = "quick compile" if xla.is_quick() else "compile"
+        return kept + (compiled if misses or not hits else compiled + ", partly cached")
 
     def mark(self):
         return (self.hits, self.misses, programs.counts["loaded"])
@@ -706,8 +707,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: commands that compile more than they run: compiled with LLVM's optimisation off (:mod:`.xla`);
+#: ``generate`` runs its program over many batches and keeps XLA's default, and ``tune``'s program
+#: compiles at the default whatever the flags say (``xla.DIFFERENTIATED``)
+QUICK_COMMANDS = ("demo", "respond", "rig", "info", "view", "plot")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command in QUICK_COMMANDS:
+        xla.quick_compile()  # before the backend starts (a no-op in a process that computed already)
     _enable_compilation_cache()
     import warnings
 
