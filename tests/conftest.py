@@ -16,7 +16,8 @@ if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
 
 # LLVM's optimisation off: the suite compiles far more than it runs (a response program that runs
 # in milliseconds takes 20-45 s of compiler CPU at XLA's default level 3, about 15 s at level 0,
-# whose code runs about 3x slower); the HLO programs, and so what they compute, are the same
+# whose code runs about 3x slower). The HLO programs are the same: a response agrees with the
+# default's to 1e-9 rad (test_compile), and the tuning program keeps the default (xla.DIFFERENTIATED)
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ["XLA_FLAGS"] + " --xla_backend_optimization_level=0").strip()
 
