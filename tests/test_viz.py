@@ -234,10 +234,12 @@ def test_viewer_page_in_headless_chromium(demo, scenes, tmp_path):
         assert t == pytest.approx(0.45 * page.evaluate(f"{v}.duration()"), abs=0.05)
         assert np.mean(np.any(np.abs(before - panel(page)) > 25, axis=-1)) > 0.002
         assert "frame" in page.locator(".panel .info").first.inner_text()
-        page.keyboard.press("Space")
-        page.wait_for_timeout(400)
-        page.keyboard.press("Space")
-        assert page.evaluate(f"{v}.time()") > t + 0.1
+        page.keyboard.press("Space")  # plays: the clock passes 0.1 s (a frame can take long on a loaded machine)
+        page.wait_for_function(f"{v}.time() > {t + 0.1}", timeout=15000)
+        page.keyboard.press("Space")  # pauses: the clock stops
+        paused = page.evaluate(f"{v}.time()")
+        page.wait_for_timeout(300)
+        assert page.evaluate(f"{v}.time()") == paused
 
         s = scenes[0]
         k = s.impact_frame + 6  # after the impact the response and the clip are apart
