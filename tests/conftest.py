@@ -14,14 +14,15 @@ import tempfile
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
 
-# LLVM's optimisation off: the suite compiles far more than it runs (a response program that runs
-# in milliseconds takes 20-45 s of compiler CPU at XLA's default level 3, about 15 s at level 0,
-# whose code runs about 3x slower). The HLO programs are the same: a response agrees with the
-# default's to 1e-9 rad (test_compile), and the tuning program keeps the default (xla.DIFFERENTIATED)
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ["XLA_FLAGS"] + " --xla_backend_optimization_level=0").strip()
-
 import jax  # noqa: E402
+
+from anticipax._src.xla import quick_compile  # noqa: E402
+
+# LLVM's optimisation off, as the command line's demo does: the suite compiles far more than it
+# runs (a response compiles in about half the time, and runs 2-3x slower). The HLO programs are the
+# same: a response agrees with the default's to 1e-9 rad (test_compile), and the tuning program
+# keeps the default (xla.DIFFERENTIATED)
+quick_compile()
 
 # a persistent compilation cache for the session, shared with the processes it starts (the
 # notebooks' kernels read it from the environment): a program compiled by one test is not compiled

@@ -184,8 +184,8 @@ def test_a_new_process_runs_a_kept_program_without_tracing(default_character, tm
 
 
 def test_the_suites_quick_compile_computes_what_the_default_compiles(default_character, tmp_path):
-    """The suite compiles with LLVM's optimisation off (conftest; the command line's demo,
-    respond and tune do too): a new process compiling the same response at XLA's default level
+    """The suite compiles with LLVM's optimisation off (conftest; the command line's demo
+    and respond do too): a new process compiling the same response at XLA's default level
     gives the same motion, to 1e-9 rad in float64 (the HLO is the same program; the machine code
     may order or fuse floating-point operations otherwise)."""
     from anticipax._src.xla import QUICK_FLAGS

@@ -142,9 +142,7 @@ def desired_com(character, support: Support, features: ThreatFeatures, params: R
     """
     params = RuleParams() if params is None else params
     centre = support.polygon(character).centre
-    toward = -ground(features.threat_dir_world)
-    n = quat.safe_norm(toward, axis=-1, keepdims=True)
-    toward = jnp.where(n > 1e-6, toward / jnp.maximum(n, 1e-6), 0.0)
+    toward = safe_normalize(-ground(features.threat_dir_world), eps=1e-6)  # zero for a vertical threat
     shift = params.brace_shift_m * jnp.where(features.will_hit, 1.0, 0.0)
     return centre + shift[..., None] * toward
 

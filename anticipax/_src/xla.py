@@ -8,8 +8,8 @@ setting would not apply), or ``ANTICIPAX_XLA_DEFAULTS=0``.
 
 :func:`quick_compile` is for a process that compiles more than it runs (the command line's
 ``demo`` and ``respond``, a test suite): it turns LLVM's optimisation off
-(``--xla_backend_optimization_level=0``), which takes about a third of the compiler's CPU time of
-XLA's default level 3 on a response program, for code that runs about three times slower. The
+(``--xla_backend_optimization_level=0``), which compiles a response program in about half the
+time of XLA's default level 3, for code that runs 2-3.6 times slower (docs/benchmarks.md). The
 programs (their HLO) are the same; only the machine code differs. ``anticipax generate``, which
 runs its program over many batches, keeps the default, and so do the programs that differentiate
 whole responses (:data:`DIFFERENTIATED`).
