@@ -341,3 +341,41 @@ def test_arms_past_their_limits_ease_back_toward_the_blended_pose():
     others = [j for j in range(character.num_joints) if j not in (rig.upper_arms[0], elbow)]
     np.testing.assert_allclose(out[:, others], solved[:, others], rtol=0, atol=1e-12)  # the other arm: slerp(., ., 1)
     np.testing.assert_array_equal(out[:, rig.thighs[0]], solved[:, rig.thighs[0]])
+
+
+def test_key_poses_blend_on_a_straight_line_inside_the_limits():
+    """A shoulder swinging between two key poses inside its limits (rotation vectors (0.3, -1.45,
+    -0.6) and (0.3, 1.4, 1.0), where the humanoid3d shoulder's y range is +-1.5 rad) follows the straight line between them in rotation-vector space (scipy's exponential
+    map of the line, here, to 1e-12), so it never passes its limits. The quaternion slerp between
+    the same poses leaves the limits through the half-turn shell (checked, with scipy's Slerp): a
+    clamp of that path jumps between the box's opposite faces, the blocking-arm spike the fidelity
+    benchmark measured."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from anticipax._src.limits import blend_within_limits, rotvec_offsets
+
+    character, motion = ax.load_default()
+    j = character.rig.upper_arms[0]
+    assert character.skeleton.joint_types[j] == "ball"
+    lo, hi = np.asarray(character.limits.lo)[j], np.asarray(character.limits.hi)[j]
+    assert character.limits.centre is None
+    clip = jnp.asarray(motion.rotations[0], jnp.float64)
+    rv_a, rv_b = np.array([0.3, -1.45, -0.6]), np.array([0.3, 1.4, 1.0])
+    assert np.all((lo <= rv_a) & (rv_a <= hi) & (lo <= rv_b) & (rv_b <= hi))
+    to_q = lambda rv: jnp.asarray(Rotation.from_rotvec(rv).as_quat()[..., [3, 0, 1, 2]])
+    key_a, key_b = clip.at[j].set(to_q(rv_a)), clip.at[j].set(to_q(rv_b))
+    d_a, d_b = rotvec_offsets(character, key_a, clip), rotvec_offsets(character, key_b, clip)
+    blend = jax.jit(lambda d: blend_within_limits(character, clip, d, clip))
+    ws = np.linspace(0.0, 1.0, 21)
+    outside = 0
+    path = Slerp([0.0, 1.0], Rotation.from_rotvec(np.stack([rv_a, rv_b])))(ws)
+    for w, slerped in zip(ws, path):
+        got = np.asarray(blend((1.0 - w) * d_a + w * d_b))
+        want = Rotation.from_rotvec((1.0 - w) * rv_a + w * rv_b).as_quat()[[3, 0, 1, 2]]
+        assert min(np.abs(got[j] - want).max(), np.abs(got[j] + want).max()) < 1e-12, w
+        others = [k for k in range(character.num_joints) if k != j]
+        np.testing.assert_allclose(got[others], np.asarray(clip)[others], rtol=0, atol=1e-12)
+        # the slerp's rotation vector, the shortest form (humanoid3d's limits are about the identity)
+        v = slerped.as_rotvec()
+        outside += bool(np.any(v < lo - 1e-6) or np.any(v > hi + 1e-6))
+    assert outside >= 15, outside  # of 21

@@ -22,7 +22,7 @@ from .rig import Rig
 from .skeleton import Skeleton
 
 __all__ = ["JointLimits", "ANATOMICAL_LIMITS_DEG", "anatomical_limits", "widened_limits", "limit_excess",
-           "limit_violation", "enforce_limits", "max_limit_excess", "read_rotvec", "with_clip_range"]
+           "limit_violation", "enforce_limits", "rotvec_offsets", "blend_within_limits", "max_limit_excess", "read_rotvec", "with_clip_range"]
 
 
 class JointLimits(eqx.Module):
@@ -130,20 +130,47 @@ def limit_excess(character, reference_rotations, rotations):
     return jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi)
 
 
+def _within(character, rv, lo, hi, clip_rotations, free_rotations):
+    """Rotation vectors ``rv`` clamped into ``lo, hi`` as local rotations: hinges keep only their
+    axis, fixed joints the clip's value, the root (free) ``free_rotations``."""
+    skel = character.skeleton
+    axes = jnp.asarray(skel.hinge_axes, rv.dtype)
+    is_hinge = jnp.asarray([t == "hinge" for t in skel.joint_types])[:, None]
+    rv = jnp.where(is_hinge, jnp.sum(rv * axes, -1, keepdims=True) * axes, rv)
+    out = quat.from_rotvec(jnp.clip(rv, lo, hi))
+    free = jnp.asarray([t == "free" for t in skel.joint_types])[:, None]
+    fixed = jnp.asarray([t == "fixed" for t in skel.joint_types])[:, None]
+    return jnp.where(free, free_rotations, jnp.where(fixed, clip_rotations, out))
+
+
 def enforce_limits(character, clip_rotations, rotations):
     """Clamp local rotations into the character's limits (widened to include the clip's own pose,
     which a rule never has to undo); hinges keep only their axis, fixed joints the clip's value,
     the root (free) whatever the rules gave it."""
-    skel = character.skeleton
     rv, lo, hi = widened_limits(character, clip_rotations, rotations)
-    axes = jnp.asarray(skel.hinge_axes, rv.dtype)
-    is_hinge = jnp.asarray([t == "hinge" for t in skel.joint_types])[:, None]
-    rv = jnp.where(is_hinge, jnp.sum(rv * axes, -1, keepdims=True) * axes, rv)
-    rv = jnp.clip(rv, lo, hi)
-    out = quat.from_rotvec(rv)
-    free = jnp.asarray([t == "free" for t in skel.joint_types])[:, None]
-    fixed = jnp.asarray([t == "fixed" for t in skel.joint_types])[:, None]
-    return jnp.where(free, rotations, jnp.where(fixed, clip_rotations, out))
+    return _within(character, rv, lo, hi, clip_rotations, rotations)
+
+
+def rotvec_offsets(character, rotations, clip_rotations):
+    """How far local rotations ``rotations (..., J, 4)`` (a key pose) lie from
+    ``clip_rotations`` (the clip's pose it was made from) in the limits' rotation-vector space:
+    ``(..., J, 3)``, both read about the limits' centre (see :func:`blend_within_limits`)."""
+    return read_rotvec(character, rotations) - read_rotvec(character, clip_rotations)
+
+
+def blend_within_limits(character, clip_rotations, offsets_rv, free_rotations):
+    """Local rotations ``(J, 4)``: the clip's ``clip_rotations (J, 4)`` moved by ``offsets_rv (J,
+    3)`` in the limits' rotation-vector space (:func:`rotvec_offsets`), clamped into the limits
+    widened to include the clip's pose; the root (free) takes ``free_rotations``.
+
+    A blend of key poses made this way follows a straight line in the space the limits are a box
+    in, so a path between two poses inside the limits stays inside and the clamp never bites
+    (a quaternion slerp between them can leave the box through the half-turn shell, where the
+    clamp of a rotation vector jumps between opposite faces)."""
+    rv_ref = read_rotvec(character, clip_rotations)
+    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv_ref.dtype), rv_ref)
+    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv_ref.dtype), rv_ref)
+    return _within(character, rv_ref + offsets_rv, lo, hi, clip_rotations, free_rotations)
 
 
 def max_limit_excess(character, rotations, reference_rotations):

@@ -35,7 +35,7 @@ from .balance import BalanceResult, balance, moving_fraction
 from .character import strip_metadata, upper_body_mask
 from .ik import apply_offsets
 from .io.archive import load_tree, save_tree
-from .limits import enforce_limits, limit_excess, with_clip_range
+from .limits import blend_within_limits, enforce_limits, limit_excess, rotvec_offsets, with_clip_range
 from .maths import smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
@@ -348,8 +348,14 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     between the key poses' hands (where balance will carry them)."""
     rig, clip = character.rig, feet.clip
     dtype = jnp.result_type(clip.rotations)
+    # the joints blend their key poses in the space the limits are a box in (a path between poses
+    # inside the limits stays inside); the root, unlimited, by its quaternion offsets
     offsets = blend_offsets(w, _offsets(a.startle, a.clip_startle), _offsets(a.sustained, a.clip_sustained))
-    rot = jax.vmap(lambda c, o: enforce_limits(character, c, apply_offsets(c, o)))(clip.rotations, offsets)
+    d_s = rotvec_offsets(character, a.startle.rotations, a.clip_startle.rotations)
+    d_u = rotvec_offsets(character, a.sustained.rotations, a.clip_sustained.rotations)
+    d = (w.startle * (1.0 - w.sustained))[:, None, None] * d_s[None] + w.sustained[:, None, None] * d_u[None]
+    rot = jax.vmap(lambda c, o, dv: blend_within_limits(character, c, dv, apply_offsets(c, o)))(clip.rotations,
+                                                                                             offsets, d)
     pose = Pose(clip.root_position, rot, clip.translations)
     centre = feet.planted.polygon(character).centre
     braced = desired_com(character, feet.planted, a.features, params)
