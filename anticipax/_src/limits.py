@@ -117,10 +117,14 @@ def widened_limits(character, reference_rotations, rotations):
     reference's, so a joint near a half turn does not wrap) and the character's limits widened to
     include ``reference_rotations``, all ``(..., J, 3)``."""
     rv_ref = read_rotvec(character, reference_rotations)
-    rv = quat.to_rotvec_near(rotations, rv_ref)
-    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv.dtype), rv_ref)
-    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv.dtype), rv_ref)
-    return rv, lo, hi
+    return (quat.to_rotvec_near(rotations, rv_ref), *_widened(character, rv_ref))
+
+
+def _widened(character, rv_ref):
+    """The character's limits ``(lo, hi)`` widened to include the rotation vectors ``rv_ref``."""
+    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv_ref.dtype), rv_ref)
+    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv_ref.dtype), rv_ref)
+    return lo, hi
 
 
 def limit_excess(character, reference_rotations, rotations):
@@ -168,9 +172,7 @@ def blend_within_limits(character, clip_rotations, offsets_rv, free_rotations):
     (a quaternion slerp between them can leave the box through the half-turn shell, where the
     clamp of a rotation vector jumps between opposite faces)."""
     rv_ref = read_rotvec(character, clip_rotations)
-    lo = jnp.minimum(jnp.asarray(character.limits.lo, rv_ref.dtype), rv_ref)
-    hi = jnp.maximum(jnp.asarray(character.limits.hi, rv_ref.dtype), rv_ref)
-    return _within(character, rv_ref + offsets_rv, lo, hi, clip_rotations, free_rotations)
+    return _within(character, rv_ref + offsets_rv, *_widened(character, rv_ref), clip_rotations, free_rotations)
 
 
 def max_limit_excess(character, rotations, reference_rotations):

@@ -44,8 +44,8 @@ from .motion import Motion, Pose, halt
 from .params import RuleParams
 from .support import Support, desired_com, plant_feet
 from .threat import Threat
-from .timeline import (Timeline, Weights, at_time, blend_offsets, foot_paths, hand_paths, make_timeline, response_window_s,
-                       weights)
+from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_offsets, foot_paths, hand_paths,
+                       make_timeline, response_window_s, weights)
 from .rig import needs_roles
 
 __all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip",
@@ -353,7 +353,7 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     offsets = blend_offsets(w, _offsets(a.startle, a.clip_startle), _offsets(a.sustained, a.clip_sustained))
     d_s = rotvec_offsets(character, a.startle.rotations, a.clip_startle.rotations)
     d_u = rotvec_offsets(character, a.sustained.rotations, a.clip_sustained.rotations)
-    d = (w.startle * (1.0 - w.sustained))[:, None, None] * d_s[None] + w.sustained[:, None, None] * d_u[None]
+    d = blend_rotvec_offsets(w, d_s, d_u)
     rot = jax.vmap(lambda c, o, dv: blend_within_limits(character, c, dv, apply_offsets(c, o)))(clip.rotations,
                                                                                              offsets, d)
     pose = Pose(clip.root_position, rot, clip.translations)

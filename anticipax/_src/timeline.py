@@ -34,7 +34,7 @@ from .kinematics import ground
 from .maths import minimum_jerk, smooth_norm, smoothstep
 from .params import RuleParams
 
-__all__ = ["response_window_s", "Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "hand_paths",
+__all__ = ["response_window_s", "Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "blend_rotvec_offsets", "hand_paths",
            "foot_paths"]
 
 
@@ -127,6 +127,15 @@ def blend_offsets(w: Weights, startle_offsets, sustained_offsets):
     ident = quat.identity(shape[:-1], startle_offsets.dtype)
     s = quat.slerp(ident, jnp.broadcast_to(startle_offsets, shape), w.startle[..., None])
     return quat.slerp(s, jnp.broadcast_to(sustained_offsets, shape), w.sustained[..., None])
+
+
+def blend_rotvec_offsets(w: Weights, startle_offsets, sustained_offsets):
+    """Per-frame rotation-vector offsets ``(..., J, 3)`` from the two key poses' ``(J, 3)``
+    (:func:`~anticipax._src.limits.rotvec_offsets`), with the weights :func:`blend_offsets`
+    gives them: ``startle (1 - sustained)`` and ``sustained``."""
+    lead = lambda x: jnp.reshape(x, (1,) * jnp.ndim(w.startle) + jnp.shape(x))
+    a = (w.startle * (1.0 - w.sustained))[..., None, None]
+    return a * lead(startle_offsets) + w.sustained[..., None, None] * lead(sustained_offsets)
 
 
 def hand_paths(w: Weights, clip_hands, startle_hands, sustained_hands):
