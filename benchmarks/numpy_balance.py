@@ -133,8 +133,13 @@ class NumpyBalance:
         xz0 = p0[rig.pelvis, [0, 2]]
         rel = pr["head_base"][[0, 2]] - xz0 - (1 - f) * (xz - xz0)
         g = (pr["head_base"][1] - y0) - np.sqrt(max(pr["trunk_reach"] ** 2 - rel @ rel, 0.0) + 1e-12)
+        # the raise the spine needs, none past a tenth of the stature (falling off linearly from
+        # one tenth to two), faded out as the head follows the pelvis wholly (f from 0.9 to 1)
         u = g / max(1 - f, 1e-6)
-        y = -softmin([-y0, -(y0 + (u if u <= 100 * tau else -1.0))], tau)
+        lim = 100 * tau
+        r = u if u <= lim else max(lim - 2 * (u - lim), -lim)
+        x = min(max((1 - f) / FOLLOW_BAND, 0.0), 1.0)
+        y = y0 + x * x * (3 - 2 * x) * -softmin([0.0, -r], tau)
         caps = []
         for s in range(2):
             off = qrot(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
@@ -202,7 +207,7 @@ class NumpyBalance:
 #: the method's constants (anticipax/_src/balance.py): a planted leg stops this share of its
 #: length short of straight; the pelvis height meets the legs' and the spine's reach this softly
 #: (share of stature); a knee's bend pole leans toward its toes by this share of stature
-LEG_REACH_MARGIN, SOFTNESS, KNEE_TOE_BIAS = 0.003, 0.001, 0.02
+LEG_REACH_MARGIN, SOFTNESS, KNEE_TOE_BIAS, FOLLOW_BAND = 0.003, 0.001, 0.02, 0.1
 
 
 def _perp(x, a, b):

@@ -316,3 +316,49 @@ def test_head_follow_zero_holds_the_head_in_the_world():
     assert head_err[conv].max() <= 1e-3, head_err[conv].max()
     assert shift[conv].max() > 0.01, shift[conv].max()  # the pelvis moved; the head did not
     assert np.all(np.isfinite(np.asarray(res.pose.rotations)))
+
+
+def test_the_pelvis_height_is_continuous_where_the_spine_runs_out_of_reach():
+    """The pelvis height the balance builds (``balance._pelvis_position``) is a continuous function
+    of the head's target, where the spine's reach runs out. The head target is put ``e`` beyond
+    the spine's reach along the pelvis-to-head line (float64, humanoid3d's sweep pose). With the
+    head following the pelvis wholly (``head_follow`` 1, the default, and 0.999), a raise cannot
+    help the head, and for ``e`` within a micrometre the height stays what it is with the head well
+    within reach, to 1e-9 m (1e-6 m at 0.999, where the raise has almost faded); before, ``e`` of
+    1e-7 m raised the pelvis by 3.5 mm (as far as the legs let it). With ``head_follow`` 0.5 and ``e`` from 0 to 15 cm,
+    the pelvis rises for the head (more than 1 mm: the legs' reach caps it), and where the raise
+    the head asks for runs past the tenth of the stature that counts as out of reach it falls back
+    to none: it moves by less than 0.5 mm per 0.1 mm of ``e`` (it jumped by the whole raise, 3.5 mm)."""
+    from anticipax import quaternion as quat
+
+    character, motion, _, ant = _sweep_results("humanoid3d")
+    a = jax.tree_util.tree_map(lambda x: x[3], ant)
+    support = S.plant_feet(character, motion, a.sustained_time_s)
+    pose = S.ground_pose(character, a.sustained, support)
+    rig = character.rig
+    _, p0 = ax.fk_transforms(character, pose)
+    probe = B._make_problem(character, pose, support, jnp.zeros(2), p0[rig.head], jnp.asarray(1.0))
+    pelvis = np.asarray(p0[rig.pelvis])
+    n = np.asarray(p0[rig.head]) - pelvis
+    n /= np.linalg.norm(n)
+    R = float(probe.trunk_reach)
+
+    @jax.jit
+    def height(e, follow):
+        prob = B._make_problem(character, pose, support, jnp.zeros(2), jnp.asarray(pelvis) + (R + e) * jnp.asarray(n),
+                               follow)
+        x, _ = B._pelvis_position(character, prob, prob.p0[rig.pelvis, jnp.asarray([0, 2])], quat.identity((), e.dtype))
+        return x[1]
+
+    tiny = jnp.linspace(-1e-6, 1e-6, 81)
+    for follow, tol in ((1.0, 1e-9), (0.999, 1e-6)):
+        # the height with the head well within reach (the legs' caps, not the head, set it)
+        y0 = float(height(jnp.asarray(-0.05), jnp.asarray(follow)))
+        ys = np.asarray(jax.vmap(lambda e: height(e, jnp.asarray(follow)))(tiny))
+        assert np.abs(ys - y0).max() < tol, (follow, np.abs(ys - y0).max())
+    y0 = float(height(jnp.asarray(-0.05), jnp.asarray(0.5)))
+    wide = jnp.linspace(0.0, 0.15, 1501)  # 0.1 mm apart
+    ys = np.asarray(jax.vmap(lambda e: height(e, jnp.asarray(0.5)))(wide))
+    assert np.abs(np.diff(ys)).max() < 5e-4, np.abs(np.diff(ys)).max()  # the raise's slope is 1 / (1 - 0.5)
+    assert ys.max() - y0 > 1e-3, ys.max() - y0  # it does raise the pelvis for the head, as far as the legs reach
+    assert abs(ys[-1] - y0) < 1e-4, ys[-1] - y0  # and keeps the height once out of reach

@@ -38,7 +38,7 @@ from .character import upper_body_mask
 from .ik import apply_offsets, bend_axes, compose_world, two_bone_ik
 from .limits import max_limit_excess
 from .kinematics import com, fk_transforms, foot_contact_points, ground
-from .maths import put_rows, safe_normalize, softmin, take_rows
+from .maths import put_rows, safe_normalize, smoothstep, softmin, take_rows
 from .motion import Pose
 from .solver import solve
 from .support import Support, ground_pose
@@ -63,6 +63,7 @@ _HEIGHT_PASSES = 2  # height -> spine -> pelvis turn -> hips -> height
 #: own bend direction is noise) swivels its knee over its toes; a bent knee keeps its own direction
 _KNEE_TOE_BIAS = 0.02
 _MAX_DROP = 0.08  # of stature: the most the legs' reach lowers the pelvis below the pose's height
+_FOLLOW_BAND = 0.1  # of head_follow below 1: where raising the pelvis for the head fades out
 
 
 class BalanceResult(eqx.Module):
@@ -173,9 +174,16 @@ def _pelvis_position(character, prob: _Problem, xz, turn):
     rel = prob.head_base[jnp.asarray([0, 2])] - xz0 - (1.0 - f) * (xz - xz0)
     g = (prob.head_base[1] - y0) - jnp.sqrt(jax.nn.relu(prob.trunk_reach ** 2 - jnp.sum(rel * rel)) + 1e-12)
     # the spine reaches if (1 - f) u >= g; a raise over a tenth of the stature counts as out of
-    # reach (the head will miss; keep the height)
+    # reach (the head will miss; keep the height), the raise falling back to none between one and
+    # two tenths (continuous in the pose: no jump where the head's reach runs out). A head that
+    # follows the pelvis wholly (f = 1) is not helped by a raise at all, and u = g / (1 - f) is
+    # steeper the nearer f is to 1, so the raise fades out as f goes from 1 - _FOLLOW_BAND to 1
+    # (the default f = 1 keeps the height; without the fade, a spine just short of its reach,
+    # g near zero, made u = g / 1e-6 and its height jump by centimetres between near-equal poses)
+    reach_out = 100.0 * tau
     u = g / jnp.maximum(1.0 - f, 1e-6)
-    y = -softmin([-y0, -(y0 + jnp.where(u <= 100.0 * tau, u, -1.0))], tau)  # soft max
+    raise_ = jnp.maximum(jnp.minimum(u, 3.0 * reach_out - 2.0 * u), -reach_out)
+    y = y0 + smoothstep((1.0 - f) / _FOLLOW_BAND) * -softmin([jnp.zeros_like(u), -raise_], tau)  # soft max
     caps = []
     for s in range(2):
         off = quat.rotate(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
