@@ -76,6 +76,18 @@ def sample(motion, t, joints=None):
     return r, q, tr
 
 
+def resumed_clip(motion, delay_s, shift_m):
+    """``(root (T, 3), rotations (T, J, 4))``: the clip as a response resumes it after its return,
+    ``delay_s`` behind its clock (interpolated, :func:`sample`) and moved by ``shift_m`` on the
+    ground; the clip's own frames, moved, for no delay."""
+    rot = np.asarray(motion.rotations, np.float64)
+    root = np.asarray(motion.root_positions, np.float64)
+    if float(delay_s) == 0.0:
+        return root + np.asarray(shift_m, np.float64), rot
+    r, q, _ = sample(motion, np.arange(rot.shape[0]) * float(motion.frame_time_s) - float(delay_s))
+    return r + np.asarray(shift_m, np.float64), q
+
+
 def with_ancestors(parents, joints):
     """``joints`` and every joint above them, sorted."""
     out = set()

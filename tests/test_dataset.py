@@ -220,7 +220,12 @@ def test_dataset_contents(reference, scene, config, cli, tmp_path):
         motion = ds.motion(i)
         a, W = int(s["window_start"]), s["rotations"].shape[0]
         np.testing.assert_array_equal(motion.rotations[:a], np.asarray(clip64.rotations)[:a])
-        np.testing.assert_array_equal(motion.root_positions[a + W:], np.asarray(clip64.root_positions)[a + W:] + s["root_shift_m"])
+        # after the window, the clip resumed behind its clock (numpy interpolation)
+        r_root, r_rot = numpy_reference.resumed_clip(clip64, s["resume_delay_s"], s["root_shift_m"])
+        np.testing.assert_allclose(motion.root_positions[a + W:], r_root[a + W:], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(motion.rotations[a + W:], r_rot[a + W:], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(s["resume_delay_s"], s["timeline/release_s"] - s["timeline/appear_s"]
+                                   if bool(s["timeline/active"]) else 0.0, rtol=0, atol=1e-12)
         qw, pw = numpy_reference.fk(character.skeleton, s["root_positions"], s["rotations"])
         np.testing.assert_allclose(numpy_reference.com(character, qw, pw), s["com_m"], atol=1e-9)
         planted = s["planted"]
@@ -266,11 +271,19 @@ def test_view_dataset_samples(reference, scene, cli, tmp_path):
         z = ds.sample(i)
         a, W = int(z["window_start"]), z["rotations"].shape[0]
         rot, root = np.asarray(clip.rotations, np.float64).copy(), np.asarray(clip.root_positions, np.float64).copy()
-        root[a + W:] += z["root_shift_m"]
+        r_root, r_rot = numpy_reference.resumed_clip(clip, z["resume_delay_s"], z["root_shift_m"])
+        rot[a + W:], root[a + W:] = r_rot[a + W:], r_root[a + W:]
         rot[a:a + W], root[a:a + W] = z["rotations"], z["root_positions"]
         _, pw = numpy_reference.fk(character.skeleton, root, rot)
         np.testing.assert_allclose(s.joints, pw, atol=1e-9)
-        qc, pc = numpy_reference.motion_fk(character, clip)
+        # the ghost is the clip as the response plays it: resumed after the return
+        later = np.arange(rot.shape[0]) * float(clip.frame_time_s) >= float(z["timeline/end_s"])
+        g_rot, g_root = np.asarray(clip.rotations, np.float64).copy(), np.asarray(clip.root_positions, np.float64).copy()
+        if float(z["resume_delay_s"]) > 0:
+            g_rot[later], g_root[later] = r_rot[later], r_root[later]
+        played = types.SimpleNamespace(root_positions=g_root, rotations=g_rot, translations=clip.translations,
+                                       frame_time_s=clip.frame_time_s)
+        qc, pc = numpy_reference.motion_fk(character, played)
         np.testing.assert_allclose(s.ghost, numpy_reference.capsule_ends(character, qc, pc)[0], atol=1e-9)
         th = types.SimpleNamespace(**{k: z[f"threat/{k}"] for k in ("position_m", "velocity_mps", "appear_time_s", "gravity")})
         flying = np.all(np.isfinite(s.ball), axis=1)

@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import reference
+
 import anticipax as ax
 from anticipax._src import objectives
 from anticipax._src.io.config import ConfigError
@@ -159,7 +161,8 @@ def test_damage_of_a_body_standing_still_and_moving(setup):
 
 
 def test_effort_balance_and_match_against_numpy(setup):
-    """The three other terms, recomputed in numpy from the responses' poses and margins."""
+    """The three other terms, recomputed in numpy from the responses' poses and margins (effort
+    against the clip as the response plays it, from the numpy reference's resumed clip)."""
     s = setup
     obj = Objective.protect(match=1.0)
     terms = jax.jit(jax.vmap(lambda r, ex: obj.terms(s.character, s.clip, r, ex)))
@@ -170,7 +173,11 @@ def test_effort_balance_and_match_against_numpy(setup):
         r = _one(s.plain, i)
         w0 = int(r.window_start)
         rot = np.asarray(r.motion.rotations[w0:w0 + W])
-        ref = np.asarray(s.clip.rotations[w0:w0 + W])
+        # against the clip as the response plays it: from the end of the return, resumed
+        _, resumed = reference.resumed_clip(s.clip, float(r.resume_delay_s), np.asarray(r.root_shift_m))
+        later = np.arange(s.clip.num_frames) * s.clip.frame_time_s >= float(r.timeline.end_s)
+        ref = np.where(later[:, None, None], resumed, np.asarray(s.clip.rotations))[w0:w0 + W]
+        assert later[w0:w0 + W].sum() >= 3  # the window runs past the return's end
         d = np.abs(np.sum(rot * ref, -1)).clip(0, 1)
         np.testing.assert_allclose(got[i, 2], np.mean(4 * (1 - d * d)), rtol=1e-12, atol=1e-15)
         # 4 sin^2(angle / 2): the squared angle for small changes, between 4 / pi^2 of it and it

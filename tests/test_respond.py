@@ -66,7 +66,9 @@ def _one(tree, i):
 
 def test_timing_and_the_clip_outside_the_response(sweep):
     """Startle at appear + 80 ms to within a frame; frames before the appearance are the clip,
-    frames after the return the clip moved by the reported ground-plane shift."""
+    frames after the return the clip resumed from its phase at the appearance: ``release -
+    appear`` behind its clock (interpolated between frames: numpy lerp and slerp, here) and moved
+    by the reported ground-plane shift."""
     character, motion, threats, fn, params, r = sweep
     dt = motion.frame_time_s
     tl = r.timeline
@@ -79,15 +81,18 @@ def test_timing_and_the_clip_outside_the_response(sweep):
     t = np.arange(motion.num_frames) * dt
     clip_rot, clip_root = np.asarray(motion.rotations), np.asarray(motion.root_positions)
     rot, root = np.asarray(r.motion.rotations), np.asarray(r.motion.root_positions)
-    shift = np.asarray(r.root_shift_m)
+    shift, delay = np.asarray(r.root_shift_m), np.asarray(r.resume_delay_s)
+    np.testing.assert_allclose(delay[active], np.asarray(tl.release_s - tl.appear_s)[active], rtol=0, atol=1e-12)
     for i in range(len(active)):
         before = t < float(tl.appear_s[i])
         assert np.array_equal(rot[i, before], clip_rot[before]) and np.array_equal(root[i, before], clip_root[before])
         after = t > float(tl.end_s[i]) + 1e-9
-        assert np.max(np.abs(rot[i, after] - clip_rot[after]), initial=0.0) <= 1e-12
-        assert np.max(np.abs(root[i, after] - clip_root[after] - shift[i]), initial=0.0) <= 1e-9
-    # a miss is the clip, untouched, and no shift
+        want_root, want_rot = (x[after] for x in reference.resumed_clip(motion, delay[i], shift[i]))
+        assert np.max(np.abs(rot[i, after] - want_rot), initial=0.0) <= 1e-9, i
+        assert np.max(np.abs(root[i, after] - want_root), initial=0.0) <= 1e-9, i
+    # a miss is the clip, untouched, with no shift or delay
     assert np.array_equal(rot[0], clip_rot) and np.array_equal(root[0], clip_root) and np.all(shift[0] == 0)
+    assert delay[0] == 0
 
 
 def test_balance_feet_block_and_smoothness(sweep):
@@ -100,13 +105,13 @@ def test_balance_feet_block_and_smoothness(sweep):
     skate = np.asarray(m.foot_skate_cm)[active]
     # skate counts from the clip's own floor (these CMU soles stand 4-6 cm above y = 0, where a
     # fixed 2 cm threshold never counted them), every sole point (heel and toe) while it touches
-    # it. On the CMU rig the last frame or two of a return can slide a foot (4.2 cm once in 48)
-    # as its step makes up what its lag left, a known defect (the any-rig issue asks 1 cm of
-    # every one); nine in ten responses stay under 0.6 cm. docs/guide/response.md states these.
+    # it, beyond the clip's own as the response plays it (resumed from its phase at the
+    # appearance). The CMU rig's worst is 0.99 cm in 48 (the any-rig issue asks at most 1 cm),
+    # nine in ten under 0.9 cm. docs/guide/response.md states these.
     if character.name == "humanoid3d":
         assert skate.max() < 0.75, skate.max()
     else:
-        assert skate.max() < 4.5 and np.percentile(skate, 90) < 0.65, (skate.max(), np.percentile(skate, 90))
+        assert skate.max() < 1.0 and np.percentile(skate, 90) < 0.95, (skate.max(), np.percentile(skate, 90))
     reach = np.asarray(m.block_reachable) & active[:, None]
     assert reach.sum() >= 3
     err = np.asarray(m.block_error_m)[reach]

@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
+import jax.numpy as jnp
+import reference
+
 import anticipax as ax
 from anticipax import viz
 from anticipax._src.threat import threat_position
@@ -101,8 +104,12 @@ def test_scene_agrees_with_kinematics_and_the_response(loaded, scenes):
             assert _area(s.hulls[w0 + k]) == pytest.approx(ConvexHull(pts[k][mask[k]]).volume, abs=tol)
         assert np.all(s.planted[frames])
         tl = r.timeline
-        outside = (s.times_s < float(tl.appear_s)) | (s.times_s > float(tl.end_s) + 1e-9)
-        assert np.max(s.offsets_deg[outside]) < 1e-6 and np.max(s.offsets_deg) > 5.0
+        # before the appearance the response is the clip's own frames, bit for bit; after the
+        # return it is the clip resumed behind its clock, interpolated in float32 by the program
+        # and in float64 by the scene: float32 rounding of a slerp (1e-3 degree, 2e-5 rad)
+        before, after = s.times_s < float(tl.appear_s), s.times_s > float(tl.end_s) + 1e-9
+        assert np.max(s.offsets_deg[before]) < 1e-6 and np.max(s.offsets_deg[after], initial=0.0) < 1e-3
+        assert np.max(s.offsets_deg) > 5.0
         assert np.count_nonzero(s.key == 2) == 1
         assert abs(s.times_s[s.impact_frame] - float(tl.contact_s)) <= 0.5 * r.motion.frame_time_s + 1e-9
         flying = np.all(np.isfinite(s.ball), axis=1)
@@ -172,15 +179,23 @@ LUMA = np.array([0.299, 0.587, 0.114])
 
 
 def test_the_ghost_is_the_clip(loaded, scenes):
-    """The ghost is the clip's own capsules (FK of the clip, as the body model places them), and
-    the page sends it for the frames where it is apart from the response: before the object
-    appears the two coincide (to float32 rounding) and nothing is sent."""
+    """The ghost is the clip as the response plays it (the clip's own frames, and after the return
+    the clip resumed from where the character stands, ``respond.played_clip``), as the body model
+    places its capsules; the page sends it for the frames where it is apart from the response:
+    before the object appears and after the return the two coincide (to float32 rounding) and
+    nothing is sent."""
     from anticipax._src.body import capsule_segments
     from anticipax._src.viz.scene import _one_dtype
 
     for (r, c, clip), s in zip(loaded, scenes):
         c64, clip64 = _one_dtype((c, clip))
-        np.testing.assert_allclose(s.ghost, np.asarray(capsule_segments(c64, *ax.fk_transforms(c64, clip64))), atol=1e-12)
+        # the played clip from the numpy reference: the clip's frames, and the resumed ones from the end
+        r_root, r_rot = reference.resumed_clip(clip64, float(r.resume_delay_s), np.asarray(r.root_shift_m))
+        later = s.times_s >= float(r.timeline.end_s)
+        root = np.where(later[:, None], r_root, np.asarray(clip64.root_positions))
+        rot = np.where(later[:, None, None], r_rot, np.asarray(clip64.rotations))
+        played = ax.Pose(jnp.asarray(root), jnp.asarray(rot))
+        np.testing.assert_allclose(s.ghost, np.asarray(capsule_segments(c64, *ax.fk_transforms(c64, played))), atol=1e-9)
         data = viz.scene_json(s)
         a, b = data["ghost_from"], data["ghost_to"]
         assert a > 0 and b > a and len(data["ghost"]) == (b - a) * s.capsules[0].size

@@ -174,7 +174,8 @@ def _write(out_dir, stem, character, clip, response) -> list[str]:
            "timeline_s": {k: float(getattr(tl, k)) for k in ("appear_s", "settle_s", "startle_s", "sustain_s",
                                                               "contact_s", "release_s", "end_s")},
            "startle": bool(tl.startle_on), "hit": bool(tl.active), "late": bool(tl.late),
-           "compressed": bool(tl.compressed), "root_shift_m": [float(x) for x in response.root_shift_m]}
+           "compressed": bool(tl.compressed), "root_shift_m": [float(x) for x in response.root_shift_m],
+           "resume_delay_s": float(response.resume_delay_s)}
     write_text(js, json.dumps(doc, indent=2))
     return [bvh, npz, js]
 

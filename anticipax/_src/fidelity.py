@@ -8,7 +8,8 @@ Definitions (the any-rig issue's):
 
 - a **spike** is a joint turning faster than ``12 rad/s`` in a frame while turning more than 3
   times the median of its 3 frames on either side, outside the startle's own frames (from the
-  appearance to 0.1 s after the startle pose), and not in the clip at the same frame;
+  appearance to 0.1 s after the startle pose), and not in the clip at the same frame (from the
+  end of the return, the clip as the response resumes it, :func:`~anticipax._src.respond.resumed_clip`);
 - the feet are **flat** in a frame when every sole point of both feet (heel and toe corners) is
   within ``flat_tol_m`` of the clip's floor (its lowest sole point over the whole clip);
 - the head **leaves the threat's line** when, at contact, its distance from the line of the
@@ -27,6 +28,7 @@ import numpy as np
 from .kinematics import fk, foot_contact_points
 from .limits import max_limit_excess, with_clip_range
 from .motion import halt
+from .respond import played_clip
 from .threat import threat_position
 from .rig import needs_roles
 
@@ -88,14 +90,17 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     dt = float(clip.frame_time_s)
     active = bool(tl.active)
     rot, clip_rot = np.asarray(response.motion.rotations), np.asarray(clip.rotations)
-    w, w_clip = angular_speeds(rot, dt), angular_speeds(clip_rot, dt)
+    i0 = int(response.window_start)
+    W = int(np.shape(response.frame_times_s)[0])
+    # the clip as the response plays it: resumed behind its clock from the end of the return
+    played = np.asarray(played_clip(clip, tl.end_s, response.resume_delay_s, response.root_shift_m).rotations,
+                        clip_rot.dtype)
+    w, w_clip = angular_speeds(rot, dt), angular_speeds(played, dt)
     t = np.arange(w.shape[0]) * dt  # frame t turns between t and t + dt
     s = spikes(w) & ~spikes(w_clip)
     in_startle = (t + dt >= float(tl.appear_s)) & (t <= float(tl.startle_s) + STARTLE_MARGIN_S)
     if bool(tl.startle_on):
         s[in_startle] = False
-    i0 = int(response.window_start)
-    W = int(np.shape(response.frame_times_s)[0])
     win = slice(i0, i0 + W - 1)
     peak = float(w[win].max()) / max(float(w_clip[win].max()), 1e-9)
     # the feet through the hold: from the sustained pose to the release

@@ -34,6 +34,7 @@ from jaxtyping import Array, Float
 
 from .kinematics import fk_transforms
 from .motion import Pose
+from .respond import played_clip
 from .body import REGIONS, body_capsules, capsule_segments
 from .maths import point_segment
 from .threat import threat_position, threat_velocity
@@ -149,10 +150,13 @@ def predicted_damage(character, response, *, region_weights=None, contact_softne
 
 
 def effort(character, clip, response):
-    """Mean squared change of the joint rotations (rad^2, about) from ``clip`` over the window."""
+    """Mean squared change of the joint rotations (rad^2, about) over the window from ``clip`` as
+    the response plays it (:func:`~anticipax._src.respond.played_clip`: after the return, the clip
+    resumed from its gait phase at the appearance, which is the clip going on, not a change)."""
     W = response.frame_times_s.shape[-1]
     got = _window_pose(response.motion, response.window_start, W).rotations
-    ref = _window_pose(clip, response.window_start, W).rotations
+    played = played_clip(clip, response.timeline.end_s, response.resume_delay_s, response.root_shift_m)
+    ref = _window_pose(played, response.window_start, W).rotations
     return jnp.mean(_rotation_error(got, ref.astype(got.dtype)))
 
 

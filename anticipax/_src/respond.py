@@ -40,7 +40,7 @@ from .maths import smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
 from .metrics import Metrics, measure
-from .motion import Motion, Pose, halt
+from .motion import Motion, Pose, halt, sample
 from .params import RuleParams
 from .support import Support, desired_com, plant_feet
 from .threat import Threat
@@ -48,8 +48,8 @@ from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_o
                        make_timeline, response_window_s, weights)
 from .rig import needs_roles
 
-__all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip",
-           "RESPONSE_SOLVER"]
+__all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip", "resumed_clip",
+           "played_clip", "resume_delay_s", "RESPONSE_SOLVER"]
 
 #: The per-frame balance search of a response (see :data:`anticipax.balance.SOLVERS`): every
 #: frame starts next to its solution, where secant steps converge as fast as Gauss-Newton's and
@@ -63,9 +63,11 @@ class Response(eqx.Module):
     ``motion``: the clip with the response in it (same frames, rate and skeleton); ``threat`` and
     ``params`` as given; ``timeline``: the phase times; ``anticipation``: the rules' key poses and
     block diagnostics; ``support``: the feet planted when the threat appears; ``root_shift_m
-    (3,)``: the ground-plane shift of the clip after the response (the character stopped to
-    respond: a travelling clip resumes from where it stands, so frames after the return are the
-    clip moved by this; near zero for a clip that stays in place, zero for a miss).
+    (3,)``: the ground-plane shift of the clip after the response, and ``resume_delay_s`` how far
+    it runs behind its clock (the character stopped to respond: the clip resumes from its gait
+    phase at the appearance, from where the character stands, so frames after the return are the
+    clip ``resume_delay_s`` earlier, moved by ``root_shift_m``, :func:`resumed_clip`; both zero
+    for a miss; the clip's last ``resume_delay_s`` are not played).
 
     Per frame of the response window (``W`` frames from ``window_start``; times
     ``frame_times_s (W,)``): ``weights`` (the blend), ``com_m (W, 3)``, ``support_polygon`` (the
@@ -93,6 +95,7 @@ class Response(eqx.Module):
     hand_targets_m: Float[Array, "W 2 3"]
     outcomes: BalanceResult
     metrics: Metrics
+    resume_delay_s: Float[Array, ""] = 0.0
 
     def save(self, path, character=None, clip: Motion | None = None) -> None:
         """Write the response as a numpy archive (``.npz``, no pickle); see :func:`load_response`.
@@ -215,28 +218,50 @@ def pad_clip(motion: Motion) -> Motion:
     return Motion(pad(motion.root_positions), pad(motion.rotations), motion.frame_time_s, pad(motion.translations))
 
 
+def resumed_clip(clip: Motion, delay_s, shift_m):
+    """The clip as it plays after a response: ``delay_s`` behind its own clock (sampled between
+    frames, :func:`~anticipax.motion.sample`; its first frame before its start) and moved by
+    ``shift_m (3,)`` on the ground. Returns ``(root_positions (T, 3), rotations (T, J, 4))``; the
+    clip's own frames, moved, where the delay is zero (a miss)."""
+    dtype = jnp.result_type(clip.rotations)
+    delay = jnp.asarray(delay_s, dtype)
+    root, rot = jnp.asarray(clip.root_positions, dtype), jnp.asarray(clip.rotations, dtype)
+    late = sample(clip, jnp.arange(clip.num_frames, dtype=dtype) * clip.frame_time_s - delay)
+    root = jnp.where(delay > 0, late.root_position, root) + jnp.asarray(shift_m, dtype)[None]
+    return root, jnp.where(delay > 0, late.rotations, rot)
+
+
+def played_clip(clip: Motion, end_s, delay_s, shift_m) -> Motion:
+    """The clip as a response plays it: its own frames until the return ends at ``end_s``, then
+    resumed (:func:`resumed_clip`). What a response is compared with frame by frame (its offsets
+    from the clip, the clip's own spikes and skate); the clip itself for a miss."""
+    dtype = jnp.result_type(clip.rotations)
+    r_root, r_rot = resumed_clip(clip, delay_s, shift_m)
+    later = (jnp.arange(clip.num_frames, dtype=dtype) * clip.frame_time_s >= jnp.asarray(end_s, dtype)) & (
+        jnp.asarray(delay_s, dtype) > 0)
+    root = jnp.where(later[:, None], r_root, jnp.asarray(clip.root_positions, dtype))
+    rot = jnp.where(later[:, None, None], r_rot, jnp.asarray(clip.rotations, dtype))
+    return Motion(root, rot, clip.frame_time_s, clip.translations, clip.euler_reference_deg)
+
+
 def _assemble(clip: Motion, response: Response) -> Response:
     """The response whose ``motion`` is the whole clip: the clip before the response window, the
-    window (the program's output, in ``response.motion``), and the clip moved by the response's
-    ground shift after it (the return has ended inside the window, so that is exact)."""
+    window (the program's output, in ``response.motion``), and after it the clip resumed
+    (:func:`resumed_clip`: ``resume_delay_s`` behind, moved by the response's ground shift; the
+    return has ended inside the window, so that is exact)."""
     win = response.motion
     dtype = jnp.result_type(win.rotations)
-    T, W = clip.num_frames, win.num_frames
-    i0, shift = response.window_start, response.root_shift_m
-    arrays = (clip.root_positions, clip.rotations, win.root_positions, win.rotations, i0, shift)
-    if not any(isinstance(x, jax.core.Tracer) for x in arrays):
-        start = int(i0)
-        root = np.array(clip.root_positions, dtype)
-        rot = np.array(clip.rotations, dtype)
-        root[start + W:] += np.asarray(shift, dtype)
-        root[start:start + W], rot[start:start + W] = np.asarray(win.root_positions), np.asarray(win.rotations)
-        root, rot = jnp.asarray(root), jnp.asarray(rot)
-    else:
-        after = (jnp.arange(T, dtype=jnp.int32) >= i0 + W)[:, None]
-        root = jnp.asarray(clip.root_positions, dtype) + jnp.where(after, shift, 0.0)
-        zero = jnp.zeros((), jnp.int32)
-        root = jax.lax.dynamic_update_slice(root, win.root_positions, (i0, zero))
-        rot = jax.lax.dynamic_update_slice(jnp.asarray(clip.rotations, dtype), win.rotations, (i0, zero, zero))
+    T = clip.num_frames
+    W = win.num_frames
+    i0 = jnp.asarray(response.window_start, jnp.int32)
+    clip_d = Motion(jnp.asarray(clip.root_positions, dtype), jnp.asarray(clip.rotations, dtype), clip.frame_time_s)
+    r_root, r_rot = resumed_clip(clip_d, response.resume_delay_s, response.root_shift_m)
+    after = jnp.arange(T, dtype=jnp.int32) >= i0 + W
+    root = jnp.where(after[:, None], r_root, clip_d.root_positions)
+    rot = jnp.where(after[:, None, None], r_rot, clip_d.rotations)
+    zero = jnp.zeros((), jnp.int32)
+    root = jax.lax.dynamic_update_slice(root, jnp.asarray(win.root_positions, dtype), (i0, zero))
+    rot = jax.lax.dynamic_update_slice(rot, jnp.asarray(win.rotations, dtype), (i0, zero, zero))
     motion = Motion(root, rot, clip.frame_time_s, clip.translations, clip.euler_reference_deg)
     return eqx.tree_at(lambda r: r.motion, response, motion)
 
@@ -278,7 +303,8 @@ class FeetPlan(eqx.Module):
     frame (:func:`~anticipax._src.timeline.foot_paths`); ``shift_m (3,)`` the ground shift of the clip
     after the response (a travelling clip resumes from where the character stands); ``clip`` the
     clip under the response (halted, then resuming toward the shifted clip) and its world
-    transforms ``q_world``, ``p_world``."""
+    transforms ``q_world``, ``p_world``; ``q_resumed``, ``p_resumed`` the world transforms of the
+    clip the return goes back to (:func:`resume_delay_s` behind, not shifted)."""
 
     planted: Support
     frames: Support
@@ -286,18 +312,21 @@ class FeetPlan(eqx.Module):
     clip: Pose
     q_world: Float[Array, "W J 4"]
     p_world: Float[Array, "W J 3"]
+    q_resumed: Float[Array, "W J 4"]
+    p_resumed: Float[Array, "W J 3"]
 
 
 _STANCE_SPEED_MPS = 0.3  # a clip foot moving this fast at the release is mostly swinging
 _STANCE_HEIGHT_M = 0.03  # and one this far above the lower foot
 
 
-def _resume_shift(win: ClipWindow, feet, planted_m, release_s, dt):
+def _resume_shift(times_s, feet_world, planted_m, release_s, dt):
     """The ground shift ``(3,)`` of the clip for its return: each foot's offset from its planted
-    spot at the release, weighted by how much the clip's foot stands then (slow and low), so the
-    clip resumes with its standing foot where the character's stands, and its swinging foot goes on
-    to land. Smooth in the release time; ``dt`` is the clip's frame time."""
-    at = lambda t: at_time(win.times_s, take_rows(win.p_world, feet), t)  # (2, 3)
+    spot at the release, weighted by how much the clip's foot (world positions ``feet_world (W,
+    2, 3)`` at ``times_s (W,)``) stands then (slow and low), so the clip resumes with its standing
+    foot where the character's stands, and its swinging foot goes on to land. Smooth in the
+    release time; ``dt`` is the clip's frame time."""
+    at = lambda t: at_time(times_s, feet_world, t)  # (2, 3)
     now = at(release_s)
     speed = smooth_norm(ground(at(release_s + 0.5 * dt) - at(release_s - 0.5 * dt))) / dt
     height = now[:, 1] - jnp.min(now[:, 1])
@@ -306,28 +335,48 @@ def _resume_shift(win: ClipWindow, feet, planted_m, release_s, dt):
     return offset * jnp.asarray([1.0, 0.0, 1.0], offset.dtype)
 
 
-def plan_feet(character, halted: Motion, win: ClipWindow, tl: Timeline, w: Weights, params: RuleParams) -> FeetPlan:
+def resume_delay_s(tl: Timeline):
+    """How far (s) the clip runs behind its own clock after a response: the time from the
+    appearance to the release, while the character stood braced (zero for a miss). The return
+    resumes the clip from its gait phase at the appearance, where the planted feet came from, so
+    a foot planted mid-stride does not have the strides the clip took meanwhile to make up."""
+    return jnp.where(tl.active, jnp.maximum(tl.release_s - tl.appear_s, 0.0), 0.0)
+
+
+def plan_feet(character, motion: Motion, halted: Motion, win: ClipWindow, tl: Timeline, w: Weights,
+              params: RuleParams) -> FeetPlan:
     """Both feet planted when the threat appears, and their paths through the response and the
-    return; the clip underneath resumes from where they stand."""
+    return; the clip underneath resumes, from its gait phase at the appearance
+    (:func:`resume_delay_s` behind its clock), from where they stand."""
     rig = character.rig
     planted = plant_feet(character, halted, tl.appear_s, params)
+    # the clip the return goes back to: the travelling clip, delayed, sampled at the window's times
+    delay = resume_delay_s(tl)
+    late = sample(motion, win.times_s - delay)
+    resumed = Pose(jnp.where(delay > 0, late.root_position, win.travel.root_position),
+                   jnp.where(delay > 0, late.rotations, win.travel.rotations), win.travel.translations)  # a miss: exact
+    q_b, p_b = fk_transforms(character, resumed)
     # the ground shift that puts the clip's standing foot at the release on the planted one (both
     # feet, their middle, where both stand or both swing): the clip resumes from where the
     # character stands, its gait going on from there (near zero for a clip in place, zero for a
     # miss)
-    shift = _resume_shift(win, rig.feet, planted.positions_m, tl.release_s, halted.frame_time_s)
+    shift = _resume_shift(win.times_s, take_rows(p_b, rig.feet), planted.positions_m, tl.release_s,
+                          halted.frame_time_s)
     shift = jnp.where(tl.active, shift, 0.0)
-    back = win.travel.root_position + shift[None]
+    back = resumed.root_position + shift[None]
     u = w.resume[:, None]
     root = jnp.where(u >= 1.0, back, win.halted.root_position + u * (back - win.halted.root_position))  # exact once back
-    clip = Pose(root, win.travel.rotations, win.travel.translations)
-    # the same joint rotations, the root moved: the travelling clip's transforms, moved
-    q_c, p_c = win.q_world, win.p_world + (root - win.travel.root_position)[:, None, :]
-    back_feet = take_rows(win.p_world, rig.feet) + shift[None, None]
+    # the joints cross-fade from the clip playing on to the resumed clip over the return
+    rot = quat.slerp(win.travel.rotations, resumed.rotations, jnp.broadcast_to(u, u.shape[:1] + (1,)))
+    rot = jnp.where((u >= 1.0)[:, :, None], resumed.rotations, jnp.where((u <= 0.0)[:, :, None], win.travel.rotations,
+                                                                         rot))  # exact before and after
+    clip = Pose(root, rot, win.travel.translations)
+    q_c, p_c = fk_transforms(character, clip)
+    back_feet = take_rows(p_b, rig.feet) + shift[None, None]
     foot_rot, foot_pos = foot_paths(tl, win.times_s, planted, take_rows(q_c, rig.feet), take_rows(p_c, rig.feet),
                                     params, back_feet, jnp.asarray(character.body.foot_contacts_local_m, back_feet.dtype))
     frames = Support(foot_pos, foot_rot, jnp.broadcast_to(planted.placed, foot_pos.shape[:-1]))
-    return FeetPlan(planted, frames, shift, clip, q_c, p_c)
+    return FeetPlan(planted, frames, shift, clip, q_c, p_c, q_b, p_b)
 
 
 class Frames(eqx.Module):
@@ -444,7 +493,12 @@ def measure_response(character, win: ClipWindow, feet: FeetPlan, final: Pose, so
     q_f, p_f = fk_transforms(character, final)
     c = com_at(character, q_f, p_f)
     soles = sole_points(character, take_rows(q_f, rig.feet), take_rows(p_f, rig.feet))  # (W, 2, P, 3)
-    clip_soles = sole_points(character, take_rows(win.q_world, rig.feet), take_rows(win.p_world, rig.feet))
+    # the clip's own soles, whose sliding is the clip's: the travelling clip's, and from the
+    # release the resumed clip's (the one the return steps with)
+    back = (win.times_s >= tl.release_s)[:, None, None]
+    clip_q = jnp.where(back, take_rows(feet.q_resumed, rig.feet), take_rows(win.q_world, rig.feet))
+    clip_p = jnp.where(back, take_rows(feet.p_resumed, rig.feet), take_rows(win.p_world, rig.feet))
+    clip_soles = sole_points(character, clip_q, clip_p)
     # near the clip's floor (its lowest sole point in the window)
     low = jnp.min(soles[..., 1], axis=-1) - jnp.min(clip_soles[..., 1]) <= params.free_foot_height_m
     planted = w.engaged & (win.times_s >= tl.settle_s) & (win.times_s <= tl.release_s)
@@ -468,14 +522,14 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     win = clip_window(character, motion, halted, n_frames, t_a, W)
     tl = make_timeline(t_a, a.features.contact_time_s, a.features.will_hit, params, startle, win.end_limit_s)
     w = weights(tl, win.times_s)
-    feet = plan_feet(character, halted, win, tl, w, params)
+    feet = plan_feet(character, motion, halted, win, tl, w, params)
     frames = blend_frames(character, a, tl, w, feet, params)
     solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps, com_tol_m=com_tol_m)
     final, solved = finish(character, frames, solved, feet, w)
     m = measure_response(character, win, feet, final, solved, a, tl, w, params)
     window = Motion(final.root_position, final.rotations, motion.frame_time_s, final.translations, None)
     return Response(window, threat, params, tl, a, feet.planted, feet.shift_m, win.start, win.times_s, w, m.com_m,
-                    m.polygon, m.margin_m, m.planted, frames.hand_targets, solved, m.metrics)
+                    m.polygon, m.margin_m, m.planted, frames.hand_targets, solved, m.metrics, resume_delay_s(tl))
 
 
 _respond_program = eqx.filter_jit(respond_window)

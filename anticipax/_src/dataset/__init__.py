@@ -33,7 +33,7 @@ Per sample, a shard holds (``W`` frames of the response window from ``window_sta
 ``params/*`` (every :class:`~anticipax.rules.RuleParams` field); ``timeline/*``;
 ``features/*`` (a few of the threat's features); ``metrics/*``
 (:class:`~anticipax.metrics.Metrics`); ``root_positions (W, 3)`` and ``rotations (W, J, 4)``
-(the response's motion in the window), ``root_shift_m (3,)``, ``com_m (W, 3)``, ``margin_m
+(the response's motion in the window), ``root_shift_m (3,)``, ``resume_delay_s``, ``com_m (W, 3)``, ``margin_m
 (W,)``, ``planted (W,)``, and ``solver/*`` per frame (converged, steps, COM error).
 :meth:`Dataset.motion` rebuilds a sample's whole motion from these and the clip.
 """

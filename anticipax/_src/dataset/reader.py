@@ -10,6 +10,7 @@ import numpy as np
 
 from ..io.archive import sha256_file
 from ..motion import Motion
+from ..respond import resumed_clip
 from .layout import CONTEXT, FORMAT, HEADER, MANIFEST, DatasetError, decode_context, shard_name
 
 
@@ -73,13 +74,18 @@ class Dataset:
 
     def motion(self, i: int):
         """Sample ``i``'s whole motion: the clip before the window, the response in it, and the
-        clip moved by the response's ground shift after it (as :func:`respond` returns it)."""
+        clip resumed after it (``resume_delay_s`` behind its clock, moved by the response's ground
+        shift; as :func:`respond` returns it). Datasets written before the delay existed resumed
+        the clip on its clock (a delay of zero)."""
         s = self.sample(i)
         clip = self.clip
         root = np.asarray(clip.root_positions).copy()
         rot = np.asarray(clip.rotations).copy()
         a, W = int(s["window_start"]), s["rotations"].shape[0]
-        root[a + W:] += s["root_shift_m"]
+        delay = s.get("resume_delay_s", np.zeros((), root.dtype))
+        later = Motion(root, rot, clip.frame_time_s)
+        r_root, r_rot = (np.asarray(x, root.dtype) for x in resumed_clip(later, delay, s["root_shift_m"]))
+        root[a + W:], rot[a + W:] = r_root[a + W:], r_rot[a + W:]
         root[a:a + W], rot[a:a + W] = s["root_positions"], s["rotations"]
         return Motion(root, rot, clip.frame_time_s, clip.translations, None)
 

@@ -10,7 +10,7 @@ from ..metrics import Metrics
 from ..respond import load_response
 from ..threat import Threat
 from ..timeline import Timeline
-from .scene import Scene, make_scene, motion_scene
+from .scene import Scene, make_scene, motion_scene, played
 
 
 def response_files(paths) -> list[Path]:
@@ -86,7 +86,10 @@ def dataset_scenes(dataset, indices) -> list[Scene]:
     scenes = []
     for i in indices:
         s = dataset.sample(i)
-        scenes.append(motion_scene(character, dataset.motion(i), _module(Threat, s, "threat"),
-                                   _module(Timeline, s, "timeline"), s["window_start"], s["planted"],
-                                   _module(Metrics, s, "metrics"), clip=clip, label=f"sample {int(i)}"))
+        tl = _module(Timeline, s, "timeline")
+        # compared frame by frame with the clip as the response plays it (resumed after its return)
+        clip_s = played(clip, tl.end_s, s.get("resume_delay_s", 0.0), s["root_shift_m"])
+        scenes.append(motion_scene(character, dataset.motion(i), _module(Threat, s, "threat"), tl,
+                                   s["window_start"], s["planted"], _module(Metrics, s, "metrics"), clip=clip_s,
+                                   label=f"sample {int(i)}"))
     return scenes

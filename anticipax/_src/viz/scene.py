@@ -17,6 +17,7 @@ from ..kinematics import (com_ground, end_site_positions, fk_transforms, foot_co
                           signed_distance_to_support, support_from_soles)
 from ..metrics import sole_contacts, summary
 from ..quaternion import angle_between
+from ..respond import played_clip
 from ..rig import helper_joints
 from ..body import body_capsules, capsule_segments
 from ..threat import threat_position
@@ -190,6 +191,12 @@ def _one_dtype(tree):
     return jax.tree_util.tree_map(cast, tree)
 
 
+def played(clip, end_s, delay_s, shift_m):
+    """The clip as a response plays it (:func:`~anticipax._src.respond.played_clip`), in this
+    session's default precision: what a scene's offsets and ghost are measured against."""
+    return played_clip(*_one_dtype((clip, jnp.asarray(end_s), jnp.asarray(delay_s), jnp.asarray(shift_m))))
+
+
 def make_scene(character, response, clip=None, label: str = "") -> Scene:
     """The scene of one (unbatched) response; ``clip``, the motion it was made from, adds the
     per-joint offsets and the clip's own bodies (drawn as a ghost).
@@ -205,6 +212,8 @@ def make_scene(character, response, clip=None, label: str = "") -> Scene:
     """
     if np.ndim(response.window_start) != 0:
         raise ValueError("make_scene: one response at a time (this one is batched)")
+    if clip is not None:  # compared frame by frame with the clip as the response plays it
+        clip = played(clip, response.timeline.end_s, response.resume_delay_s, response.root_shift_m)
     return motion_scene(character, response.motion, response.threat, response.timeline, response.window_start,
                         response.planted, response.metrics, clip=clip, label=label)
 
