@@ -124,6 +124,31 @@ def test_balance_feet_block_and_smoothness(sweep):
     assert np.all(np.isfinite(np.asarray(r.motion.rotations))) and np.all(np.isfinite(np.asarray(r.margin_m)))
 
 
+def test_returning_feet_turn_with_the_feet_they_follow(sweep):
+    """Over the return each foot goes from where it was planted to the resumed clip's foot, and
+    it turns the same way: its world rotation (numpy FK of the output) lies on the shortest arc
+    between its planted rotation and the resumed clip's foot (numpy FK of the numpy resumed clip),
+    to 1e-4 rad, in every frame of the return of every response; at the end it is the clip's foot.
+    (A foot turned as the clip playing on had it while it followed the resumed foot's path was
+    heel-up in a landing step, and scraped its toe 10 cm in a frame.)"""
+    character, motion, threats, fn, params, r = sweep
+    feet = list(character.rig.feet)
+    tl = r.timeline
+    t = np.arange(motion.num_frames) * motion.frame_time_s
+    qw = reference.fk(character.skeleton, np.asarray(r.motion.root_positions), np.asarray(r.motion.rotations))[0][:, :, feet]
+    angle = lambda a, b: 2 * np.arccos(np.clip(np.abs(np.sum(a * b, -1)), 0, 1))
+    checked = 0
+    for i in np.flatnonzero(np.asarray(tl.active)):
+        root, rot = reference.resumed_clip(motion, float(r.resume_delay_s[i]), np.zeros(3))
+        back = reference.fk(character.skeleton, root, rot)[0][:, feet]
+        ret = np.flatnonzero((t > float(tl.release_s[i])) & (t < float(tl.end_s[i])))
+        planted = np.asarray(r.support.rotations[i])[None]
+        off_arc = angle(qw[i, ret], planted) + angle(qw[i, ret], back[ret]) - angle(planted, back[ret])
+        assert off_arc.max() <= 1e-4, (i, off_arc.max())
+        checked += ret.size
+    assert checked > 100
+
+
 def test_per_frame_quantities_match_the_output_motion(sweep):
     """COM, support and margin recomputed from the output motion by the numpy reference
     (tests/reference.py: its own forward kinematics, COM and scipy's hull); planted feet do not

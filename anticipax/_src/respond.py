@@ -374,7 +374,8 @@ def plan_feet(character, motion: Motion, halted: Motion, win: ClipWindow, tl: Ti
     q_c, p_c = fk_transforms(character, clip)
     back_feet = take_rows(p_b, rig.feet) + shift[None, None]
     foot_rot, foot_pos = foot_paths(tl, win.times_s, planted, take_rows(q_c, rig.feet), take_rows(p_c, rig.feet),
-                                    params, back_feet, jnp.asarray(character.body.foot_contacts_local_m, back_feet.dtype))
+                                    params, back_feet, jnp.asarray(character.body.foot_contacts_local_m, back_feet.dtype),
+                                    back_foot_rot=take_rows(q_b, rig.feet))  # turning as the feet they follow
     frames = Support(foot_pos, foot_rot, jnp.broadcast_to(planted.placed, foot_pos.shape[:-1]))
     return FeetPlan(planted, frames, shift, clip, q_c, p_c, q_b, p_b)
 

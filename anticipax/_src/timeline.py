@@ -224,12 +224,14 @@ _STEP_REACH_M = 0.15  # and until a path behind it is this close to its end
 _LIFT_SMOOTH_S = 0.05  # a step's lift rises and falls over a few of these, whatever the frame rate
 
 
-def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, back_foot_pos=None, sole_local=None):
+def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, back_foot_pos=None, sole_local=None,
+               back_foot_rot=None):
     """Where each foot is at times ``t (W,)``: ``(rotations (W, 2, 4), positions (W, 2, 3))``.
 
     ``support`` is the :class:`~anticipax.balance.Support` planted when the threat appears; the
     clip's feet at the same times are ``clip_foot_rot (W, 2, 4)``, ``clip_foot_pos (W, 2, 3)``,
-    and ``back_foot_pos`` (default the same) where the feet return to (the clip as it resumes).
+    and ``back_foot_pos``, ``back_foot_rot`` (default the same) where the feet return to (the clip
+    as it resumes): a returning foot turns as the foot whose path it follows does.
     A foot held where the clip has it stays on its spot from the appearance on and settles flat
     onto it over ``plant_lookahead_s``; a foot that was in the air goes down to its landing spot
     over the same time. Both stay until release. Then each
@@ -287,7 +289,8 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
     ret = ret.at[..., 1].add((1.0 - late) * under)
     returning = t >= tl.release_s
     pos = jnp.where(returning[..., None], ret, pos)
-    rot = jnp.where(returning[..., None], quat.slerp(clip_foot_rot, planted_rot, left), rot)
+    back_rot = clip_foot_rot if back_foot_rot is None else back_foot_rot
+    rot = jnp.where(returning[..., None], quat.slerp(back_rot, planted_rot, left), rot)
     if sole_local is not None:
         # a foot turned from flat (toe down as it lands or steps off) is raised so that no sole
         # point goes lower than its flat sole would at the same height; the return still ends on
