@@ -92,12 +92,17 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     rot, clip_rot = np.asarray(response.motion.rotations), np.asarray(clip.rotations)
     i0 = int(response.window_start)
     W = int(np.shape(response.frame_times_s)[0])
-    # the clip as the response plays it: resumed behind its clock from the end of the return
-    played = np.asarray(played_clip(clip, tl.end_s, response.resume_delay_s, response.root_shift_m).rotations,
-                        clip_rot.dtype)
-    w, w_clip = angular_speeds(rot, dt), angular_speeds(played, dt)
+    # the clip as the response plays it: resumed behind its clock from the end of the return.
+    # Its speeds and spikes are the clip's own before the end and the resumed clip's after, each
+    # taken on a continuous clip (the seam between the two, at the end, is no motion of the clip's)
+    resumed = np.asarray(played_clip(clip, -1.0, response.resume_delay_s, response.root_shift_m).rotations,
+                         clip_rot.dtype)
+    w = angular_speeds(rot, dt)
     t = np.arange(w.shape[0]) * dt  # frame t turns between t and t + dt
-    s = spikes(w) & ~spikes(w_clip)
+    later = (t >= float(tl.end_s))[:, None]
+    w_raw, w_res = angular_speeds(clip_rot, dt), angular_speeds(resumed, dt)
+    w_clip = np.where(later, w_res, w_raw)
+    s = spikes(w) & ~np.where(later, spikes(w_res), spikes(w_raw))
     in_startle = (t + dt >= float(tl.appear_s)) & (t <= float(tl.startle_s) + STARTLE_MARGIN_S)
     if bool(tl.startle_on):
         s[in_startle] = False
