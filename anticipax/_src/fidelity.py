@@ -28,7 +28,7 @@ import numpy as np
 from .kinematics import fk, foot_contact_points
 from .limits import max_limit_excess, with_clip_range
 from .motion import halt
-from .respond import played_clip
+from .respond import resumed_clip
 from .threat import threat_position
 from .rig import needs_roles
 
@@ -95,8 +95,7 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     # the clip as the response plays it: resumed behind its clock from the end of the return.
     # Its speeds and spikes are the clip's own before the end and the resumed clip's after, each
     # taken on a continuous clip (the seam between the two, at the end, is no motion of the clip's)
-    resumed = np.asarray(played_clip(clip, -1.0, response.resume_delay_s, response.root_shift_m).rotations,
-                         clip_rot.dtype)
+    resumed = np.asarray(resumed_clip(clip, response.resume_delay_s, response.root_shift_m)[1], clip_rot.dtype)
     w = angular_speeds(rot, dt)
     t = np.arange(w.shape[0]) * dt  # frame t turns between t and t + dt
     later = (t >= float(tl.end_s))[:, None]
