@@ -38,7 +38,7 @@ def make_sweep(character, motion, n, seed=0, t0=0.3, halted=False):
     src = (np.cos(el) * np.cos(az))[:, None] * axes[0] + np.sin(el)[:, None] * axes[1] + (np.cos(el) * np.sin(az))[:, None] * axes[2]
     # aim where the pelvis will be when the threat arrives (the clip keeps moving)
     if halted:
-        motion = ax.halt(motion, t0, RuleParams().plant_lookahead_s)
+        motion = ax.halt(character, motion, t0, RuleParams().plant_lookahead_s)
     pel_then = np.asarray(ax.fk(character, ax.sample(motion, jnp.asarray(t0 + flight))))[:, character.rig.pelvis]
     aim = np.stack([pel_then[:, 0], height, pel_then[:, 2]], 1)
     p0 = aim + src * (speed * flight)[:, None]

@@ -33,7 +33,7 @@ def test_an_archive_from_before_the_move_loads_into_todays_classes(tmp_path):
     f64 = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64)
                                               if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
     character, clip, threat = f64(character), f64(clip), f64(r.threat)
-    a = ax.anticipate(character, ax.halt(clip, threat.appear_time_s, ax.RuleParams().plant_lookahead_s), threat)
+    a = ax.anticipate(character, ax.halt(character, clip, threat.appear_time_s, ax.RuleParams().plant_lookahead_s), threat)
     d = np.abs(np.abs(np.sum(np.asarray(a.sustained.rotations) * np.asarray(r.anticipation.sustained.rotations), -1)) - 1)
     # since the recoil measures a lifted foot from the lower foot (c2941e8), not from y = 0, the
     # lifted leg's recoil differs by about 1e-3 (two joints); everything else is as written

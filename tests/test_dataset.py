@@ -127,7 +127,7 @@ def test_draws_follow_the_sampler(scene):
     lookahead = float(ax.RuleParams().plant_lookahead_s)
     for i in range(12):
         t_a, flight = float(threat.appear_time_s[i]), float(d.flight_s[i])
-        halted = ax.halt(clip, t_a, lookahead)
+        halted = ax.halt(character, clip, t_a, lookahead)
         pelvis = np.asarray(ax.fk(character, sample(halted, t_a + flight)))[character.rig.pelvis]
         aim_point = np.array([pelvis[0], float(d.height_m[i]), pelvis[2]])
         np.testing.assert_allclose(np.asarray(threat_position(jax.tree_util.tree_map(lambda x: x[i], threat), t_a + flight)),
@@ -210,7 +210,7 @@ def test_dataset_contents(reference, scene, config, cli, tmp_path):
         p = jax.tree_util.tree_map(lambda x: x[i], params)
         # the stored features against the numpy brute force on the halted clip (the character
         # stops to respond: ax.halt, the clip the features are measured on)
-        halted = ax.halt(clip64, th.appear_time_s, p.plant_lookahead_s)
+        halted = ax.halt(character, clip64, th.appear_time_s, p.plant_lookahead_s)
         f = types.SimpleNamespace(**{k: s[f"features/{k}"] for k in ("azimuth_rad", "elevation_rad", "closest_distance_m",
                                                                      "will_hit", "region")},
                                   contact_time_s=float(th.appear_time_s) + float(s["features/time_to_contact_s"]))

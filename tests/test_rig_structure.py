@@ -1,6 +1,7 @@
 """Roles from the skeleton's structure: every rig of ../shared/data, renamed into the naming
 conventions users' files come in (and into opaque names), resolves to the same roles as the
-original without a mapping; BVH names may hold spaces; ``anticipax rig`` shows and writes them."""
+original without a mapping; BVH names may hold spaces; ``anticipax rig`` shows and writes them; a
+helper root that does not carry the travel (the hips do) halts and resumes as the pelvis does."""
 
 import json
 import re
@@ -12,6 +13,7 @@ import pytest
 
 import anticipax as ax
 
+import reference
 from conftest import shared_path
 
 SIDE = {0: ("L", "l", "left", "Left"), 1: ("R", "r", "right", "Right")}
@@ -175,3 +177,39 @@ def test_a_bad_rig_file_is_named(tmp_path):
     bad.write_text('{"pelvis": 3}')
     with pytest.raises(ValueError, match=r"rig\.json: role 'pelvis' must name a joint"):
         ax.load_bvh(shared_path("bandai", "dataset-2_walk_normal_001.bvh"), rig=bad)
+
+
+def test_where_the_hips_carry_the_travel_the_character_halts_and_resumes_where_it_stands():
+    """The Bandai takes' root is a ground-level helper that never moves; the hips' position
+    channels carry the walk. ``ax.halt`` stops the pelvis (not the motionless root), and after a
+    response the clip resumes behind its clock, its hips' travel with its rotations, from where
+    the character stands. Against numpy forward kinematics and sampling (tests/reference.py);
+    float32, positions to 0.1 mm. Before the halt measured the travel on the root, the halted clip
+    walked on (threats aimed at it led the stopping character), and the resumed clip's hips ran
+    on the clip's clock while its legs were delayed: a 0.65 m ground shift made up for it."""
+    character, clip = ax.load_bvh(shared_path("bandai", "dataset-2_walk_normal_001.bvh"))
+    pelvis = character.rig.pelvis
+    assert pelvis != 0 and np.ptp(np.asarray(clip.root_positions)) == 0.0 and clip.translations is not None
+    dt, t0, over = float(clip.frame_time_s), 1.0, 0.3
+    t = np.arange(clip.num_frames) * dt
+    path = lambda m: reference.motion_fk(character, m)[1][:, pelvis]
+    p_clip, p_halt = path(clip), path(ax.halt(character, clip, t0, over))
+    stopped = t >= t0 + over
+    assert np.linalg.norm(p_clip[-1, [0, 2]] - p_clip[stopped][0, [0, 2]]) > 3.0  # the clip walks on
+    np.testing.assert_allclose(p_halt[t <= t0], p_clip[t <= t0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(p_halt[stopped][:, [0, 2]], np.broadcast_to(p_halt[stopped][0, [0, 2]], (stopped.sum(), 2)),
+                               rtol=0, atol=1e-4)
+    np.testing.assert_allclose(p_halt[:, 1], p_clip[:, 1], rtol=0, atol=1e-6)  # the pelvis keeps its height
+
+    threat = ax.aimed_threat(character, clip, direction=40.0, target="chest", speed_mps=8.0, radius_m=0.1,
+                             mass_kg=1.0, appear_time_s=t0, flight_s=0.5, elevation_deg=10.0)
+    r = ax.respond(character, clip, threat)
+    delay, shift = float(r.resume_delay_s), np.asarray(r.root_shift_m, np.float64)
+    assert bool(r.timeline.active) and delay > 0.3
+    assert np.linalg.norm(shift) < 0.05, shift  # the halted clip resumes where the character stands
+    back = np.flatnonzero(t >= float(r.timeline.end_s) + 1e-6)
+    assert back.size > 60
+    root, rot, tr = reference.sample(clip, t[back] - delay)
+    want = reference.fk(character.skeleton, root + shift, rot, tr)[1]
+    got = reference.motion_fk(character, r.motion, frames=back)[1]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)

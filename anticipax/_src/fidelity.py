@@ -95,7 +95,7 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     # the clip as the response plays it: resumed behind its clock from the end of the return.
     # Its speeds and spikes are the clip's own before the end and the resumed clip's after, each
     # taken on a continuous clip (the seam between the two, at the end, is no motion of the clip's)
-    resumed = np.asarray(resumed_clip(clip, response.resume_delay_s, response.root_shift_m)[1], clip_rot.dtype)
+    resumed = np.asarray(resumed_clip(clip, response.resume_delay_s, response.root_shift_m).rotations, clip_rot.dtype)
     w = angular_speeds(rot, dt)
     t = np.arange(w.shape[0]) * dt  # frame t turns between t and t + dt
     later = (t >= float(tl.end_s))[:, None]
@@ -121,7 +121,7 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     head = character.rig.head
     p_r = np.asarray(fk_fn(character, response.motion))[kc, head]
     # against the character that does not react: the clip halted as the response halts it
-    still = halt(clip, tl.appear_s, response.params.plant_lookahead_s)
+    still = halt(character, clip, tl.appear_s, response.params.plant_lookahead_s)
     p_c = np.asarray(fk_fn(character, still))[kc, head]
     th = response.threat
     c0 = np.asarray(threat_position(th, tl.contact_s), np.float64)

@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import quaternion as quat
+from .kinematics import fk_transforms
 from .maths import minimum_jerk
 
 __all__ = ["Pose", "Motion"]
@@ -170,12 +171,28 @@ def cycle(motion: Motion, duration_s: float) -> Motion:
                   motion.frame_time_s, tr, None)
 
 
-def halt(motion: Motion, t_s, over_s) -> Motion:
-    """The clip with its travel stopped: from ``t_s`` the root's horizontal motion fades out over
-    ``over_s`` seconds (a minimum-jerk ramp) and stays stopped; the joints keep playing and the
-    root keeps its height. A character that stops to face a threat. Pure JAX (``t_s`` traced).
+def travel_path(character, motion: Motion) -> Float[Array, "T 3"]:
+    """Where the character travels: its pelvis's world positions ``(T, 3)`` over the clip. The
+    root's positions where the pelvis is the root (or the rig has no roles); through forward
+    kinematics where the pelvis sits below a helper root that does not carry the travel (a
+    ground-level root whose hips hold the position channels, as Bandai Namco and Unity exports
+    have it)."""
+    root = jnp.asarray(motion.root_positions)
+    pelvis = getattr(getattr(character, "rig", None), "pelvis", -1)
+    if pelvis <= 0:
+        return root
+    return fk_transforms(character, motion)[1][:, pelvis].astype(root.dtype)
+
+
+def halt(character, motion: Motion, t_s, over_s) -> Motion:
+    """The clip with its travel stopped: from ``t_s`` the pelvis's horizontal motion in the world
+    (:func:`travel_path`) fades out over ``over_s`` seconds (a minimum-jerk ramp) and stays
+    stopped; the joints keep playing and the pelvis keeps its height. A character that stops to
+    face a threat. The travel is taken off the root (a shift of the whole body on the ground),
+    wherever in the tree the clip carries it. Pure JAX (``t_s`` traced).
 
     Arguments:
+        character: the character (its rig's pelvis is where the travel is measured).
         motion: the clip.
         t_s: when the travel starts to stop, seconds (may be traced).
         over_s: how long it takes to stop, seconds.
@@ -184,11 +201,12 @@ def halt(motion: Motion, t_s, over_s) -> Motion:
         A :class:`Motion` of the same frames.
     """
     root = jnp.asarray(motion.root_positions)
+    path = travel_path(character, motion)
     dtype = root.dtype
     t = jnp.arange(motion.num_frames, dtype=dtype) * motion.frame_time_s
     t0 = jnp.asarray(t_s, dtype)
     stop = minimum_jerk((t - t0) / jnp.maximum(jnp.asarray(over_s, dtype), 1e-9))
-    step = (root[1:] - root[:-1]).at[:, 1].set(0.0)
+    step = (path[1:] - path[:-1]).at[:, 1].set(0.0)
     held = jnp.cumsum(jnp.broadcast_to(0.5 * (stop[1:] + stop[:-1])[:, None], step.shape) * step, axis=0)
     new_root = root - jnp.concatenate([jnp.zeros((1, 3), dtype), held], axis=0)
     return Motion(new_root, motion.rotations, motion.frame_time_s, motion.translations, motion.euler_reference_deg)

@@ -218,17 +218,27 @@ def pad_clip(motion: Motion) -> Motion:
     return Motion(pad(motion.root_positions), pad(motion.rotations), motion.frame_time_s, pad(motion.translations))
 
 
-def resumed_clip(clip: Motion, delay_s, shift_m):
+def resumed_clip(clip: Motion, delay_s, shift_m) -> Motion:
     """The clip as it plays after a response: ``delay_s`` behind its own clock (sampled between
-    frames, :func:`~anticipax.motion.sample`; its first frame before its start) and moved by
-    ``shift_m (3,)`` on the ground. Returns ``(root_positions (T, 3), rotations (T, J, 4))``; the
-    clip's own frames, moved, where the delay is zero (a miss)."""
+    frames, :func:`~anticipax.motion.sample`, translations with the rotations; its first frame
+    before its start) and moved by ``shift_m (3,)`` on the ground. The clip's own frames, moved,
+    where the delay is zero (a miss). Without the clip's Euler reference."""
     dtype = jnp.result_type(clip.rotations)
     delay = jnp.asarray(delay_s, dtype)
-    root, rot = jnp.asarray(clip.root_positions, dtype), jnp.asarray(clip.rotations, dtype)
     late = sample(clip, jnp.arange(clip.num_frames, dtype=dtype) * clip.frame_time_s - delay)
-    root = jnp.where(delay > 0, late.root_position, root) + jnp.asarray(shift_m, dtype)[None]
-    return root, jnp.where(delay > 0, late.rotations, rot)
+    own = lambda x, y: None if x is None else jnp.where(delay > 0, y, jnp.asarray(x, dtype))
+    root = own(clip.root_positions, late.root_position) + jnp.asarray(shift_m, dtype)[None]
+    return Motion(root, own(clip.rotations, late.rotations), clip.frame_time_s,
+                  own(clip.translations, late.translations))
+
+
+def _after(clip: Motion, later, other: Motion) -> Motion:
+    """``clip``'s frames, ``other``'s where ``later (T,)`` (root, rotations and translations)."""
+    dtype = jnp.result_type(clip.rotations)
+    pick = lambda x, y: None if x is None else jnp.where(
+        jnp.reshape(later, later.shape + (1,) * (jnp.ndim(x) - 1)), jnp.asarray(y, dtype), jnp.asarray(x, dtype))
+    return Motion(pick(clip.root_positions, other.root_positions), pick(clip.rotations, other.rotations),
+                  clip.frame_time_s, pick(clip.translations, other.translations), clip.euler_reference_deg)
 
 
 def played_clip(clip: Motion, end_s, delay_s, shift_m) -> Motion:
@@ -236,12 +246,9 @@ def played_clip(clip: Motion, end_s, delay_s, shift_m) -> Motion:
     resumed (:func:`resumed_clip`). What a response is compared with frame by frame (its offsets
     from the clip, the clip's own spikes and skate); the clip itself for a miss."""
     dtype = jnp.result_type(clip.rotations)
-    r_root, r_rot = resumed_clip(clip, delay_s, shift_m)
     later = (jnp.arange(clip.num_frames, dtype=dtype) * clip.frame_time_s >= jnp.asarray(end_s, dtype)) & (
         jnp.asarray(delay_s, dtype) > 0)
-    root = jnp.where(later[:, None], r_root, jnp.asarray(clip.root_positions, dtype))
-    rot = jnp.where(later[:, None, None], r_rot, jnp.asarray(clip.rotations, dtype))
-    return Motion(root, rot, clip.frame_time_s, clip.translations, clip.euler_reference_deg)
+    return _after(clip, later, resumed_clip(clip, delay_s, shift_m))
 
 
 def _assemble(clip: Motion, response: Response) -> Response:
@@ -251,18 +258,15 @@ def _assemble(clip: Motion, response: Response) -> Response:
     return has ended inside the window, so that is exact)."""
     win = response.motion
     dtype = jnp.result_type(win.rotations)
-    T = clip.num_frames
-    W = win.num_frames
     i0 = jnp.asarray(response.window_start, jnp.int32)
-    clip_d = Motion(jnp.asarray(clip.root_positions, dtype), jnp.asarray(clip.rotations, dtype), clip.frame_time_s)
-    r_root, r_rot = resumed_clip(clip_d, response.resume_delay_s, response.root_shift_m)
-    after = jnp.arange(T, dtype=jnp.int32) >= i0 + W
-    root = jnp.where(after[:, None], r_root, clip_d.root_positions)
-    rot = jnp.where(after[:, None, None], r_rot, clip_d.rotations)
-    zero = jnp.zeros((), jnp.int32)
-    root = jax.lax.dynamic_update_slice(root, jnp.asarray(win.root_positions, dtype), (i0, zero))
-    rot = jax.lax.dynamic_update_slice(rot, jnp.asarray(win.rotations, dtype), (i0, zero, zero))
-    motion = Motion(root, rot, clip.frame_time_s, clip.translations, clip.euler_reference_deg)
+    clip_d = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
+                                    Motion(clip.root_positions, clip.rotations, clip.frame_time_s, clip.translations))
+    after = jnp.arange(clip.num_frames, dtype=jnp.int32) >= i0 + win.num_frames
+    whole = _after(clip_d, after, resumed_clip(clip_d, response.resume_delay_s, response.root_shift_m))
+    put = lambda x, y: None if x is None else jax.lax.dynamic_update_slice(
+        x, jnp.asarray(y, dtype), (i0,) + (jnp.zeros((), jnp.int32),) * (x.ndim - 1))
+    motion = Motion(put(whole.root_positions, win.root_positions), put(whole.rotations, win.rotations),
+                    clip.frame_time_s, put(whole.translations, win.translations), clip.euler_reference_deg)
     return eqx.tree_at(lambda r: r.motion, response, motion)
 
 
@@ -353,8 +357,9 @@ def plan_feet(character, motion: Motion, halted: Motion, win: ClipWindow, tl: Ti
     # the clip the return goes back to: the travelling clip, delayed, sampled at the window's times
     delay = resume_delay_s(tl)
     late = sample(motion, win.times_s - delay)
-    resumed = Pose(jnp.where(delay > 0, late.root_position, win.travel.root_position),
-                   jnp.where(delay > 0, late.rotations, win.travel.rotations), win.travel.translations)  # a miss: exact
+    own = lambda x, y: None if x is None else jnp.where(delay > 0, y, x)  # a miss: exact
+    resumed = Pose(own(win.travel.root_position, late.root_position), own(win.travel.rotations, late.rotations),
+                   own(win.travel.translations, late.translations))
     q_b, p_b = fk_transforms(character, resumed)
     # the ground shift that puts the clip's standing foot at the release on the planted one (both
     # feet, their middle, where both stand or both swing): the clip resumes from where the
@@ -370,7 +375,13 @@ def plan_feet(character, motion: Motion, halted: Motion, win: ClipWindow, tl: Ti
     rot = quat.slerp(win.travel.rotations, resumed.rotations, jnp.broadcast_to(u, u.shape[:1] + (1,)))
     rot = jnp.where((u >= 1.0)[:, :, None], resumed.rotations, jnp.where((u <= 0.0)[:, :, None], win.travel.rotations,
                                                                          rot))  # exact before and after
-    clip = Pose(root, rot, win.travel.translations)
+    # the translation channels (a clip whose hips carry the travel) as the root: from the halted
+    # clip's to the resumed clip's
+    trans = None
+    if win.halted.translations is not None:
+        h, b = win.halted.translations, resumed.translations
+        trans = jnp.where((u >= 1.0)[:, :, None], b, h + u[:, :, None] * (b - h))
+    clip = Pose(root, rot, trans)
     q_c, p_c = fk_transforms(character, clip)
     back_feet = take_rows(p_b, rig.feet) + shift[None, None]
     foot_rot, foot_pos = foot_paths(tl, win.times_s, planted, take_rows(q_c, rig.feet), take_rows(p_c, rig.feet),
@@ -518,7 +529,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     (``W`` frames from ``window_start``); :func:`respond` puts it into the whole clip."""
     character = with_clip_range(character, motion.rotations)  # what the clip does is within limits
     t_a = jnp.asarray(threat.appear_time_s, jnp.result_type(motion.rotations))
-    halted = halt(motion, t_a, params.plant_lookahead_s)  # the character stops to respond; the joints play on
+    halted = halt(character, motion, t_a, params.plant_lookahead_s)  # the character stops to respond; the joints play on
     a = anticipate(character, halted, threat, params)  # the threat's features and the key poses
     win = clip_window(character, motion, halted, n_frames, t_a, W)
     tl = make_timeline(t_a, a.features.contact_time_s, a.features.will_hit, params, startle, win.end_limit_s)

@@ -441,7 +441,7 @@ def aim(character, motion: Motion, azimuth_deg, elevation_deg, height_m, speed_m
     f = lambda x: jnp.asarray(x, dtype)
     t_a, flight, speed = f(appear_time_s), f(flight_s), f(speed_mps)
     if halt_over_s is not None:
-        motion = halt(motion, t_a, halt_over_s)
+        motion = halt(character, motion, t_a, halt_over_s)
     q, p = fk_transforms(character, sample(motion, t_a))
     _, axes = body_frame(character, q, p)
     a, e = jnp.deg2rad(f(azimuth_deg)), jnp.deg2rad(f(elevation_deg))

@@ -37,6 +37,8 @@ def record(character, clip, n_frames, sampler: Sampler, startle: bool, W: int, i
     out = {"index": jnp.asarray(index, jnp.int32), "window_start": r.window_start,
            "root_positions": r.motion.root_positions, "rotations": r.motion.rotations,
            "root_shift_m": r.root_shift_m, "resume_delay_s": r.resume_delay_s, "com_m": r.com_m, "margin_m": r.margin_m, "planted": r.planted}
+    if r.motion.translations is not None:  # a clip whose position channels below the root move (hips carrying the travel)
+        out["translations"] = r.motion.translations
     for prefix, obj, names in (("threat", threat, None), ("drawn", drawn, None), ("params", params, None),
                                ("timeline", r.timeline, None), ("metrics", r.metrics, None),
                                ("features", r.anticipation.features, _FEATURES),

@@ -79,15 +79,18 @@ class Dataset:
         the clip on its clock (a delay of zero)."""
         s = self.sample(i)
         clip = self.clip
-        root = np.asarray(clip.root_positions).copy()
-        rot = np.asarray(clip.rotations).copy()
+        arrays = [clip.root_positions, clip.rotations, clip.translations]
+        arrays = [None if x is None else np.asarray(x).copy() for x in arrays]
         a, W = int(s["window_start"]), s["rotations"].shape[0]
-        delay = s.get("resume_delay_s", np.zeros((), root.dtype))
-        later = Motion(root, rot, clip.frame_time_s)
-        r_root, r_rot = (np.asarray(x, root.dtype) for x in resumed_clip(later, delay, s["root_shift_m"]))
-        root[a + W:], rot[a + W:] = r_root[a + W:], r_rot[a + W:]
-        root[a:a + W], rot[a:a + W] = s["root_positions"], s["rotations"]
-        return Motion(root, rot, clip.frame_time_s, clip.translations, None)
+        delay = s.get("resume_delay_s", np.zeros((), arrays[0].dtype))
+        later = resumed_clip(Motion(*arrays[:2], clip.frame_time_s, arrays[2]), delay, s["root_shift_m"])
+        window = (s["root_positions"], s["rotations"], s.get("translations"))
+        for x, r, w in zip(arrays, (later.root_positions, later.rotations, later.translations), window):
+            if x is not None:
+                x[a + W:] = np.asarray(r, x.dtype)[a + W:]
+                if w is not None:  # datasets written before the window kept its translations: the clip's
+                    x[a:a + W] = w
+        return Motion(*arrays[:2], clip.frame_time_s, arrays[2], None)
 
 
 def _columns(rows) -> dict:
