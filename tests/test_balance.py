@@ -362,3 +362,35 @@ def test_the_pelvis_height_is_continuous_where_the_spine_runs_out_of_reach():
     assert np.abs(np.diff(ys)).max() < 5e-4, np.abs(np.diff(ys)).max()  # the raise's slope is 1 / (1 - 0.5)
     assert ys.max() - y0 > 1e-3, ys.max() - y0  # it does raise the pelvis for the head, as far as the legs reach
     assert abs(ys[-1] - y0) < 1e-4, ys[-1] - y0  # and keeps the height once out of reach
+
+
+def test_a_knee_the_clip_overextends_still_bends_forward(default_character):
+    """A clip that overextends a knee a little (the cycled humanoid3d run: 0.21 rad past
+    straight) widens the knee's limits past zero (``with_clip_range``); the knee's bend direction
+    is the side of zero its range lies on, so the planted legs bend their knees forward as the
+    character's own limits have them. Each response's knees bend (signed about the hinge, humanoid3d's
+    knees bend negatively) at most as far past straight as the clip's own, to 1e-6 rad. Before,
+    the direction was the sign of the widened upper limit: every leg planted from the run bent its
+    knee backward, up to 2.3 rad, and swivelled its hip half a turn to point it forward."""
+    from anticipax._src.ik import bend_axes
+    from anticipax._src.limits import read_rotvec, with_clip_range
+
+    character, _ = default_character
+    _, run = ax.load_default("run")
+    run = ax.cycle(run, 3.0)
+    knees = tuple(character.rig.shins)
+    axes = np.abs(np.asarray(character.skeleton.hinge_axes))[list(knees)]
+    angle = lambda rot: np.sum(np.asarray(read_rotvec(character, jnp.asarray(rot)))[..., knees, :] * axes, -1)
+    over = float(np.max(angle(run.rotations)))
+    widened = with_clip_range(character, jnp.asarray(run.rotations))
+    assert over > 0.1 and float(np.max(np.sum(np.asarray(widened.limits.hi)[list(knees)] * axes, -1))) > 0.1
+    q, _ = ax.fk_transforms(character, run.pose(0))
+    np.testing.assert_array_equal(np.asarray(bend_axes(widened, q, knees)), np.asarray(bend_axes(character, q, knees)))
+    engaged = 0
+    for k, (where, target, t_a) in enumerate([("front", "chest", 0.6), ("left", "head", 1.1), ("back-right", "belly", 1.5),
+                                              ("right", "chest", 0.9), ("front-left", "head", 1.3)]):
+        threat = ax.aimed_threat(character, run, where, target, appear_time_s=t_a)
+        r = ax.respond(character, run, threat)
+        engaged += bool(r.timeline.active)
+        assert float(np.max(angle(r.motion.rotations))) <= over + 1e-6, k
+    assert engaged >= 4

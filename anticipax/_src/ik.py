@@ -182,8 +182,13 @@ def bend_axes(character, q_world, joints):
     if not is_hinge.any():
         return jnp.zeros((len(joints), 3), q_world.dtype)
     a_local = take_rows(jnp.asarray(skel.hinge_axes, q_world.dtype), joints)
-    hi = jnp.sum(take_rows(jnp.asarray(character.limits.hi, q_world.dtype), joints) * jnp.abs(a_local), -1)
-    sign = jnp.where(hi <= 0, -1.0, 1.0)  # humanoid3d's knees bend negatively
+    # the side of zero the joint's range lies on (humanoid3d's knees bend negatively): the middle
+    # of the range, not the sign of one end, which a clip that overextends its knee a little
+    # (the limits widened to its range, with_clip_range) moves past zero
+    lim = character.limits
+    mid = jnp.sum(take_rows(jnp.asarray(lim.hi, q_world.dtype) + jnp.asarray(lim.lo, q_world.dtype), joints)
+                  * jnp.abs(a_local), -1)
+    sign = jnp.where(mid < 0, -1.0, 1.0)
     axes = sign[:, None] * quat.rotate(take_rows(q_world, joints), a_local)
     return jnp.where(is_hinge[:, None], axes, 0.0)
 
