@@ -179,7 +179,7 @@ class NumpyBalance:
         for s in range(2):
             th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
             hinge = None if self.hinge_sign[sh] is None else self.hinge_sign[sh] * qrot(q1[sh], self.hinge_axes[sh])
-            qr, qm, _ = two_bone(p1[th], p1[sh], p1[ft], pr["feet_pos"][s], qrot(q_root, pr["knee_poles"][s]), hinge,
+            qr, qm, _ = two_bone(p1[th], p1[sh], p1[ft], pr["feet_pos"][s], qrot(q_root, pr["knee_forward"][s]), hinge,
                                  bend_pole=pr["knee_forward"][s])
             self._set(off, q1, sh, qm)
             self._set(off, q1, th, qr)
@@ -206,8 +206,8 @@ class NumpyBalance:
 
 #: the method's constants (anticipax/_src/balance.py): a planted leg stops this share of its
 #: length short of straight; the pelvis height meets the legs' and the spine's reach this softly
-#: (share of stature); a knee's bend pole leans toward its toes by this share of stature
-LEG_REACH_MARGIN, SOFTNESS, KNEE_TOE_BIAS, FOLLOW_BAND = 0.003, 0.001, 0.02, 0.1
+#: (share of stature)
+LEG_REACH_MARGIN, SOFTNESS, FOLLOW_BAND = 0.003, 0.001, 0.1
 
 
 def _perp(x, a, b):
@@ -221,18 +221,16 @@ def numpy_problem(character, rotations, root_position, translations, feet_pos, f
                   head_follow) -> dict:
     """The pelvis search's problem for one pose (already stood on its support) from scratch: the
     pose's world transforms by numpy FK; the head's bend pole, perpendicular to the pelvis-head
-    line through the chest; each knee's pole, perpendicular to its hip-foot line through the knee
-    and leaning toward its toes; the legs' and the trunk's reach from their segment lengths."""
+    line through the chest; each knee's pole, its foot's toe direction; the legs' and the trunk's reach from their segment lengths."""
     rig, body = character.rig, character.body
     q0, p0, _ = character.skeleton.world_np(rotations, root_position, translations)
     chest, H = rig.spine[-1], float(body.stature_m)
     local = np.asarray(body.foot_contacts_local_m, float)  # (2, P, 3): heel points, then toe points
     feet_rot = np.asarray(feet_rot, float)
     toe = [qrot(feet_rot[s], 0.5 * (local[s, 2] + local[s, 3]) - 0.5 * (local[s, 0] + local[s, 1])) for s in range(2)]
-    poles, reach = [], []
+    reach = []
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
-        poles.append(_perp(p0[sh], p0[th], p0[ft]) + KNEE_TOE_BIAS * H * unit(toe[s]))
         length = np.linalg.norm(p0[sh] - p0[th]) + np.linalg.norm(p0[ft] - p0[sh])
         reach.append(length * (1.0 - LEG_REACH_MARGIN))
     trunk = np.linalg.norm(p0[chest] - p0[rig.pelvis]) + np.linalg.norm(p0[rig.head] - p0[chest])
@@ -242,7 +240,7 @@ def numpy_problem(character, rotations, root_position, translations, feet_pos, f
         "q0": q0, "p0": p0, "feet_pos": np.asarray(feet_pos, float), "feet_rot": feet_rot,
         "target_com": np.asarray(target_com, float), "head_base": np.asarray(head_base, float),
         "head_follow": np.asarray(head_follow, float), "head_pole": _perp(p0[chest], p0[rig.pelvis], p0[rig.head]),
-        "knee_poles": np.stack(poles), "knee_forward": np.stack([unit(t) for t in toe]), "leg_reach": np.asarray(reach),
+        "knee_forward": np.stack([unit(t) for t in toe]), "leg_reach": np.asarray(reach),
         "trunk_reach": np.asarray(trunk - 2e-4), "softness": np.asarray(SOFTNESS * H),
     }
 
@@ -255,8 +253,7 @@ def problem_dict(prob) -> dict:
         "q0": np.asarray(prob.q0), "p0": np.asarray(prob.p0), "feet_pos": np.asarray(prob.feet_pos),
         "feet_rot": np.asarray(prob.feet_rot), "target_com": np.asarray(prob.target_com),
         "head_base": np.asarray(prob.head_base), "head_follow": np.asarray(prob.head_follow),
-        "head_pole": np.asarray(prob.head_pole), "knee_poles": np.asarray(prob.knee_poles),
-        "knee_forward": np.asarray(prob.knee_forward),
+        "head_pole": np.asarray(prob.head_pole), "knee_forward": np.asarray(prob.knee_forward),
         "leg_reach": np.asarray(prob.leg_reach), "trunk_reach": np.asarray(prob.trunk_reach),
         "softness": np.asarray(prob.softness),
     }

@@ -59,9 +59,6 @@ DEFAULT_SOLVER = "gauss-newton"
 _LEG_REACH_MARGIN = 0.003  # of the leg's length: a planted leg never locks perfectly straight
 _SOFTNESS = 0.001  # of stature: how softly the pelvis height meets the legs' and spine's reach
 _HEIGHT_PASSES = 2  # height -> spine -> pelvis turn -> hips -> height
-#: of stature: how far a knee's swivel pole leans over the toes, so that a leg near straight (whose
-#: own bend direction is noise) swivels its knee over its toes; a bent knee keeps its own direction
-_KNEE_TOE_BIAS = 0.02
 _MAX_DROP = 0.08  # of stature: the most the legs' reach lowers the pelvis below the pose's height
 _FOLLOW_BAND = 0.1  # of head_follow below 1: where raising the pelvis for the head fades out
 
@@ -101,7 +98,6 @@ class _Problem(eqx.Module):
     head_base: Float[Array, "3"]
     head_follow: Float[Array, ""]
     head_pole: Float[Array, "3"]
-    knee_poles: Float[Array, "2 3"]
     knee_forward: Float[Array, "2 3"]
     leg_reach: Float[Array, "2"]
     trunk_reach: Float[Array, ""]
@@ -123,14 +119,14 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     q0, p0 = fk_transforms(character, pose)
     chest = rig.spine[-1]
     H = jnp.asarray(character.body.stature_m, q0.dtype)
-    # bend the spine and knees the way they already bend; a knee near straight over its toes
+    # bend the spine the way it already bends; each knee over the toes of its foot where the
+    # response puts it (the knee's pole, :func:`_build`)
     head_pole = _perp(p0[chest], p0[rig.pelvis], p0[rig.head])
     local = jnp.asarray(character.body.foot_contacts_local_m, q0.dtype)
     toe_dir = quat.rotate(support.rotations, 0.5 * (local[:, 2] + local[:, 3]) - 0.5 * (local[:, 0] + local[:, 1]))
-    knee_poles, reach = [], []
+    reach = []
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
-        knee_poles.append(_perp(p0[sh], p0[th], p0[ft]) + _KNEE_TOE_BIAS * H * safe_normalize(toe_dir[s]))
         L = jnp.linalg.norm(p0[sh] - p0[th]) + jnp.linalg.norm(p0[ft] - p0[sh])
         reach.append(L * (1.0 - _LEG_REACH_MARGIN))
     trunk = jnp.linalg.norm(p0[chest] - p0[rig.pelvis]) + jnp.linalg.norm(p0[rig.head] - p0[chest])
@@ -138,7 +134,7 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     hand_targets = jnp.zeros((2, 3), q0.dtype) if hand_targets is None else hand_targets
     hand_weights = jnp.zeros((2,), q0.dtype) if hand_weights is None else hand_weights
     return _Problem(pose, q0, p0, support.positions_m, support.rotations, target_com, head_base, head_follow,
-                    head_pole, jnp.stack(knee_poles), safe_normalize(toe_dir), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
+                    head_pole, safe_normalize(toe_dir), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
                     hand_targets, hand_weights, arms)
 
 
@@ -227,8 +223,10 @@ def _build(character, prob: _Problem, xz):
     q1, p1 = fk_transforms(character, Pose(root, rot1, prob.pose.translations))
     offsets = quat.identity((character.num_joints,), q0.dtype)
     th, sh, ft = (tuple(c[k] for c in rig.leg_chains) for k in range(3))
-    poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_poles)
-    # a knee near straight bends over its toes
+    # each knee swivels over the toes of its foot (planted, or on its path): the foot's rotation
+    # says where the knee goes, not the pose's leg, which may be swinging far from the foot (the
+    # pole from the pose's own knee, in a run's swing, twisted planted legs by up to 1.7 rad)
+    poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_forward)
     leg = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6]))(
         take_rows(p1, th), take_rows(p1, sh), take_rows(p1, ft), prob.feet_pos, poles, bend_axes(character, q1, sh),
         prob.knee_forward)
