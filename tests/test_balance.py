@@ -103,8 +103,15 @@ def _per_joint_excess(character, rotations, reference):
     rv = quat.to_rotvec_near(rotations, ref)
     lo = jnp.minimum(jnp.asarray(character.limits.lo), ref)
     hi = jnp.maximum(jnp.asarray(character.limits.hi), ref)
+    # a rotation's other rotation vector, one turn back: the excess is the branch's that lies
+    # less outside the limits (the nearest one on a tie)
+    n = jnp.linalg.norm(rv, axis=-1, keepdims=True)
+    other = rv - 2.0 * jnp.pi * rv / jnp.maximum(n, 1e-12)
+    past = lambda v: jax.nn.relu(lo - v) + jax.nn.relu(v - hi)
+    e = jnp.where((jnp.sum(past(other), -1, keepdims=True) < jnp.sum(past(rv), -1, keepdims=True)) & (n > 1e-6),
+                  past(other), past(rv))
     limited = jnp.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])[:, None]
-    return jnp.max(jnp.where(limited, jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), 0.0), -1)
+    return jnp.max(jnp.where(limited, e, 0.0), -1)
 
 
 def _sole_heights(character, pose):
@@ -364,16 +371,20 @@ def test_the_pelvis_height_is_continuous_where_the_spine_runs_out_of_reach():
     assert abs(ys[-1] - y0) < 1e-4, ys[-1] - y0  # and keeps the height once out of reach
 
 
-def test_a_knee_the_clip_overextends_still_bends_forward(default_character):
+def test_a_knee_the_clip_overextends_still_bends_forward_over_the_toes(default_character):
     """A clip that overextends a knee a little (the cycled humanoid3d run: 0.21 rad past
     straight) widens the knee's limits past zero (``with_clip_range``); the knee's bend direction
     is the side of zero its range lies on, so the planted legs bend their knees forward as the
     character's own limits have them. Each response's knees bend (signed about the hinge, humanoid3d's
     knees bend negatively) at most as far past straight as the clip's own, to 1e-6 rad. Before,
     the direction was the sign of the widened upper limit: every leg planted from the run bent its
-    knee backward, up to 2.3 rad, and swivelled its hip half a turn to point it forward."""
+    knee backward, up to 2.3 rad, and swivelled its hip half a turn to point it forward. And the
+    knees swivel over the toes of their feet, not toward the pose's own knee (a run's leg swinging
+    far from where the foot is planted): hips and knees stay within the limits widened by the
+    clip, to 1e-6 rad (the pose's pole twisted the hips 1.2 to 2.1 rad past them in four of these
+    five responses)."""
     from anticipax._src.ik import bend_axes
-    from anticipax._src.limits import read_rotvec, with_clip_range
+    from anticipax._src.limits import limit_excess, read_rotvec, with_clip_range
 
     character, _ = default_character
     _, run = ax.load_default("run")
@@ -393,4 +404,6 @@ def test_a_knee_the_clip_overextends_still_bends_forward(default_character):
         r = ax.respond(character, run, threat)
         engaged += bool(r.timeline.active)
         assert float(np.max(angle(r.motion.rotations))) <= over + 1e-6, k
+        excess = np.asarray(jax.vmap(limit_excess, in_axes=(None, 0, 0))(widened, run.rotations, r.motion.rotations))
+        assert float(np.max(excess[:, list(character.rig.thighs) + list(knees)])) <= 1e-6, k
     assert engaged >= 4

@@ -340,6 +340,32 @@ def test_bad_options_are_clear():
         ax.aimed_threat(character, motion, speed_mps=-3.0)
 
 
+def test_a_joint_within_its_limits_on_either_rotation_vector_is_within_them():
+    """A rotation has two rotation vectors, ``v`` and ``v - 2 pi v / |v|``. A shoulder raised
+    overhead through the half turn (humanoid3d's left shoulder at ``v = (1.71, -0.04, 2.56)``,
+    inside its limits, from a clip pose whose nearest branch is the other one) is within its
+    limits: no excess, and the clamp leaves it as it is (to 1e-12). Before, the branch nearest
+    the clip's was read alone: 1.8 rad past the limits, and a clamp would turn the arm there."""
+    from anticipax import quaternion as quat
+    from anticipax._src.limits import enforce_limits, limit_excess
+
+    character, motion = ax.load_default()
+    j = character.skeleton.names.index("left_shoulder")
+    lo, hi = np.asarray(character.limits.lo)[j], np.asarray(character.limits.hi)[j]
+    v = np.array([1.71, -0.04, 2.56])
+    assert np.all((v >= lo) & (v <= hi)) and np.linalg.norm(v) < np.pi
+    other = v - 2 * np.pi * v / np.linalg.norm(v)
+    assert np.max(np.maximum(lo - other, 0) + np.maximum(other - hi, 0)) > 1.0  # the other branch is outside
+    clip = np.asarray(motion.rotations[0], np.float64).copy()
+    clip[j] = np.asarray(quat.from_rotvec(jnp.asarray([0.53, -0.61, -0.82])))
+    assert np.sum((other - [0.53, -0.61, -0.82]) ** 2) < np.sum((v - [0.53, -0.61, -0.82]) ** 2)  # and nearer the clip's
+    pose = clip.copy()
+    pose[j] = np.asarray(quat.from_rotvec(jnp.asarray(v)))
+    assert float(np.max(np.asarray(limit_excess(character, jnp.asarray(clip), jnp.asarray(pose)))[j])) == 0.0
+    held = np.asarray(enforce_limits(character, jnp.asarray(clip), jnp.asarray(pose)))[j]
+    assert np.abs(np.abs(held @ pose[j]) - 1.0) < 1e-12
+
+
 def test_arms_past_their_limits_ease_back_toward_the_blended_pose():
     """An arm solve that passes the arm's limits by ``e`` rad is slerped back toward the blended
     pose, keeping ``exp(-(e / 0.2)^2)`` of the solve (numpy, here): nothing at all within the

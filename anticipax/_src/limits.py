@@ -113,11 +113,20 @@ def limit_violation(character, joints, q_local):
 
 
 def widened_limits(character, reference_rotations, rotations):
-    """``(rv, lo, hi)``: the rotation vectors of ``rotations`` (on the branch nearest the
-    reference's, so a joint near a half turn does not wrap) and the character's limits widened to
-    include ``reference_rotations``, all ``(..., J, 3)``."""
+    """``(rv, lo, hi)``: the rotation vectors of ``rotations`` and the character's limits widened
+    to include ``reference_rotations``, all ``(..., J, 3)``. A rotation has two rotation vectors
+    (``v`` and the same rotation one turn back, ``v - 2 pi v/|v|``); ``rv`` is the one nearest the
+    reference's (so a joint near a half turn does not wrap), unless only the other lies within the
+    limits: an arm raised overhead through the half turn is within its limits on one branch, and
+    the nearest branch would read it as a turn past them (and a clamp would move it there)."""
     rv_ref = read_rotvec(character, reference_rotations)
-    return (quat.to_rotvec_near(rotations, rv_ref), *_widened(character, rv_ref))
+    lo, hi = _widened(character, rv_ref)
+    rv = quat.to_rotvec_near(rotations, rv_ref)
+    n = quat.safe_norm(rv)
+    other = rv - (2.0 * jnp.pi) * rv / jnp.maximum(n, 1e-12)[..., None]
+    outside = lambda v: jnp.sum(jax.nn.relu(lo - v) + jax.nn.relu(v - hi), -1, keepdims=True)
+    rv = jnp.where((outside(other) < outside(rv)) & (n[..., None] > 1e-6), other, rv)
+    return rv, lo, hi
 
 
 def _widened(character, rv_ref):
