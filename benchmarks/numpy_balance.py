@@ -66,10 +66,11 @@ def bend_normal(u, pole):
     return unit(n)
 
 
-def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4, bend_pole=None):
+def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4, bend_pole=None, fade_half_turn=False):
     """Law-of-cosines bend at ``mid`` (about ``hinge`` if given; a ball joint in its own plane,
     turning to the plane toward ``bend_pole`` within 0.2 rad of straight), aim from ``root``,
-    swivel to the pole. Returns world rotations (root, mid) and where the end lands."""
+    swivel to the pole (by ``psi (1 + cos psi) / 2`` of the angle ``psi`` to it with
+    ``fade_half_turn``). Returns world rotations (root, mid) and where the end lands."""
     u, f = mid - root, end - mid
     a, b = np.linalg.norm(u), np.linalg.norm(f)
     to_t = target - root
@@ -92,6 +93,8 @@ def two_bone(root, mid, end, target, pole, hinge=None, margin=1e-4, bend_pole=No
     e = (m - root) - axis * ((m - root) @ axis)
     p = pole - axis * (pole @ axis)
     psi = np.arctan2(axis @ np.cross(e, p), e @ p) if (e @ e > 1e-12 and p @ p > 1e-12) else 0.0
+    if fade_half_turn:
+        psi *= 0.5 * (1.0 + np.cos(psi))
     q_root = qmul(qaxis(axis, psi), aim)
     return q_root, q_mid, root + qrot(q_root, bent - root)
 
@@ -113,7 +116,9 @@ class NumpyBalance:
         self.com_local = np.asarray(body.com_local_m, float)
         self.rig = rig
         self.hinge_axes = np.asarray(sk.hinge_axes, float)
-        self.hinge_sign = [(-1.0 if (np.asarray(character.limits.hi)[j] @ np.abs(self.hinge_axes[j])) <= 0 else 1.0)
+        # a hinge bends to the side of zero its range lies on
+        mid = np.asarray(character.limits.hi) + np.asarray(character.limits.lo)
+        self.hinge_sign = [(-1.0 if (mid[j] @ np.abs(self.hinge_axes[j])) < 0 else 1.0)
                            if sk.joint_types[j] == "hinge" else None for j in range(sk.num_joints)]
         self.pr = {k: (None if v is None else np.asarray(v, float)) for k, v in problem.items()}
 
@@ -179,8 +184,8 @@ class NumpyBalance:
         for s in range(2):
             th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
             hinge = None if self.hinge_sign[sh] is None else self.hinge_sign[sh] * qrot(q1[sh], self.hinge_axes[sh])
-            qr, qm, _ = two_bone(p1[th], p1[sh], p1[ft], pr["feet_pos"][s], qrot(q_root, pr["knee_forward"][s]), hinge,
-                                 bend_pole=pr["knee_forward"][s])
+            qr, qm, _ = two_bone(p1[th], p1[sh], p1[ft], pr["feet_pos"][s], qrot(q_root, pr["knee_poles"][s]), hinge,
+                                 bend_pole=pr["knee_forward"][s], fade_half_turn=True)
             self._set(off, q1, sh, qm)
             self._set(off, q1, th, qr)
             shins.append(qmul(qr, qmul(qm, q1[self.parents[ft]])))
@@ -206,8 +211,9 @@ class NumpyBalance:
 
 #: the method's constants (anticipax/_src/balance.py): a planted leg stops this share of its
 #: length short of straight; the pelvis height meets the legs' and the spine's reach this softly
-#: (share of stature)
-LEG_REACH_MARGIN, SOFTNESS, FOLLOW_BAND = 0.003, 0.001, 0.1
+#: (share of stature); a knee's bend pole leans toward its toes by this share of stature, and the
+#: pose's own knee direction counts for a foot within about this share of stature of its target
+LEG_REACH_MARGIN, SOFTNESS, KNEE_TOE_BIAS, KNEE_OWN_REACH, FOLLOW_BAND = 0.003, 0.001, 0.02, 0.05, 0.1
 
 
 def _perp(x, a, b):
@@ -221,16 +227,19 @@ def numpy_problem(character, rotations, root_position, translations, feet_pos, f
                   head_follow) -> dict:
     """The pelvis search's problem for one pose (already stood on its support) from scratch: the
     pose's world transforms by numpy FK; the head's bend pole, perpendicular to the pelvis-head
-    line through the chest; each knee's pole, its foot's toe direction; the legs' and the trunk's reach from their segment lengths."""
+    line through the chest; each knee's pole, perpendicular to its hip-foot line through the knee
+    (weighted by how near the pose's foot is to its target) and leaning toward its toes; the legs' and the trunk's reach from their segment lengths."""
     rig, body = character.rig, character.body
     q0, p0, _ = character.skeleton.world_np(rotations, root_position, translations)
     chest, H = rig.spine[-1], float(body.stature_m)
     local = np.asarray(body.foot_contacts_local_m, float)  # (2, P, 3): heel points, then toe points
     feet_rot = np.asarray(feet_rot, float)
     toe = [qrot(feet_rot[s], 0.5 * (local[s, 2] + local[s, 3]) - 0.5 * (local[s, 0] + local[s, 1])) for s in range(2)]
-    reach = []
+    poles, reach = [], []
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
+        own = np.exp(-np.sum((p0[ft] - np.asarray(feet_pos, float)[s]) ** 2) / (KNEE_OWN_REACH * H) ** 2)
+        poles.append(own * _perp(p0[sh], p0[th], p0[ft]) + KNEE_TOE_BIAS * H * unit(toe[s]))
         length = np.linalg.norm(p0[sh] - p0[th]) + np.linalg.norm(p0[ft] - p0[sh])
         reach.append(length * (1.0 - LEG_REACH_MARGIN))
     trunk = np.linalg.norm(p0[chest] - p0[rig.pelvis]) + np.linalg.norm(p0[rig.head] - p0[chest])
@@ -240,7 +249,7 @@ def numpy_problem(character, rotations, root_position, translations, feet_pos, f
         "q0": q0, "p0": p0, "feet_pos": np.asarray(feet_pos, float), "feet_rot": feet_rot,
         "target_com": np.asarray(target_com, float), "head_base": np.asarray(head_base, float),
         "head_follow": np.asarray(head_follow, float), "head_pole": _perp(p0[chest], p0[rig.pelvis], p0[rig.head]),
-        "knee_forward": np.stack([unit(t) for t in toe]), "leg_reach": np.asarray(reach),
+        "knee_poles": np.stack(poles), "knee_forward": np.stack([unit(t) for t in toe]), "leg_reach": np.asarray(reach),
         "trunk_reach": np.asarray(trunk - 2e-4), "softness": np.asarray(SOFTNESS * H),
     }
 
@@ -253,7 +262,8 @@ def problem_dict(prob) -> dict:
         "q0": np.asarray(prob.q0), "p0": np.asarray(prob.p0), "feet_pos": np.asarray(prob.feet_pos),
         "feet_rot": np.asarray(prob.feet_rot), "target_com": np.asarray(prob.target_com),
         "head_base": np.asarray(prob.head_base), "head_follow": np.asarray(prob.head_follow),
-        "head_pole": np.asarray(prob.head_pole), "knee_forward": np.asarray(prob.knee_forward),
+        "head_pole": np.asarray(prob.head_pole), "knee_poles": np.asarray(prob.knee_poles),
+        "knee_forward": np.asarray(prob.knee_forward),
         "leg_reach": np.asarray(prob.leg_reach), "trunk_reach": np.asarray(prob.trunk_reach),
         "softness": np.asarray(prob.softness),
     }

@@ -378,11 +378,11 @@ def test_a_knee_the_clip_overextends_still_bends_forward_over_the_toes(default_c
     character's own limits have them. Each response's knees bend (signed about the hinge, humanoid3d's
     knees bend negatively) at most as far past straight as the clip's own, to 1e-6 rad. Before,
     the direction was the sign of the widened upper limit: every leg planted from the run bent its
-    knee backward, up to 2.3 rad, and swivelled its hip half a turn to point it forward. And the
-    knees swivel over the toes of their feet, not toward the pose's own knee (a run's leg swinging
-    far from where the foot is planted): hips and knees stay within the limits widened by the
-    clip, to 1e-6 rad (the pose's pole twisted the hips 1.2 to 2.1 rad past them in four of these
-    five responses)."""
+    knee backward, up to 2.3 rad, and swivelled its hip half a turn to point it forward. And a
+    knee whose foot the response puts far from the pose's (a planted foot under a run's swinging
+    leg) swivels over the toes of its foot, not toward the pose's own knee, and never half a turn
+    between frames: hips and knees stay within the limits widened by the clip, to 1e-6 rad (the
+    pose's pole twisted the hips 1.2 to 2.1 rad past them in four of these five responses)."""
     from anticipax._src.ik import bend_axes
     from anticipax._src.limits import limit_excess, read_rotvec, with_clip_range
 

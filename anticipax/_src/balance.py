@@ -59,6 +59,12 @@ DEFAULT_SOLVER = "gauss-newton"
 _LEG_REACH_MARGIN = 0.003  # of the leg's length: a planted leg never locks perfectly straight
 _SOFTNESS = 0.001  # of stature: how softly the pelvis height meets the legs' and spine's reach
 _HEIGHT_PASSES = 2  # height -> spine -> pelvis turn -> hips -> height
+#: of stature: a knee's swivel pole leans over its foot's toes by this much, so that a leg near
+#: straight (whose own bend direction is noise) swivels its knee over its toes
+_KNEE_TOE_BIAS = 0.02
+#: of stature: how far the pose's foot may be from where the response puts it before the pose's
+#: own knee direction stops counting for the knee's pole (a Gaussian falloff)
+_KNEE_OWN_REACH = 0.05
 _MAX_DROP = 0.08  # of stature: the most the legs' reach lowers the pelvis below the pose's height
 _FOLLOW_BAND = 0.1  # of head_follow below 1: where raising the pelvis for the head fades out
 
@@ -98,6 +104,7 @@ class _Problem(eqx.Module):
     head_base: Float[Array, "3"]
     head_follow: Float[Array, ""]
     head_pole: Float[Array, "3"]
+    knee_poles: Float[Array, "2 3"]
     knee_forward: Float[Array, "2 3"]
     leg_reach: Float[Array, "2"]
     trunk_reach: Float[Array, ""]
@@ -119,14 +126,19 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     q0, p0 = fk_transforms(character, pose)
     chest = rig.spine[-1]
     H = jnp.asarray(character.body.stature_m, q0.dtype)
-    # bend the spine the way it already bends; each knee over the toes of its foot where the
-    # response puts it (the knee's pole, :func:`_build`)
+    # bend the spine and knees the way they already bend; a knee near straight, or one whose foot
+    # the response puts far from the pose's (a planted foot under a run's swinging leg), over the
+    # toes of its foot: the pose's own knee direction says nothing about a leg far from it (it
+    # twisted planted hips 1.2 to 2.1 rad past their limits on the run), while a leg that follows
+    # its clip (the return's steps) keeps its clip's knee direction
     head_pole = _perp(p0[chest], p0[rig.pelvis], p0[rig.head])
     local = jnp.asarray(character.body.foot_contacts_local_m, q0.dtype)
     toe_dir = quat.rotate(support.rotations, 0.5 * (local[:, 2] + local[:, 3]) - 0.5 * (local[:, 0] + local[:, 1]))
-    reach = []
+    knee_poles, reach = [], []
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
+        own = jnp.exp(-jnp.sum(jnp.square(p0[ft] - support.positions_m[s])) / jnp.square(_KNEE_OWN_REACH * H))
+        knee_poles.append(own * _perp(p0[sh], p0[th], p0[ft]) + _KNEE_TOE_BIAS * H * safe_normalize(toe_dir[s]))
         L = jnp.linalg.norm(p0[sh] - p0[th]) + jnp.linalg.norm(p0[ft] - p0[sh])
         reach.append(L * (1.0 - _LEG_REACH_MARGIN))
     trunk = jnp.linalg.norm(p0[chest] - p0[rig.pelvis]) + jnp.linalg.norm(p0[rig.head] - p0[chest])
@@ -134,7 +146,7 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     hand_targets = jnp.zeros((2, 3), q0.dtype) if hand_targets is None else hand_targets
     hand_weights = jnp.zeros((2,), q0.dtype) if hand_weights is None else hand_weights
     return _Problem(pose, q0, p0, support.positions_m, support.rotations, target_com, head_base, head_follow,
-                    head_pole, safe_normalize(toe_dir), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
+                    head_pole, jnp.stack(knee_poles), safe_normalize(toe_dir), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
                     hand_targets, hand_weights, arms)
 
 
@@ -223,11 +235,10 @@ def _build(character, prob: _Problem, xz):
     q1, p1 = fk_transforms(character, Pose(root, rot1, prob.pose.translations))
     offsets = quat.identity((character.num_joints,), q0.dtype)
     th, sh, ft = (tuple(c[k] for c in rig.leg_chains) for k in range(3))
-    # each knee swivels over the toes of its foot (planted, or on its path): the foot's rotation
-    # says where the knee goes, not the pose's leg, which may be swinging far from the foot (the
-    # pole from the pose's own knee, in a run's swing, twisted planted legs by up to 1.7 rad)
-    poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_forward)
-    leg = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6]))(
+    poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_poles)
+    # a knee near straight bends over its toes
+    # and does not swivel half a turn between frames where its pole points away from the knee
+    leg = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6], fade_half_turn=True))(
         take_rows(p1, th), take_rows(p1, sh), take_rows(p1, ft), prob.feet_pos, poles, bend_axes(character, q1, sh),
         prob.knee_forward)
     offsets = compose_world(offsets, character, q1, sh, leg.delta_mid)

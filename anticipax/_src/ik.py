@@ -86,7 +86,7 @@ def _bend_to(u, f, n, bend):
 
 
 def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4, swivel=True,
-                bend_pole=None) -> TwoBoneResult:
+                bend_pole=None, fade_half_turn=False) -> TwoBoneResult:
     """Analytic two-bone IK (shoulder-elbow-wrist, hip-knee-ankle) in world space.
 
     ``root, mid, end, target (..., 3)`` positions; ``pole (..., 3)`` the direction the middle joint
@@ -100,7 +100,10 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     least and stays continuous along a path of targets. A ball joint bends in the plane it is
     bent in; within ``_STRAIGHT_RAD`` of straight, where that plane is noise, the plane turns
     smoothly to the one toward ``bend_pole`` (default ``pole``), so a limb passing through
-    straight does not flip its bend.
+    straight does not flip its bend. With ``fade_half_turn`` the swivel ``psi`` toward the pole
+    is taken as ``psi (1 + cos psi) / 2``: whole near zero, none at a half turn, where a middle
+    joint pointing away from its pole could swivel either way (a jump of a half turn between
+    neighbouring frames), continuous in between.
     """
     u = mid - root
     f = end - mid
@@ -147,6 +150,8 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
         sin_p = jnp.where(ok, jnp.sum(axis * jnp.cross(e_perp, p_perp), -1), 0.0)
         cos_p = jnp.where(ok, jnp.sum(e_perp * p_perp, -1), 1.0)
         psi = jnp.where(ok, jnp.arctan2(sin_p, cos_p), 0.0)
+        if fade_half_turn:
+            psi = psi * 0.5 * (1.0 + jnp.cos(psi))
         delta_root = quat.multiply(quat.from_axis_angle(axis, psi), aim)
     else:
         delta_root = aim
