@@ -93,14 +93,18 @@ def test_outputs_finite_and_limits_hold(sweep):
     lim_lo, lim_hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
     for pose, clip in ((res.startle, res.clip_startle), (res.sustained, res.clip_sustained)):
         # measured as the limits read them: the clip's on the branch nearest the limits' centre (the
-        # reference pose's), the pose's on the branch nearest the clip's (no wrap near a half turn)
+        # reference pose's), the pose's on either of its two rotation vectors (the one nearest the
+        # clip's, or the same rotation one turn back: an arm overhead through the half turn)
         centre = np.zeros_like(lim_lo) if character.limits.centre is None else np.asarray(character.limits.centre)
         rv_clip_all = quat.to_rotvec_near(clip.rotations, jnp.broadcast_to(jnp.asarray(centre), clip.rotations.shape[:-1] + (3,)))
         rv = np.asarray(quat.to_rotvec_near(pose.rotations, rv_clip_all))[:, 1:]
+        n = np.linalg.norm(rv, axis=-1, keepdims=True)
+        other = rv - 2 * np.pi * rv / np.maximum(n, 1e-12)
         rv_clip = np.asarray(rv_clip_all)[:, 1:]
         lo = np.minimum(lim_lo[None, 1:], rv_clip) - 1e-9
         hi = np.maximum(lim_hi[None, 1:], rv_clip) + 1e-9
-        assert np.all((rv >= lo) & (rv <= hi))
+        inside = lambda v: np.all((v >= lo) & (v <= hi), axis=-1)
+        assert np.all(inside(rv) | (inside(other) & (n[..., 0] > 1e-6)))
     assert np.mean(np.asarray(res.features.will_hit)) > 0.8
 
 
