@@ -228,7 +228,8 @@ def numpy_problem(character, rotations, root_position, translations, feet_pos, f
     """The pelvis search's problem for one pose (already stood on its support) from scratch: the
     pose's world transforms by numpy FK; the head's bend pole, perpendicular to the pelvis-head
     line through the chest; each knee's pole, perpendicular to its hip-foot line through the knee
-    (weighted by how near the pose's foot is to its target) and leaning toward its toes; the legs' and the trunk's reach from their segment lengths."""
+    (weighted by how near the pose's foot is to its target) and leaning toward its toes; the legs'
+    and the trunk's reach from their segment lengths."""
     rig, body = character.rig, character.body
     q0, p0, _ = character.skeleton.world_np(rotations, root_position, translations)
     chest, H = rig.spine[-1], float(body.stature_m)

@@ -122,11 +122,9 @@ def widened_limits(character, reference_rotations, rotations):
     rv_ref = read_rotvec(character, reference_rotations)
     lo, hi = _widened(character, rv_ref)
     rv = quat.to_rotvec_near(rotations, rv_ref)
-    n = quat.safe_norm(rv)
-    other = rv - (2.0 * jnp.pi) * rv / jnp.maximum(n, 1e-12)[..., None]
+    other, has = quat.other_rotvec(rv)
     outside = lambda v: jnp.sum(jax.nn.relu(lo - v) + jax.nn.relu(v - hi), -1, keepdims=True)
-    rv = jnp.where((outside(other) < outside(rv)) & (n[..., None] > 1e-6), other, rv)
-    return rv, lo, hi
+    return jnp.where((outside(other) < outside(rv)) & has, other, rv), lo, hi
 
 
 def _widened(character, rv_ref):

@@ -31,6 +31,7 @@ __all__ = [
     "from_rotvec",
     "to_rotvec",
     "to_rotvec_near",
+    "other_rotvec",
     "to_matrix",
     "slerp",
     "angle_between",
@@ -203,11 +204,17 @@ def to_rotvec_near(q, reference):
         Rotation vectors ``(..., 3)``.
     """
     v = to_rotvec(q)
-    n = safe_norm(v)
-    alt = v - (2.0 * jnp.pi) * v / jnp.maximum(n, 1e-12)[..., None]
+    alt, has = other_rotvec(v)
     d_v = jnp.sum((v - reference) ** 2, -1, keepdims=True)
     d_alt = jnp.sum((alt - reference) ** 2, -1, keepdims=True)
-    return jnp.where((d_alt < d_v) & (n[..., None] > 1e-6), alt, v)
+    return jnp.where((d_alt < d_v) & has, alt, v)
+
+
+def other_rotvec(v):
+    """The other rotation vector of the rotation ``v (..., 3)``: the same rotation one turn back,
+    ``v - 2 pi v/|v|``, and ``(..., 1)`` whether there is one (not for no rotation at all)."""
+    n = safe_norm(v)[..., None]
+    return v - (2.0 * jnp.pi) * v / jnp.maximum(n, 1e-12), n > 1e-6
 
 
 def to_matrix(q):

@@ -224,12 +224,19 @@ def resumed_clip(clip: Motion, delay_s, shift_m) -> Motion:
     before its start) and moved by ``shift_m (3,)`` on the ground. The clip's own frames, moved,
     where the delay is zero (a miss). Without the clip's Euler reference."""
     dtype = jnp.result_type(clip.rotations)
-    delay = jnp.asarray(delay_s, dtype)
-    late = sample(clip, jnp.arange(clip.num_frames, dtype=dtype) * clip.frame_time_s - delay)
-    own = lambda x, y: None if x is None else jnp.where(delay > 0, y, jnp.asarray(x, dtype))
-    root = own(clip.root_positions, late.root_position) + jnp.asarray(shift_m, dtype)[None]
-    return Motion(root, own(clip.rotations, late.rotations), clip.frame_time_s,
-                  own(clip.translations, late.translations))
+    times = jnp.arange(clip.num_frames, dtype=dtype) * clip.frame_time_s
+    p = _delayed(clip, jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), clip.poses), times, delay_s)
+    return Motion(p.root_position + jnp.asarray(shift_m, dtype)[None], p.rotations, clip.frame_time_s, p.translations)
+
+
+def _delayed(clip: Motion, own: Pose, times_s, delay_s) -> Pose:
+    """The clip ``delay_s`` behind its clock at ``times_s`` (sampled between frames); ``own``, the
+    clip's poses at those times, exactly, where the delay is zero (a miss)."""
+    delay = jnp.asarray(delay_s, jnp.result_type(own.rotations))
+    late = sample(clip, times_s - delay)
+    pick = lambda x, y: None if x is None else jnp.where(delay > 0, y, x)
+    return Pose(pick(own.root_position, late.root_position), pick(own.rotations, late.rotations),
+                pick(own.translations, late.translations))
 
 
 def _after(clip: Motion, later, other: Motion) -> Motion:
@@ -355,11 +362,7 @@ def plan_feet(character, motion: Motion, halted: Motion, win: ClipWindow, tl: Ti
     rig = character.rig
     planted = plant_feet(character, halted, tl.appear_s, params)
     # the clip the return goes back to: the travelling clip, delayed, sampled at the window's times
-    delay = resume_delay_s(tl)
-    late = sample(motion, win.times_s - delay)
-    own = lambda x, y: None if x is None else jnp.where(delay > 0, y, x)  # a miss: exact
-    resumed = Pose(own(win.travel.root_position, late.root_position), own(win.travel.rotations, late.rotations),
-                   own(win.travel.translations, late.translations))
+    resumed = _delayed(motion, win.travel, win.times_s, resume_delay_s(tl))  # a miss: exact
     q_b, p_b = fk_transforms(character, resumed)
     # the ground shift that puts the clip's standing foot at the release on the planted one (both
     # feet, their middle, where both stand or both swing): the clip resumes from where the
