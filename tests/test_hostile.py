@@ -3,8 +3,15 @@ string where a boolean belongs, absurd durations, a NaN threat under jit. Each i
 message naming the file and what is wrong (one line and exit status 2 on the command line), and
 nothing outside the dataset's folder is read."""
 
+import io
 import json
+import os
 import re
+import signal
+import subprocess
+import sys
+import time
+import zipfile
 
 import equinox as eqx
 import jax
@@ -13,10 +20,11 @@ import numpy as np
 import pytest
 
 import anticipax as ax
-from anticipax._src.io.archive import FORMAT as ARCHIVE
-from anticipax._src.threat import GRAVITY_MPS2, threat_from_spec
+from anticipax._src.io.archive import FORMAT as ARCHIVE, MAX_EXPANSION_BYTES, encode_tree, load_tree, write_npz
+from anticipax._src.io.generate_config import read_generate_config
+from anticipax._src.threat import GRAVITY_MPS2, MAX_SPEED_MPS, threat_from_spec
 
-from conftest import run_cli as run, shared_path
+from conftest import _CACHE, run_cli as run, shared_path
 from helpers import bvhio_world_positions
 
 
@@ -74,17 +82,6 @@ def test_a_string_is_not_a_boolean_and_durations_have_limits(default_character):
         ax.cycle(clip, 1e7)
 
 
-def test_a_nan_threat_under_jit_is_a_miss_and_leaves_the_clip(default_character):
-    character, clip = default_character
-    clip = ax.cycle(clip, 3.0)
-    th = ax.aimed_threat(character, clip, "front", "head")
-    bad = eqx.tree_at(lambda t: t.position_m, th, jnp.asarray([jnp.nan, 1.0, 2.0], th.position_m.dtype))
-    r = jax.jit(lambda t: ax.respond(character, clip, t))(bad)
-    assert not bool(r.timeline.active)
-    np.testing.assert_array_equal(np.asarray(r.motion.rotations), np.asarray(clip.rotations))
-    assert np.all(np.isfinite(np.asarray(r.motion.root_positions)))
-
-
 def test_existing_outputs_are_kept_without_force(tmp_path):
     """A command whose outputs exist already stops before any work (one line, exit status 2,
     within seconds: no program is compiled), and the files are left as they were."""
@@ -106,7 +103,6 @@ def test_no_write_follows_a_link(tmp_path):
     """Every file anticipax writes goes through one writer: a temporary file made exclusively
     beside the target, then renamed over it. A link at the target is replaced, not written
     through, so the file it pointed to is untouched; the new file has the umask's permissions."""
-    import os
     import stat
 
     from anticipax._src.io.archive import write_bytes
@@ -314,3 +310,199 @@ def test_an_endless_look_ahead_still_sees_the_threat(default_character):
     assert bool(base.will_hit) and bool(endless.will_hit)
     assert 0.0 <= float(endless.contact_time_s) - float(base.contact_time_s) <= 0.1
     assert not bool(features(character, clip, wide, ax.RuleParams(lookahead_s=1e9)).will_hit)
+
+
+def _deflated_zeros(path, name, n_bytes, others=()):
+    """An ``.npz`` whose member ``name`` is a float64 array of ``n_bytes`` zeros, deflated (a
+    thousandfold: a "zip bomb"), written in chunks so that the test never holds it."""
+    with zipfile.ZipFile(path, "w", allowZip64=True) as zf:
+        for k, v in others:
+            zf.writestr(f"{k}.npy", _npy(np.asarray(v)))
+        info = zipfile.ZipInfo(f"{name}.npy")
+        info.compress_type = zipfile.ZIP_DEFLATED
+        header = io.BytesIO()
+        np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                      "shape": (n_bytes // 8,)})
+        with zf.open(info, "w", force_zip64=True) as f:
+            f.write(header.getvalue())
+            chunk = bytes(1 << 24)
+            for start in range(0, n_bytes, len(chunk)):
+                f.write(chunk[:min(len(chunk), n_bytes - start)])
+    return path
+
+
+def _npy(a) -> bytes:
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, a, allow_pickle=False)
+    return buf.getvalue()
+
+
+def test_an_archive_that_expands_or_holds_the_wrong_shapes_is_refused_before_it_costs(tmp_path, default_character):
+    """A member deflated a thousandfold (here 320 MiB in 0.3 MiB; the issue's was 4 GiB in
+    4.4 MB, which took 46 s and 4.4 GB) is refused from the archive's directory, before a byte of
+    it is inflated, by the API and in one line by ``view`` and ``plot`` within seconds. A Motion
+    whose arrays do not have a motion's shapes, and a skeleton whose parents do not come first, are
+    refused by the classes' own checks (a crafted archive is rebuilt without running constructors)."""
+    character, clip = default_character
+    meta = encode_tree(clip, "response")["__tree__"]
+    bomb = _deflated_zeros(tmp_path / "bomb.npz", "root_positions", MAX_EXPANSION_BYTES + 64 * 2 ** 20,
+                           [("__tree__", meta)])
+    assert bomb.stat().st_size < 2 ** 20
+    with pytest.raises(ax.ArchiveError, match=r"bomb.npz: its members expand 320 MiB beyond .*\(at most 256 MiB"):
+        load_tree(bomb, "response")
+    for command in ("view", "plot"):
+        t0 = time.perf_counter()
+        r = run(command, bomb, *(("--html", tmp_path / "v.html") if command == "view" else ()), cwd=tmp_path)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "expand 320 MiB" in r.stderr, r.stderr
+        assert time.perf_counter() - t0 < 10.0
+    arrays = encode_tree(clip, "clip")
+    for name, shape in (("rotations", (1000,)), ("root_positions", (3, 3)), ("rotations", (7, 15, 3))):
+        bad = dict(arrays, **{name: np.zeros(shape)})
+        write_npz(tmp_path / "shape.npz", bad)
+        with pytest.raises(ax.ArchiveError, match=r"shape.npz: its Motion is not one \(Motion: rotations must be "
+                                                  r"\(T, J, 4\)"):
+            load_tree(tmp_path / "shape.npz", "clip")
+    doc = json.loads(str(encode_tree(character, "character")["__tree__"]))
+    skeleton = doc["tree"]["fields"]["skeleton"]
+    skeleton["static"]["parents"] = [-1, 2] + list(skeleton["static"]["parents"][2:])
+    crafted = dict(encode_tree(character, "character"), __tree__=np.asarray(json.dumps(doc)))
+    write_npz(tmp_path / "parents.npz", crafted)
+    with pytest.raises(ax.ArchiveError, match=r"parents.npz: its Skeleton is not one .*joint 1 .* has parent 2"):
+        load_tree(tmp_path / "parents.npz", "character")
+
+
+def _tiny_dataset(folder, *, header=None, manifest=None, shard=None):
+    """A dataset folder the reader accepts, of two samples with one per-sample array ``x (3,)``,
+    with ``header``, ``manifest`` (a function of the lines) and ``shard`` (the arrays) changed."""
+    folder.mkdir()
+    h = {"format": "anticipax-dataset/1", "n": 2, "num_shards": 1, "shard_size": 2,
+         "arrays": {"x": {"shape": [3], "dtype": "float32"}, "index": {"shape": [], "dtype": "int32"}}}
+    h.update(header or {})
+    (folder / "dataset.json").write_text(json.dumps(h))
+    lines = [{"shard": 0, "file": "shard-00000.npz", "sha256": "0" * 64, "samples": [0, 2]},
+             {"index": 0, "shard": 0, "metrics": {"m": 1.0}}, {"index": 1, "shard": 0, "metrics": {"m": 2.0}}]
+    lines = (manifest or (lambda x: x))(lines)
+    (folder / "manifest.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    arrays = {"x": np.arange(6, dtype=np.float32).reshape(2, 3), "index": np.arange(2, dtype=np.int32)}
+    write_npz(folder / "shard-00000.npz", shard(arrays) if shard else arrays)
+    return folder
+
+
+def test_a_malformed_dataset_folder_is_named_line_and_field(tmp_path):
+    """Header fields that cannot describe a dataset, manifest lines that name no sample of it or
+    another shard, shards whose arrays are missing, of another shape or a zip bomb: each a
+    DatasetError or ArchiveError naming the file (and the line), never a KeyError, an IndexError
+    or a petabyte allocation; ``plot`` says it in one line."""
+    good = ax.load_dataset(_tiny_dataset(tmp_path / "good"))
+    np.testing.assert_array_equal(good.arrays("x"), np.arange(6).reshape(2, 3))
+    assert good.columns["metrics/m"].tolist() == [1.0, 2.0]
+    swap = lambda k, v: (lambda L: [L[0], {**L[1], k: v}, L[2]])
+    cases = [
+        (dict(header={"shard_size": -1}), r"dataset.json: n \(2\), shard_size \(-1\) and num_shards \(1\) do not"),
+        (dict(header={"num_shards": 5}), r"dataset.json: .*num_shards = ceil\(n / shard_size\)"),
+        (dict(header={"arrays": {"x": {"shape": [2 ** 40, 2 ** 20], "dtype": "float64"}}}),
+         r"dataset.json: arrays.x of shape .* is more than 1 GiB a sample"),
+        (dict(header={"arrays": {"x": {"shape": [3], "dtype": "object"}}}), r"arrays.x must be .*numeric dtype"),
+        (dict(header={"arrays": {"x": {"shape": ["3"], "dtype": "float32"}}}), r"arrays.x must be"),
+        (dict(manifest=swap("index", "x")), r"manifest.jsonl: line 2: index and shard must be whole numbers"),
+        (dict(manifest=swap("index", 7)), r"manifest.jsonl: line 2: .*index in 0..1; got index 7"),
+        (dict(manifest=swap("index", 1)), r"manifest.jsonl: a sample is listed twice"),
+        (dict(manifest=swap("metrics", {"other": 1.0})), r"manifest.jsonl: line 3: its columns differ"),
+        (dict(manifest=lambda L: [{**L[0], "samples": [0, 9]}] + L[1:]), r"shard 0's samples are \[0, 9\]"),
+    ]
+    for k, (kw, words) in enumerate(cases):
+        with pytest.raises(ax.DatasetError, match=words):
+            ax.load_dataset(_tiny_dataset(tmp_path / f"d{k}", **kw))
+    for k, (shard, words) in enumerate((
+            (lambda a: {"index": a["index"]}, r"shard-00000.npz: no array 'x', which the header lists"),
+            (lambda a: dict(a, x=np.zeros((2, 4), np.float32)), r"array 'x' has shape \(2, 4\); the header says \(2, 3\)"))):
+        d = ax.load_dataset(_tiny_dataset(tmp_path / f"s{k}", shard=shard))
+        with pytest.raises(ax.DatasetError, match=words):
+            d.arrays("x")
+    bombed = _tiny_dataset(tmp_path / "bombed")
+    _deflated_zeros(bombed / "shard-00000.npz", "x", 300 * 2 ** 20, [("index", np.arange(2, dtype=np.int32))])
+    with pytest.raises(ax.ArchiveError, match="shard-00000.npz: its members expand"):
+        ax.load_dataset(bombed).sample(0)
+    r = run("plot", tmp_path / "d0", "--out", tmp_path / "pics", cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "shard_size (-1)" in r.stderr, r.stderr
+
+
+def test_generate_into_a_folder_holding_something_else_stops_before_compiling(tmp_path):
+    """A folder whose dataset.json is not a header (nested 100,000 deep) is refused in one line
+    naming the file, before the program is traced (it was found after 15 s of tracing)."""
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "dataset.json").write_text("[" * 100_000 + "]" * 100_000)
+    t0 = time.perf_counter()
+    r = run("generate", "--n", 4, "--out", tmp_path / "d", cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "dataset.json: nested too deeply to be a dataset header" in r.stderr
+    assert time.perf_counter() - t0 < 10.0
+
+
+def test_rule_parameters_outside_their_physical_bounds_are_refused_where_they_are_written(tmp_path):
+    """A negative time or gain, a fraction past 1 or a NaN: refused by RuleParams (concrete values;
+    traced ones are the program's), by a parameter file and by a dataset's [params] table, each
+    naming the file and the field."""
+    for kw, words in ((dict(hold_s=-0.1), "hold_s: expected a finite number >= 0; got -0.1"),
+                      (dict(head_follow=1.5), r"head_follow: expected a finite number in \[0, 1\]; got 1.5"),
+                      (dict(lookahead_s=float("nan")), "lookahead_s: expected a finite number")):
+        with pytest.raises(ValueError, match=words):
+            ax.RuleParams(**kw)
+    assert float(jax.jit(lambda x: ax.RuleParams(hold_s=x).hold_s)(-1.0)) == -1.0
+    (tmp_path / "p.json").write_text('{"return_s": -1}')
+    with pytest.raises(ValueError, match=r"p.json params: RuleParams return_s: expected a finite number >= 0"):
+        ax.load_params(tmp_path / "p.json")
+    (tmp_path / "g.toml").write_text("[params]\nhead_follow = [0.5, 2.0]\n")
+    with pytest.raises(ValueError, match=r"g.toml \[params\] head_follow: .*<= 1"):
+        read_generate_config(tmp_path / "g.toml")
+
+
+def test_an_unusable_threat_under_jit_is_a_miss_with_every_output_finite(default_character):
+    """Under jit, where Threat cannot check its fields: a NaN position, an infinite velocity, a
+    NaN appearance, an appearance past the clip, a negative radius, a speed past MAX_SPEED_MPS, a
+    NaN mass. Each is a miss: the motion is the clip's, and every output but the threat given back
+    is finite (an infinite velocity gave 465 non-finite leaves). Concrete threats that fast are
+    refused."""
+    character, clip = default_character
+    clip = ax.cycle(clip, 3.0)
+    th = ax.aimed_threat(character, clip, "front", "head")
+    f = jax.jit(lambda t: ax.respond(character, clip, t))
+    dtype = th.position_m.dtype
+    cases = {"position nan": lambda t: t.position_m.at[0].set(jnp.nan),
+             "velocity inf": lambda t: t.velocity_mps.at[0].set(jnp.inf),
+             "appear nan": lambda t: jnp.asarray(jnp.nan, dtype), "appear past the clip": lambda t: jnp.asarray(9.0, dtype),
+             "radius < 0": lambda t: jnp.asarray(-0.1, dtype), "too fast": lambda t: t.velocity_mps * 2e4,
+             "mass nan": lambda t: jnp.asarray(jnp.nan, dtype)}
+    where = {"position nan": lambda t: t.position_m, "velocity inf": lambda t: t.velocity_mps, "appear nan": lambda t: t.appear_time_s,
+             "appear past the clip": lambda t: t.appear_time_s, "radius < 0": lambda t: t.radius_m,
+             "too fast": lambda t: t.velocity_mps, "mass nan": lambda t: t.mass_kg}
+    assert bool(f(th).timeline.active)
+    for name, value in cases.items():
+        r = f(eqx.tree_at(where[name], th, value(th)))
+        assert not bool(r.timeline.active) and not bool(r.anticipation.features.will_hit), name
+        np.testing.assert_array_equal(np.asarray(r.motion.rotations), np.asarray(clip.rotations), err_msg=name)
+        leaves = jax.tree_util.tree_flatten_with_path(eqx.tree_at(lambda x: x.threat, r, None))[0]
+        bad = [jax.tree_util.keystr(p) for p, x in leaves
+               if jnp.issubdtype(jnp.result_type(x), jnp.floating) and not np.all(np.isfinite(np.asarray(x)))]
+        assert not bad, (name, bad)
+    with pytest.raises(ValueError, match=f"faster than anticipax responds to \\({MAX_SPEED_MPS:.0f} m/s\\)"):
+        ax.Threat([0.0, 1.0, 5.0], [0.0, 0.0, -2e4], 0.1, 0.5, 0.3)
+
+
+def test_ctrl_c_during_generate_is_one_line_and_exit_130(tmp_path):
+    """Ctrl-C while a dataset is being made: exit status 130 and one line saying how to resume
+    (after the notice of the default configuration), no traceback, nothing but the dataset's files."""
+    env = dict(os.environ, ANTICIPAX_CACHE=str(_CACHE))
+    p = subprocess.Popen([sys.executable, "-m", "anticipax", "generate", "--n", "8", "--out", str(tmp_path / "d")],
+                         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = p.stderr.readline()  # the notice: the command is past its start-up and checks, at work
+    assert first.startswith("anticipax generate: no --config"), first
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    err = first + err
+    lines = err.strip().splitlines()
+    assert p.returncode == 130 and "Traceback" not in err, err
+    assert lines[-1] == "anticipax generate: interrupted (run the same command again to resume: finished shards are kept)"
+    assert all(line.startswith("anticipax generate: ") for line in lines), err
+    assert {x.name for x in (tmp_path / "d").iterdir()} <= {"dataset.json", "context.npz"}

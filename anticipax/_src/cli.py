@@ -16,6 +16,7 @@ import numpy as np
 
 from .data import load_default
 from .dataset import generate, load_dataset
+from .dataset.layout import read_header
 from .io.generate_config import DEFAULT_CONFIG_DOC, read_generate_config
 from .dynamics.physics import SimParams
 from .dynamics.transition import simulate
@@ -524,8 +525,6 @@ def cmd_respond(args) -> int:
 def cmd_generate(args) -> int:
     _output_dir(args.out, "--out")  # a dataset is a folder (an unfinished one is resumed)
     cfg = read_generate_config(args.config, seed=args.seed)
-    if args.config is None:
-        print(f"anticipax generate: no --config: using {DEFAULT_CONFIG_DOC}", file=sys.stderr)
     n = args.n if args.n is not None else cfg.n
     if n is None:
         raise ValueError(f"{args.config or 'the default configuration'}: no n: give --n or n = ... in the file")
@@ -534,6 +533,9 @@ def cmd_generate(args) -> int:
     if args.chunk_size is not None and (args.chunk_size < cfg.lanes or args.chunk_size % cfg.lanes):
         raise ValueError(f"--chunk-size must be a positive multiple of the lanes ({cfg.lanes}); got {args.chunk_size}")
     chunk_size = cfg.chunk_size if args.chunk_size is None else args.chunk_size
+    read_header(args.out)  # a folder that holds something else: one line, before the notice
+    if args.config is None:  # once the arguments are known to be good
+        print(f"anticipax generate: no --config: using {DEFAULT_CONFIG_DOC}", file=sys.stderr)
     character, motion = cfg.load_clip()
     report = generate(character, motion, cfg.sampler, n, args.out, shard_size=cfg.shard_size,
                       chunk_size=chunk_size, lanes=cfg.lanes, startle=cfg.startle,
@@ -714,6 +716,21 @@ def build_parser() -> argparse.ArgumentParser:
 QUICK_COMMANDS = ("demo", "respond", "rig", "info", "view", "plot")
 
 
+#: The failures whose message says what is wrong with an input; any other is a defect of anticipax.
+_INPUT_ERRORS = (OSError, ValueError, KeyError, ImportError)
+
+
+def _one_line(e: BaseException) -> str:
+    """An exception as one line: its message (a KeyError's without the quotes), newlines folded;
+    one that no input check raised is named as a defect to report, with how to see where."""
+    msg = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
+    msg = " ".join(part.strip() for part in msg.splitlines() if part.strip()) or type(e).__name__
+    if isinstance(e, _INPUT_ERRORS):
+        return msg
+    return (f"{type(e).__name__}: {msg} (an input anticipax does not check, or a defect: please report it; "
+            f"ANTICIPAX_DEBUG=1 shows where)")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command in QUICK_COMMANDS:
@@ -734,11 +751,10 @@ def main(argv: list[str] | None = None) -> int:
     except RecursionError:
         print(f"anticipax {args.command}: error: an input is nested too deeply to be read", file=sys.stderr)
         return 2
-    except (OSError, ValueError, KeyError, ImportError) as e:
+    except Exception as e:  # the error boundary: one line, exit status 2 (ANTICIPAX_DEBUG=1: the traceback)
         if os.environ.get("ANTICIPAX_DEBUG") == "1":
             raise
-        msg = str(e) if not isinstance(e, KeyError) else str(e.args[0])
-        print(f"anticipax {args.command}: error: {msg}", file=sys.stderr)
+        print(f"anticipax {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     finally:
         warnings.showwarning = shown

@@ -47,6 +47,15 @@ class Motion(eqx.Module):
     def __check_init__(self):
         if not (np.isfinite(self.frame_time_s) and self.frame_time_s > 0):
             raise ValueError(f"Motion: frame_time_s must be a positive number, got {self.frame_time_s!r}")
+        r, p = getattr(self.rotations, "shape", None), getattr(self.root_positions, "shape", None)
+        if r is None or p is None:  # a tree transformation's placeholder leaves
+            return
+        r, p = tuple(r), tuple(p)
+        t = tuple(getattr(self.translations, "shape", r[:-1] + (3,)))
+        if len(r) < 3 or r[-1] != 4 or p != r[:-2] + (3,) or t != r[:-1] + (3,):
+            raise ValueError(f"Motion: rotations must be (T, J, 4), root_positions (T, 3) and translations "
+                             f"(T, J, 3) over the same frames; got {r}, {p} and "
+                             f"{t if self.translations is not None else None}")
 
     @property
     def fps(self) -> float:

@@ -20,6 +20,10 @@ def _as_float(x):
     return jnp.asarray(x, jnp.result_type(float))
 
 
+#: The fields that are fractions, in ``[0, 1]``; every other field is a non-negative number.
+FRACTIONS = ("startle_arm_pull", "lean_pelvis_fraction", "recoil_max", "head_follow")
+
+
 class RuleParams(eqx.Module):
     """Every gain, limit and threshold of the rules: one pytree of scalar arrays (vmap, grad).
 
@@ -75,6 +79,19 @@ class RuleParams(eqx.Module):
     return_s: Float[Array, ""] = eqx.field(default=0.6, converter=_as_float)
     startle_min_gap_s: Float[Array, ""] = eqx.field(default=0.1, converter=_as_float)
     step_height_m: Float[Array, ""] = eqx.field(default=0.06, converter=_as_float)
+
+    def __check_init__(self):
+        """Concrete values within their physical bounds (:data:`FRACTIONS` in ``[0, 1]``, every
+        field finite and non-negative); traced ones (inside jit or grad) are the program's to keep."""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, jax.core.Tracer):
+                continue
+            v = np.asarray(v, np.float64)
+            hi = 1.0 if f.name in FRACTIONS else np.inf
+            if not (np.all(np.isfinite(v)) and np.all(v >= 0.0) and np.all(v <= hi)):
+                raise ValueError(f"RuleParams {f.name}: expected a finite number "
+                                 f"{'in [0, 1]' if hi == 1.0 else '>= 0'}; got {v.tolist()!r}")
 
     def arrays(self) -> "RuleParams":
         """The same parameters with every field an array. A field set to a Python number by

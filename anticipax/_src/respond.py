@@ -34,7 +34,7 @@ from .anticipation import Anticipation, anticipate
 from .balance import BalanceResult, balance, moving_fraction
 from .character import strip_metadata, upper_body_mask
 from .ik import apply_offsets
-from .io.archive import load_tree, save_tree
+from .io.archive import ArchiveError, load_tree, save_tree
 from .limits import blend_within_limits, enforce_limits, limit_excess, rotvec_offsets, with_clip_range
 from .maths import smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
@@ -43,7 +43,7 @@ from .metrics import Metrics, measure
 from .motion import Motion, Pose, halt, sample
 from .params import RuleParams
 from .support import Support, desired_com, plant_feet
-from .threat import Threat
+from .threat import Threat, inert_unless_usable, usable
 from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_offsets, foot_paths, hand_paths,
                        make_timeline, response_window_s, weights)
 from .rig import needs_roles
@@ -118,7 +118,13 @@ def load_response(path, *, with_context: bool = False):
     response = load_tree(path, kind="response")
     if not with_context:
         return response
-    return response, load_tree(path, "response", "character"), load_tree(path, "response", "clip")
+    character, clip = load_tree(path, "response", "character"), load_tree(path, "response", "clip")
+    if character is not None:
+        for what, m in (("response's motion", response.motion), ("clip", clip)):
+            if m is not None and m.num_joints != character.num_joints:
+                raise ArchiveError(path, f"its {what} has {m.num_joints} joints, its character "
+                                         f"{character.num_joints}")
+    return response, character, clip
 
 
 def window_frames(motion: Motion, params: RuleParams | None = None, window_s: float | None = None) -> int:
@@ -531,7 +537,10 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     frames, by repeating the last). The Response it returns holds the window's motion only
     (``W`` frames from ``window_start``); :func:`respond` puts it into the whole clip."""
     character = with_clip_range(character, motion.rotations)  # what the clip does is within limits
-    t_a = jnp.asarray(threat.appear_time_s, jnp.result_type(motion.rotations))
+    given = threat  # an unusable threat (traced, so unchecked) is a miss: the response is the clip, all finite
+    dtype = jnp.result_type(motion.rotations)
+    threat = inert_unless_usable(threat, usable(threat, jnp.asarray(n_frames - 1, dtype) * motion.frame_time_s))
+    t_a = jnp.asarray(threat.appear_time_s, dtype)
     halted = halt(character, motion, t_a, params.plant_lookahead_s)  # the character stops to respond; the joints play on
     a = anticipate(character, halted, threat, params)  # the threat's features and the key poses
     win = clip_window(character, motion, halted, n_frames, t_a, W)
@@ -543,7 +552,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     final, solved = finish(character, frames, solved, feet, w)
     m = measure_response(character, win, feet, final, solved, a, tl, w, params)
     window = Motion(final.root_position, final.rotations, motion.frame_time_s, final.translations, None)
-    return Response(window, threat, params, tl, a, feet.planted, feet.shift_m, win.start, win.times_s, w, m.com_m,
+    return Response(window, given, params, tl, a, feet.planted, feet.shift_m, win.start, win.times_s, w, m.com_m,
                     m.polygon, m.margin_m, m.planted, frames.hand_targets, solved, m.metrics, resume_delay_s(tl))
 
 

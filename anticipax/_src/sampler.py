@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from .io.config import ConfigError, Table
-from .params import RuleParams
+from .params import FRACTIONS, RuleParams
 from .threat import Threat, aim
 from .timeline import response_window_s
 
@@ -109,7 +109,7 @@ class Sampler:
         params = []
         for name in PARAM_NAMES:
             if p.has(name):
-                lo, hi = p.range(name, None)
+                lo, hi = p.range(name, None, minimum=0.0, maximum=1.0 if name in FRACTIONS else None)
                 if (lo, hi) != (float(getattr(defaults, name)),) * 2:
                     params.append((name, lo, hi))
         p.finish()

@@ -127,11 +127,38 @@ def _misfits(shape, widest) -> bool:
         return True
 
 
-def _finite(threat: Threat):
-    """Every field of one threat finite (traced)."""
+#: The fastest threat anticipax responds to, m/s (a rifle bullet flies at about 1 km/s).
+MAX_SPEED_MPS = 1e4
+
+
+def usable(threat: Threat, duration_s=None):
+    """Whether one threat (traced: inside jit, where :class:`Threat` cannot check its fields)
+    is one anticipax can respond to: every field finite, radius and mass positive, gravity in
+    ``[0, 1]``, moving (or falling) no faster than :data:`MAX_SPEED_MPS`, and, given the clip's
+    ``duration_s``, appearing within it."""
     leaves = (threat.position_m, threat.velocity_mps, threat.radius_m, threat.mass_kg, threat.appear_time_s,
               threat.gravity)
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    speed = jnp.linalg.norm(threat.velocity_mps, axis=-1)
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    ok &= (threat.radius_m > 0) & (threat.mass_kg > 0) & (threat.gravity >= 0) & (threat.gravity <= 1)
+    ok &= (speed <= MAX_SPEED_MPS) & ((speed > 0) | (threat.gravity > 0))
+    if duration_s is not None:
+        ok &= (threat.appear_time_s >= 0) & (threat.appear_time_s <= duration_s)
+    return ok
+
+
+def inert_unless_usable(threat: Threat, ok) -> Threat:
+    """``threat`` where ``ok``, else a harmless stand-in (a small ball 1 km away, flying away from
+    the origin, appearing at the clip's start), so that nothing computed from an unusable threat
+    is NaN or infinite; the stand-in never hits (a response to it is the clip)."""
+    dtype = threat.position_m.dtype
+    inert = (jnp.asarray([1e3, 1e3, 1e3], dtype), jnp.asarray([1.0, 0.0, 0.0], dtype), jnp.asarray(0.1, dtype),
+             jnp.asarray(0.5, dtype), jnp.asarray(0.0, dtype), jnp.asarray(0.0, dtype))
+    given = (threat.position_m, threat.velocity_mps, threat.radius_m, threat.mass_kg, threat.appear_time_s,
+             threat.gravity)
+    safe = [jnp.where(ok, g, jnp.broadcast_to(i, jnp.shape(g)).astype(jnp.result_type(g))) for g, i in zip(given, inert)]
+    return eqx.tree_at(lambda t: (t.position_m, t.velocity_mps, t.radius_m, t.mass_kg, t.appear_time_s, t.gravity),
+                       threat, tuple(safe))
 
 
 def _concrete(x) -> bool:
@@ -153,6 +180,10 @@ def _validate(t: Threat) -> None:
             raise ValueError(f"Threat {name} must be {expected}; got {np.asarray(val).tolist()!r}")
     if np.all(np.asarray(t.velocity_mps) == 0) and np.all(np.asarray(t.gravity) == 0):
         raise ValueError("Threat velocity must not be zero: a still object never arrives")
+    fastest = float(np.max(np.linalg.norm(np.asarray(t.velocity_mps, np.float64), axis=-1)))
+    if fastest > MAX_SPEED_MPS:
+        raise ValueError(f"Threat velocity: {fastest:.3g} m/s is faster than anticipax responds to "
+                         f"({MAX_SPEED_MPS:.0f} m/s)")
 
 
 def _kinematics(threat: Threat, t_s):
@@ -258,6 +289,8 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         the region it reaches, whether it will hit.
     """
     params = RuleParams() if params is None else params
+    ok = usable(threat)
+    threat = inert_unless_usable(threat, ok)  # so that an unusable threat gives finite features, and a miss
     dtype = jnp.result_type(motion.rotations)
     t0 = jnp.asarray(threat.appear_time_s, dtype)
     horizon = jnp.asarray(params.lookahead_s, dtype)
@@ -340,8 +373,8 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
         region=jnp.asarray(region_of, jnp.int32)[cap],
         threat_dir_world=v_dir,
         path_dir_world=safe_normalize(threat_velocity(threat, t_c)),
-        # a threat with a non-finite field (possible under jit, where Threat cannot check) is a miss
-        will_hit=(nearest <= params.miss_margin_m) & _finite(threat),
+        # a threat with a non-finite or absurd field (possible under jit, where Threat cannot check) is a miss
+        will_hit=(nearest <= params.miss_margin_m) & ok,
     )
 
 

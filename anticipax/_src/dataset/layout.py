@@ -15,7 +15,7 @@ import jax
 import jaxlib
 import numpy as np
 
-from ..io.archive import encode_tree, load_tree, npz_bytes, sha256_file, write_bytes
+from ..io.archive import encode_tree, load_tree, npz_bytes, open_npz, sha256_file, write_bytes
 from ..version import __version__
 
 
@@ -166,6 +166,27 @@ def is_finished(out_dir, k, verify=True) -> bool:
     return True
 
 
+def read_header(out_dir):
+    """The header a dataset folder holds already (a dict), or None where it has none; a header
+    that is not one is a :class:`DatasetError` (checked before a run compiles anything)."""
+    hpath = os.path.join(out_dir, HEADER)
+    if not os.path.exists(hpath):
+        return None
+    try:
+        with open(hpath) as f:
+            old = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DatasetError(f"{hpath}: not a dataset header ({e}); move the folder's files away or choose "
+                           f"another folder") from None
+    except RecursionError:
+        raise DatasetError(f"{hpath}: nested too deeply to be a dataset header; move the folder's files away "
+                           f"or choose another folder") from None
+    if not isinstance(old, dict):
+        raise DatasetError(f"{hpath}: not a dataset header (a JSON object); move the folder's files away or "
+                           f"choose another folder")
+    return old
+
+
 def prepare(out_dir, header, context, plan, repair, todo_range, fsync=False) -> tuple[list, set]:
     """Check the folder against this run: the same dataset (or none yet), corrupt shards stopped
     (or set aside with ``repair``), leftovers of a stopped run removed, foreign files reported;
@@ -175,13 +196,8 @@ def prepare(out_dir, header, context, plan, repair, todo_range, fsync=False) -> 
     removed only when stale."""
     notes = []
     hpath = os.path.join(out_dir, HEADER)
-    if os.path.exists(hpath):
-        try:
-            with open(hpath) as f:
-                old = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            raise DatasetError(f"{hpath}: not a dataset header ({e}); move the folder's files away or choose "
-                               f"another folder") from None
+    old = read_header(out_dir)
+    if old is not None:
         if old != json.loads(dump_json(header)):
             key = first_difference(old, json.loads(dump_json(header))) or "?"
             raise DatasetError(f"{out_dir} holds a different dataset ({HEADER} differs at {key!r}: "
@@ -281,7 +297,7 @@ def write_manifest(out_dir, plan, fsync) -> None:
         lines.append(json.dumps({"shard": k, "file": shard_name(k), "sha256": recorded_checksum(out_dir, k),
                                  "samples": [plan.samples(k).start, plan.samples(k).stop]}, sort_keys=True))
     for k in range(plan.num_shards):
-        with np.load(os.path.join(out_dir, shard_name(k)), allow_pickle=False) as z:
+        with open_npz(os.path.join(out_dir, shard_name(k)), os.path.join(out_dir, shard_name(k))) as z:
             keep = [n for n in z.files if n.split("/")[0] in ("index", "threat", "drawn", "metrics", "timeline",
                                                                "params", "solver")]
             lines += _manifest_rows({n: z[n] for n in keep}, k, ranged)

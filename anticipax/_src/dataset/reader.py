@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
+import zlib
 
 import numpy as np
 
-from ..io.archive import sha256_file
+from ..io.archive import open_npz, sha256_file
 from ..motion import Motion
 from ..respond import resumed_clip
 from .layout import CONTEXT, FORMAT, HEADER, MANIFEST, DatasetError, decode_context, shard_name
@@ -58,8 +60,8 @@ class Dataset:
         for k in np.unique(shard_of):
             sel = np.flatnonzero(shard_of == k)
             start = self._shards[int(k)]["samples"][0]
-            with np.load(os.path.join(self.path, shard_name(int(k))), allow_pickle=False) as z:
-                out[sel] = z[name][self.indices[sel] - start]
+            with self._shard(int(k)) as z:
+                out[sel] = self._member(z, int(k), name)[self.indices[sel] - start]
         return out
 
     def sample(self, i: int) -> dict:
@@ -68,9 +70,31 @@ class Dataset:
         if not 0 <= i < self.header["n"]:
             raise IndexError(f"{self.path}: sample {i} is outside 0..{self.header['n'] - 1}")
         k = i // self.header["shard_size"]
-        with np.load(os.path.join(self.path, shard_name(k)), allow_pickle=False) as z:
+        with self._shard(k) as z:
             j = i - k * self.header["shard_size"]
-            return {name: z[name][j] for name in z.files}
+            return {name: self._member(z, k, name)[j] for name in z.files}
+
+    def _shard(self, k: int):
+        path = os.path.join(self.path, shard_name(k))
+        return open_npz(path, path)
+
+    def _member(self, z, k: int, name: str) -> np.ndarray:
+        """Shard ``k``'s array ``name``, as the header describes it (one row per sample)."""
+        where = os.path.join(self.path, shard_name(k))
+        try:
+            a = z[name]
+        except KeyError:
+            raise DatasetError(f"{where}: no array {name!r}, which the header lists") from None
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, MemoryError) as e:
+            raise DatasetError(f"{where}: array {name!r} is damaged ({type(e).__name__}: {e})") from None
+        start, stop = self._shards[k]["samples"]  # checked against the header's layout on loading
+        spec = self.header["arrays"].get(name)
+        expected = (stop - start, *spec["shape"]) if isinstance(spec, dict) and isinstance(spec.get("shape"), list) \
+            else None
+        if expected is not None and a.shape != tuple(expected):
+            raise DatasetError(f"{where}: array {name!r} has shape {a.shape}; the header says {tuple(expected)} "
+                               f"(a sample per row)")
+        return a
 
     def motion(self, i: int):
         """Sample ``i``'s whole motion: the clip before the window, the response in it, and the
@@ -91,6 +115,42 @@ class Dataset:
                 if w is not None:  # datasets written before the window kept its translations: the clip's
                     x[a:a + W] = w
         return Motion(*arrays[:2], clip.frame_time_s, arrays[2], None)
+
+
+#: The most one sample's array may hold (a response of a minute at 120 fps on a 200-joint rig is 46 MB).
+_MAX_SAMPLE_BYTES = 2 ** 30
+
+
+def _check_spec(hpath, name, spec) -> None:
+    """A header's description of a per-sample array: a shape of whole numbers and a numeric dtype."""
+    ok = isinstance(spec, dict) and isinstance(spec.get("shape"), list) and \
+        all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in spec["shape"])
+    try:
+        dtype = np.dtype(spec["dtype"]) if ok and isinstance(spec.get("dtype"), str) else None
+    except TypeError:
+        dtype = None
+    if dtype is None or dtype.kind not in "biuf":
+        raise DatasetError(f"{hpath}: arrays.{name} must be {{\"shape\": [whole numbers], \"dtype\": a numeric "
+                           f"dtype}}; got {spec!r}")
+    if int(np.prod(spec["shape"], dtype=float)) * dtype.itemsize > _MAX_SAMPLE_BYTES:
+        raise DatasetError(f"{hpath}: arrays.{name} of shape {spec['shape']} is more than "
+                           f"{_MAX_SAMPLE_BYTES / 2 ** 30:.0f} GiB a sample")
+
+
+def _check_row(mpath, lineno, row, header, first) -> None:
+    """A sample line names a sample of the dataset (``index`` in ``0..n-1``, in the shard the
+    header lays it in) and has the columns of the first one."""
+    i, k = row.get("index"), row.get("shard")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (i, k)) or not 0 <= i < header["n"]:
+        raise DatasetError(f"{mpath}: line {lineno}: index and shard must be whole numbers, index in "
+                           f"0..{header['n'] - 1}; got index {i!r}, shard {k!r}")
+    if k != i // header["shard_size"]:
+        raise DatasetError(f"{mpath}: line {lineno}: sample {i} is in shard {i // header['shard_size']}, "
+                           f"not {k}")
+    if first is not None:
+        shape = {g: sorted(v) if isinstance(v, dict) else None for g, v in row.items()}
+        if shape != {g: sorted(v) if isinstance(v, dict) else None for g, v in first.items()}:
+            raise DatasetError(f"{mpath}: line {lineno}: its columns differ from the first sample line's")
 
 
 def _columns(rows) -> dict:
@@ -170,6 +230,12 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
         if not isinstance(header.get(key), kind) or isinstance(header.get(key), bool):
             raise DatasetError(f"{hpath}: {key} must be {'a whole number' if kind is int else 'an object'}; "
                                f"got {header.get(key)!r}")
+    if header["n"] < 1 or header["shard_size"] < 1 or header["num_shards"] != -(-header["n"] // header["shard_size"]):
+        raise DatasetError(f"{hpath}: n ({header['n']}), shard_size ({header['shard_size']}) and num_shards "
+                           f"({header['num_shards']}) do not describe a dataset (n and shard_size positive, "
+                           f"num_shards = ceil(n / shard_size))")
+    for name, spec in header["arrays"].items():
+        _check_spec(hpath, name, spec)
     mpath = os.path.join(path, MANIFEST)
     if not os.path.exists(mpath):
         done = sum(os.path.exists(os.path.join(path, f"shard-{k:05d}.sha256")) for k in range(header["num_shards"]))
@@ -192,6 +258,7 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
                     raise DatasetError(f"{mpath}: line {lineno}: shard must be a whole number; got {doc['shard']!r}")
                 shards[doc["shard"]] = doc
             else:
+                _check_row(mpath, lineno, doc, header, rows[0] if rows else None)
                 rows.append(doc)
     if len(rows) != header["n"] or len(shards) != header["num_shards"]:
         raise DatasetError(f"{mpath}: {len(rows)} samples and {len(shards)} shards listed; the header says "
@@ -200,6 +267,11 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
         if not (isinstance(k, int) and 0 <= k < header["num_shards"]) or doc.get("file") != shard_name(k):
             raise DatasetError(f"{mpath}: shard line {doc!r} does not name shard {k!r} as {FORMAT} lays it out "
                                f"(shard-NNNNN.npz in the dataset's folder)")
+        span = [k * header["shard_size"], min(header["n"], (k + 1) * header["shard_size"])]
+        if doc.get("samples") != span:
+            raise DatasetError(f"{mpath}: shard {k}'s samples are {doc.get('samples')!r}; the header lays out {span}")
+    if len({r["index"] for r in rows}) != len(rows):
+        raise DatasetError(f"{mpath}: a sample is listed twice")
     if verify:
         for k, doc in sorted(shards.items()):
             if sha256_file(os.path.join(path, shard_name(k))) != doc["sha256"]:

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from ..respond import window_frames
 from ..sampler import Sampler
 from .layout import (Plan, context_bytes, decode_context, header_doc, is_finished, parse_shards, prepare,
-                     write_manifest, write_shard)
+                     read_header, write_manifest, write_shard)
 from .program import DEFAULT_LANES, build_program, cast_floats, compute_shard
 from .ray_backend import run_ray
 from ..rig import needs_roles
@@ -135,6 +135,7 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
 
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
+    read_header(out_dir)  # a folder holding something else is refused before the program is traced
     context = context_bytes(character, clip)
     context_sha = hashlib.sha256(context).hexdigest()
     t0 = time.perf_counter()

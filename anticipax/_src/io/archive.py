@@ -225,11 +225,50 @@ def _decode(path, node, data):
         object.__setattr__(obj, k, _tuples(v))
     for k, v in node["fields"].items():
         object.__setattr__(obj, k, _decode(path, v, data))
+    check = getattr(cls, "__check_init__", None)
+    if check is not None:  # the class's own checks (shapes, parents before children ...)
+        try:
+            check(obj)
+        except ValueError as e:
+            raise ArchiveError(path, f"its {cls.__qualname__} is not one ({e})") from None
     return obj
 
 
 #: The largest member an archive may expand to (a crafted one could claim terabytes).
 MAX_MEMBER_BYTES = 4 * 2 ** 30
+#: How far an archive's members may expand beyond the bytes they take in the file, in all.
+#: anticipax stores members uncompressed; a deflated member that expands a thousandfold (a
+#: "zip bomb": 4 MB on disk, 4 GiB in memory) is refused before it is read.
+MAX_EXPANSION_BYTES = 256 * 2 ** 20
+
+
+def open_npz(source, path):
+    """``numpy.load`` of the archive ``source`` (a path or a file object; ``path`` names it in
+    errors), refused with an :class:`ArchiveError` where it is not a readable ``.npz``, a member
+    claims more than :data:`MAX_MEMBER_BYTES`, or its members expand more than
+    :data:`MAX_EXPANSION_BYTES` beyond their stored size. Members are read when asked for."""
+    try:
+        data = np.load(source, allow_pickle=False)
+    except FileNotFoundError:
+        raise ArchiveError(path, "no such file") from None
+    except IsADirectoryError:
+        raise ArchiveError(path, "a folder, not an archive") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ArchiveError(path, f"not a numpy archive ({e})") from None
+    if not hasattr(data, "zip"):  # np.load read a single .npy array
+        raise ArchiveError(path, "a single numpy array (.npy), not an archive of named arrays (.npz)")
+    infos = data.zip.infolist()
+    big = [i for i in infos if i.file_size > MAX_MEMBER_BYTES]
+    grown = sum(max(0, i.file_size - i.compress_size) for i in infos)
+    if big or grown > MAX_EXPANSION_BYTES:
+        data.close()
+        if big:
+            raise ArchiveError(path, f"member {big[0].filename!r} expands to {big[0].file_size / 2 ** 30:.1f} GiB, "
+                                     f"more than an archive of anticipax holds ({MAX_MEMBER_BYTES / 2 ** 30:.0f} GiB)")
+        raise ArchiveError(path, f"its members expand {grown / 2 ** 20:,.0f} MiB beyond their "
+                                 f"{sum(i.compress_size for i in infos) / 2 ** 20:,.1f} MiB in the file (at most "
+                                 f"{MAX_EXPANSION_BYTES / 2 ** 20:.0f} MiB; anticipax stores its archives uncompressed)")
+    return data
 
 
 class _Members:
@@ -263,19 +302,9 @@ def load_tree(path, kind: str, extra: str | None = None):
         source, path = path, "<archive bytes>"
     else:
         source = os.fspath(path)
-    try:
-        data = np.load(source, allow_pickle=False)
-    except FileNotFoundError:
-        raise ArchiveError(path, "no such file") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ArchiveError(path, f"not a numpy archive ({e})") from None
+    data = open_npz(source, path)
     try:
         with data:
-            members = {info.filename: info.file_size for info in data.zip.infolist()} if hasattr(data, "zip") else {}
-            big = [n for n, size in members.items() if size > MAX_MEMBER_BYTES]
-            if big:
-                raise ArchiveError(path, f"member {big[0]!r} expands to {members[big[0]] / 2 ** 30:.1f} GiB, more "
-                                         f"than an archive of responses holds ({MAX_MEMBER_BYTES / 2 ** 30:.0f} GiB)")
             if "__tree__" not in data:
                 raise ArchiveError(path, "not an anticipax archive (no __tree__ entry)")
             try:

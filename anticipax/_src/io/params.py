@@ -52,7 +52,10 @@ def params_from_dict(doc, where: str = "params"):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ValueError(f"{where} {key}: expected a finite number; got {v!r}")
         values[key] = float(v)
-    return RuleParams(**values)
+    try:
+        return RuleParams(**values)
+    except ValueError as e:  # a field outside its physical bounds
+        raise ValueError(f"{where}: {e}") from None
 
 
 def save_params(path, params, **tuning) -> None:

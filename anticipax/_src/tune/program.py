@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..motion import Motion
-from ..params import RuleParams
+from ..params import FRACTIONS, RuleParams
 from ..respond import respond
 from ..threat import Threat
 from ..xla import DIFFERENTIATED
@@ -36,9 +36,6 @@ DEFAULT_FREE = ("startle_neck_deg", "startle_trunk_deg", "startle_clavicle_deg",
 WINDOW_FIELDS = ("lookahead_s", "startle_latency_s", "hold_s", "return_s")
 
 
-_FRACTIONS = ("startle_arm_pull", "lean_pelvis_fraction", "recoil_max", "head_follow")
-
-
 def default_bounds(params0: RuleParams, window_margin_s: float = 0.25, free=DEFAULT_FREE) -> dict:
     """``{field: (lo, hi)}``: every field non-negative, times at least 10 ms, fractions in
     ``[0, 1]``; the free fields of the response window (:data:`WINDOW_FIELDS`) may grow by
@@ -47,7 +44,7 @@ def default_bounds(params0: RuleParams, window_margin_s: float = 0.25, free=DEFA
     out = {}
     for n in PARAM_NAMES:
         lo = 0.01 if n.endswith("_s") else 0.0
-        hi = 1.0 if n in _FRACTIONS else math.inf
+        hi = 1.0 if n in FRACTIONS else math.inf
         if n in free_window:
             hi = float(getattr(params0, n)) + window_margin_s / len(free_window)
         out[n] = (lo, hi)
