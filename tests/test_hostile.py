@@ -36,9 +36,22 @@ def test_damaged_archives_are_named(tmp_path):
         {"format": ARCHIVE, "kind": "response", "tree": {"class": "os:system", "fields": {}, "static": {}}})))
     np.savez(tmp_path / "key.npz", __tree__=np.array(json.dumps({"format": ARCHIVE, "kind": "response",
                                                                  "tree": {"array": "nothing"}})))
+    # a byte flipped inside a member (its CRC no longer matches), and a member whose header
+    # claims 2**50 float64s (an 8 PiB allocation) in 64 bytes
+    tree = np.array(json.dumps({"format": ARCHIVE, "kind": "response", "tree": {"array": "x"}}))
+    write_npz(tmp_path / "crc.npz", {"__tree__": tree, "x": np.arange(64.0)})
+    data = bytearray((tmp_path / "crc.npz").read_bytes())
+    data[data.index(np.arange(64.0).tobytes()) + 100] ^= 0xFF
+    (tmp_path / "crc.npz").write_bytes(bytes(data))
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (2 ** 50,)})
+    with zipfile.ZipFile(tmp_path / "huge.npz", "w") as zf:
+        zf.writestr("__tree__.npy", _npy(tree))
+        zf.writestr("x.npy", header.getvalue() + bytes(64))
     for name, words in (("empty", "not a numpy archive"), ("cut", "not a numpy archive"),
                         ("list", "not a JSON object"), ("class", "refusing to rebuild class"),
-                        ("key", "array 'nothing' is missing")):
+                        ("key", "array 'nothing' is missing"), ("crc", "damaged .*Bad CRC-32 for file 'x.npy'"),
+                        ("huge", "damaged .*MemoryError")):
         with pytest.raises(ValueError, match=words) as e:
             ax.load_response(tmp_path / f"{name}.npz")
         assert f"{name}.npz" in str(e.value)
@@ -67,11 +80,19 @@ def test_deeply_nested_json_is_one_line(tmp_path):
     deep = "[" * 100_000 + "]" * 100_000
     (tmp_path / "threat.json").write_text(deep)
     (tmp_path / "gen.json").write_text('{"threat": ' + deep + "}")
-    for args in (("respond", "--threat", tmp_path / "threat.json", "--out", tmp_path / "o"),
-                 ("generate", "--config", tmp_path / "gen.json", "--n", "4", "--out", tmp_path / "d")):
+    for args, words in ((("respond", "--threat", tmp_path / "threat.json", "--out", tmp_path / "o"),
+                         "nested too deeply"),
+                        (("respond", "--params", tmp_path / "threat.json", "--out", tmp_path / "o"),
+                         "threat.json: nested too deeply to be a parameter file"),
+                        (("generate", "--config", tmp_path / "gen.json", "--n", "4", "--out", tmp_path / "d"),
+                         "nested too deeply"),
+                        (("respond", "--appear", "1e7", "--out", tmp_path / "o"), "cycle: duration_s 1e+07 s")):
         r = run(*args, cwd=tmp_path)
-        assert r.returncode == 2 and "nested too deeply" in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
+    folder = _tiny_dataset(tmp_path / "data", manifest=lambda lines: lines[:2] + [deep])
+    with pytest.raises(ax.DatasetError, match="manifest.jsonl: line 3 is nested too deeply to be a manifest line"):
+        ax.load_dataset(folder)
 
 
 def test_a_string_is_not_a_boolean_and_durations_have_limits(default_character):
@@ -382,7 +403,7 @@ def _tiny_dataset(folder, *, header=None, manifest=None, shard=None):
     lines = [{"shard": 0, "file": "shard-00000.npz", "sha256": "0" * 64, "samples": [0, 2]},
              {"index": 0, "shard": 0, "metrics": {"m": 1.0}}, {"index": 1, "shard": 0, "metrics": {"m": 2.0}}]
     lines = (manifest or (lambda x: x))(lines)
-    (folder / "manifest.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    (folder / "manifest.jsonl").write_text("".join((x if isinstance(x, str) else json.dumps(x)) + "\n" for x in lines))
     arrays = {"x": np.arange(6, dtype=np.float32).reshape(2, 3), "index": np.arange(2, dtype=np.int32)}
     write_npz(folder / "shard-00000.npz", shard(arrays) if shard else arrays)
     return folder
@@ -415,7 +436,8 @@ def test_a_malformed_dataset_folder_is_named_line_and_field(tmp_path):
             ax.load_dataset(_tiny_dataset(tmp_path / f"d{k}", **kw))
     for k, (shard, words) in enumerate((
             (lambda a: {"index": a["index"]}, r"shard-00000.npz: no array 'x', which the header lists"),
-            (lambda a: dict(a, x=np.zeros((2, 4), np.float32)), r"array 'x' has shape \(2, 4\); the header says \(2, 3\)"))):
+            (lambda a: dict(a, x=np.zeros((2, 4), np.float32)),
+             r"array 'x' has shape \(2, 4\); the header says \(2, 3\)"))):
         d = ax.load_dataset(_tiny_dataset(tmp_path / f"s{k}", shard=shard))
         with pytest.raises(ax.DatasetError, match=words):
             d.arrays("x")
@@ -461,24 +483,23 @@ def test_an_unusable_threat_under_jit_is_a_miss_with_every_output_finite(default
     """Under jit, where Threat cannot check its fields: a NaN position, an infinite velocity, a
     NaN appearance, an appearance past the clip, a negative radius, a speed past MAX_SPEED_MPS, a
     NaN mass. Each is a miss: the motion is the clip's, and every output but the threat given back
-    is finite (an infinite velocity gave 465 non-finite leaves). Concrete threats that fast are
-    refused."""
+    is finite (an infinite velocity gave 465 non-finite leaves when the issue was filed, still 15
+    before the threat was replaced by an inert one). Concrete threats that fast are refused."""
     character, clip = default_character
     clip = ax.cycle(clip, 3.0)
     th = ax.aimed_threat(character, clip, "front", "head")
     f = jax.jit(lambda t: ax.respond(character, clip, t))
     dtype = th.position_m.dtype
-    cases = {"position nan": lambda t: t.position_m.at[0].set(jnp.nan),
-             "velocity inf": lambda t: t.velocity_mps.at[0].set(jnp.inf),
-             "appear nan": lambda t: jnp.asarray(jnp.nan, dtype), "appear past the clip": lambda t: jnp.asarray(9.0, dtype),
-             "radius < 0": lambda t: jnp.asarray(-0.1, dtype), "too fast": lambda t: t.velocity_mps * 2e4,
-             "mass nan": lambda t: jnp.asarray(jnp.nan, dtype)}
-    where = {"position nan": lambda t: t.position_m, "velocity inf": lambda t: t.velocity_mps, "appear nan": lambda t: t.appear_time_s,
-             "appear past the clip": lambda t: t.appear_time_s, "radius < 0": lambda t: t.radius_m,
-             "too fast": lambda t: t.velocity_mps, "mass nan": lambda t: t.mass_kg}
+    cases = (("position nan", lambda t: t.position_m, lambda t: t.position_m.at[0].set(jnp.nan)),
+             ("velocity inf", lambda t: t.velocity_mps, lambda t: t.velocity_mps.at[0].set(jnp.inf)),
+             ("appear nan", lambda t: t.appear_time_s, lambda t: jnp.asarray(jnp.nan, dtype)),
+             ("appear past the clip", lambda t: t.appear_time_s, lambda t: jnp.asarray(9.0, dtype)),
+             ("radius < 0", lambda t: t.radius_m, lambda t: jnp.asarray(-0.1, dtype)),
+             ("too fast", lambda t: t.velocity_mps, lambda t: t.velocity_mps * 2e4),
+             ("mass nan", lambda t: t.mass_kg, lambda t: jnp.asarray(jnp.nan, dtype)))
     assert bool(f(th).timeline.active)
-    for name, value in cases.items():
-        r = f(eqx.tree_at(where[name], th, value(th)))
+    for name, field, value in cases:
+        r = f(eqx.tree_at(field, th, value(th)))
         assert not bool(r.timeline.active) and not bool(r.anticipation.features.will_hit), name
         np.testing.assert_array_equal(np.asarray(r.motion.rotations), np.asarray(clip.rotations), err_msg=name)
         leaves = jax.tree_util.tree_flatten_with_path(eqx.tree_at(lambda x: x.threat, r, None))[0]
