@@ -514,7 +514,9 @@ def test_ctrl_c_during_generate_is_one_line_and_exit_130(tmp_path):
     """Ctrl-C while a dataset is being made: exit status 130 and one line saying how to resume
     (after the notice of the default configuration), no traceback, nothing but the dataset's files."""
     env = dict(os.environ, ANTICIPAX_CACHE=str(_CACHE))
-    p = subprocess.Popen([sys.executable, "-m", "anticipax", "generate", "--n", "8", "--out", str(tmp_path / "d")],
+    # 100,000 responses: the run is still at work a second after its notice, whether it compiles or
+    # finds its program in the cache (then 8 responses took 1 s and ended before the signal)
+    p = subprocess.Popen([sys.executable, "-m", "anticipax", "generate", "--n", "100000", "--out", str(tmp_path / "d")],
                          cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = p.stderr.readline()  # the notice: the command is past its start-up and checks, at work
     assert first.startswith("anticipax generate: no --config"), first
@@ -526,4 +528,5 @@ def test_ctrl_c_during_generate_is_one_line_and_exit_130(tmp_path):
     assert p.returncode == 130 and "Traceback" not in err, err
     assert lines[-1] == "anticipax generate: interrupted (run the same command again to resume: finished shards are kept)"
     assert all(line.startswith("anticipax generate: ") for line in lines), err
-    assert {x.name for x in (tmp_path / "d").iterdir()} <= {"dataset.json", "context.npz"}
+    left = {x.name for x in (tmp_path / "d").iterdir()}
+    assert {n for n in left if not re.fullmatch(r"shard-\d{5}\.(npz|sha256)", n)} <= {"dataset.json", "context.npz"}, left
