@@ -139,7 +139,7 @@ def _check_spec(hpath, name, spec) -> None:
 
 def _check_row(mpath, lineno, row, header, first) -> None:
     """A sample line names a sample of the dataset (``index`` in ``0..n-1``, in the shard the
-    header lays it in) and has the columns of the first one."""
+    header lays it in) and has the columns ``first`` (:func:`_row_columns` of the first line)."""
     i, k = row.get("index"), row.get("shard")
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in (i, k)) or not 0 <= i < header["n"]:
         raise DatasetError(f"{mpath}: line {lineno}: index and shard must be whole numbers, index in "
@@ -147,10 +147,13 @@ def _check_row(mpath, lineno, row, header, first) -> None:
     if k != i // header["shard_size"]:
         raise DatasetError(f"{mpath}: line {lineno}: sample {i} is in shard {i // header['shard_size']}, "
                            f"not {k}")
-    if first is not None:
-        shape = {g: sorted(v) if isinstance(v, dict) else None for g, v in row.items()}
-        if shape != {g: sorted(v) if isinstance(v, dict) else None for g, v in first.items()}:
-            raise DatasetError(f"{mpath}: line {lineno}: its columns differ from the first sample line's")
+    if first is not None and _row_columns(row) != first:
+        raise DatasetError(f"{mpath}: line {lineno}: its columns differ from the first sample line's")
+
+
+def _row_columns(row) -> dict:
+    """A sample line's groups and the columns in each (what every line of a manifest shares)."""
+    return {g: sorted(v) if isinstance(v, dict) else None for g, v in row.items()}
 
 
 def _columns(rows) -> dict:
@@ -241,7 +244,7 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
         done = sum(os.path.exists(os.path.join(path, f"shard-{k:05d}.sha256")) for k in range(header["num_shards"]))
         raise DatasetError(f"{path}: not finished ({done} of {header['num_shards']} shards, no {MANIFEST}); run the "
                            f"same generate command again to finish it")
-    shards, rows = {}, []
+    shards, rows, first = {}, [], None
     with open(mpath) as f:
         for lineno, line in enumerate(f, 1):
             try:
@@ -258,7 +261,8 @@ def load_dataset(path, where=None, *, verify: bool = False) -> Dataset:
                     raise DatasetError(f"{mpath}: line {lineno}: shard must be a whole number; got {doc['shard']!r}")
                 shards[doc["shard"]] = doc
             else:
-                _check_row(mpath, lineno, doc, header, rows[0] if rows else None)
+                _check_row(mpath, lineno, doc, header, first)
+                first = _row_columns(doc) if first is None else first
                 rows.append(doc)
     if len(rows) != header["n"] or len(shards) != header["num_shards"]:
         raise DatasetError(f"{mpath}: {len(rows)} samples and {len(shards)} shards listed; the header says "
