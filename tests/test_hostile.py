@@ -512,21 +512,27 @@ def test_an_unusable_threat_under_jit_is_a_miss_with_every_output_finite(default
 
 def test_ctrl_c_during_generate_is_one_line_and_exit_130(tmp_path):
     """Ctrl-C while a dataset is being made: exit status 130 and one line saying how to resume
-    (after the notice of the default configuration), no traceback, nothing but the dataset's files."""
+    (after the notice of the default configuration), no traceback, nothing but the dataset's files.
+    Where the interrupt is lost (inside a compile) or waits (a computation under way), the CLI's
+    watch stops the command 5 s after it."""
     env = dict(os.environ, ANTICIPAX_CACHE=str(_CACHE))
     # 100,000 responses: the run is still at work a second after its notice, whether it compiles or
-    # finds its program in the cache (then 8 responses took 1 s and ended before the signal)
-    p = subprocess.Popen([sys.executable, "-m", "anticipax", "generate", "--n", "100000", "--out", str(tmp_path / "d")],
+    # finds its program in the cache (then 8 responses took 1 s and ended before the signal). The
+    # signal is handled when the computation of the chunk under way returns: chunks of 64 (seconds)
+    p = subprocess.Popen([sys.executable, "-m", "anticipax", "generate", "--n", "100000", "--chunk-size", "64",
+                          "--out", str(tmp_path / "d")],
                          cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = p.stderr.readline()  # the notice: the command is past its start-up and checks, at work
     assert first.startswith("anticipax generate: no --config"), first
     time.sleep(1.0)
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
+    _, err = p.communicate(timeout=60)  # a lost interrupt still stops the command within 5 s
     err = first + err
     lines = err.strip().splitlines()
     assert p.returncode == 130 and "Traceback" not in err, err
     assert lines[-1] == "anticipax generate: interrupted (run the same command again to resume: finished shards are kept)"
     assert all(line.startswith("anticipax generate: ") for line in lines), err
     left = {x.name for x in (tmp_path / "d").iterdir()}
-    assert {n for n in left if not re.fullmatch(r"shard-\d{5}\.(npz|sha256)", n)} <= {"dataset.json", "context.npz"}, left
+    # whole files only, and a stopped write's temporary file (a resumed run removes it)
+    assert {n for n in left if not re.fullmatch(r"shard-\d{5}\.(npz|sha256)|\..*\.tmp", n)} <= \
+        {"dataset.json", "context.npz"}, left

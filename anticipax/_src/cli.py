@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -731,6 +733,31 @@ def _one_line(e: BaseException) -> str:
             f"ANTICIPAX_DEBUG=1 shows where)")
 
 
+#: How long after Ctrl-C the command may take to stop on its own before it is stopped (seconds).
+_INTERRUPT_GRACE_S = 5.0
+
+
+def _on_ctrl_c(message: str, handled: threading.Event):
+    """Ctrl-C raises KeyboardInterrupt as usual, and also starts a watch: where the interrupt is
+    lost (raised inside a compile, whose callers swallow it) or cannot be raised (the main thread
+    waits in a computation), the command prints ``message`` and exits with status 130 after
+    :data:`_INTERRUPT_GRACE_S`. Every file is written to a temporary name and renamed, so what was
+    written is whole; a stopped run's temporary files are removed when it is resumed. Returns the
+    handler it replaced (None outside the main thread, where no handler can be set)."""
+    def stop_later():
+        if not handled.wait(_INTERRUPT_GRACE_S):
+            print(message, file=sys.stderr, flush=True)
+            os._exit(130)
+
+    def on_interrupt(signum, frame):
+        threading.Thread(target=stop_later, daemon=True).start()
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGINT, on_interrupt)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command in QUICK_COMMANDS:
@@ -742,11 +769,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"anticipax {args.command}: warning: {message}", file=sys.stderr if file is None else file)
 
     shown, warnings.showwarning = warnings.showwarning, one_line
+    interrupted = f"anticipax {args.command}: interrupted" + (
+        " (run the same command again to resume: finished shards are kept)" if args.command == "generate" else "")
+    handled = threading.Event()
+    previous = _on_ctrl_c(interrupted, handled)
     try:
         return args.func(args)
     except KeyboardInterrupt:
-        print(f"anticipax {args.command}: interrupted" + (" (run the same command again to resume: finished shards "
-              "are kept)" if args.command == "generate" else ""), file=sys.stderr)
+        handled.set()
+        print(interrupted, file=sys.stderr)
         return 130
     except RecursionError:
         print(f"anticipax {args.command}: error: an input is nested too deeply to be read", file=sys.stderr)
@@ -758,6 +789,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         warnings.showwarning = shown
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover
