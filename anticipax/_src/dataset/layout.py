@@ -297,7 +297,7 @@ def write_manifest(out_dir, plan, fsync) -> None:
         lines.append(json.dumps({"shard": k, "file": shard_name(k), "sha256": recorded_checksum(out_dir, k),
                                  "samples": [plan.samples(k).start, plan.samples(k).stop]}, sort_keys=True))
     for k in range(plan.num_shards):
-        with open_npz(os.path.join(out_dir, shard_name(k)), os.path.join(out_dir, shard_name(k))) as z:
+        with open_npz(os.path.join(out_dir, shard_name(k))) as z:
             keep = [n for n in z.files if n.split("/")[0] in ("index", "threat", "drawn", "metrics", "timeline",
                                                                "params", "solver")]
             lines += _manifest_rows({n: z[n] for n in keep}, k, ranged)

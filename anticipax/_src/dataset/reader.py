@@ -75,8 +75,7 @@ class Dataset:
             return {name: self._member(z, k, name)[j] for name in z.files}
 
     def _shard(self, k: int):
-        path = os.path.join(self.path, shard_name(k))
-        return open_npz(path, path)
+        return open_npz(os.path.join(self.path, shard_name(k)))
 
     def _member(self, z, k: int, name: str) -> np.ndarray:
         """Shard ``k``'s array ``name``, as the header describes it (one row per sample)."""
@@ -87,13 +86,11 @@ class Dataset:
             raise DatasetError(f"{where}: no array {name!r}, which the header lists") from None
         except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, MemoryError) as e:
             raise DatasetError(f"{where}: array {name!r} is damaged ({type(e).__name__}: {e})") from None
-        start, stop = self._shards[k]["samples"]  # checked against the header's layout on loading
+        start, stop = self._shards[k]["samples"]  # layout and specs were checked on loading
         spec = self.header["arrays"].get(name)
-        expected = (stop - start, *spec["shape"]) if isinstance(spec, dict) and isinstance(spec.get("shape"), list) \
-            else None
-        if expected is not None and a.shape != tuple(expected):
-            raise DatasetError(f"{where}: array {name!r} has shape {a.shape}; the header says {tuple(expected)} "
-                               f"(a sample per row)")
+        if spec is not None and a.shape != (stop - start, *spec["shape"]):
+            raise DatasetError(f"{where}: array {name!r} has shape {a.shape}; the header says "
+                               f"{(stop - start, *spec['shape'])} (a sample per row)")
         return a
 
     def motion(self, i: int):

@@ -242,11 +242,12 @@ MAX_MEMBER_BYTES = 4 * 2 ** 30
 MAX_EXPANSION_BYTES = 256 * 2 ** 20
 
 
-def open_npz(source, path):
-    """``numpy.load`` of the archive ``source`` (a path or a file object; ``path`` names it in
-    errors), refused with an :class:`ArchiveError` where it is not a readable ``.npz``, a member
+def open_npz(source, path=None):
+    """``numpy.load`` of the archive ``source`` (a path or a file object; ``path``, by default
+    ``source``, names it in errors), refused with an :class:`ArchiveError` where it is not a readable ``.npz``, a member
     claims more than :data:`MAX_MEMBER_BYTES`, or its members expand more than
     :data:`MAX_EXPANSION_BYTES` beyond their stored size. Members are read when asked for."""
+    path = source if path is None else path
     try:
         data = np.load(source, allow_pickle=False)
     except FileNotFoundError:
