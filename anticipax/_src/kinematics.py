@@ -17,11 +17,6 @@ from jaxtyping import Array, Bool, Float
 from . import quaternion as quat
 from .rig import needs_roles
 
-#: Trees at most this many levels deep have their forward kinematics written out level by level
-#: (the fastest, for every humanoid; its compile time grows faster than the depth); deeper ones
-#: loop over their levels.
-UNROLL_LEVELS = 16
-
 __all__ = [
     "fk",
     "fk_transforms",
@@ -61,10 +56,9 @@ def _as_pose_arrays(poses):
 def fk_transforms(character, poses) -> tuple[Float[Array, "... J 4"], Float[Array, "... J 3"]]:
     """World rotations (wxyz) and positions (m) of every joint: ``((..., J, 4), (..., J, 3))``.
 
-    Level by level: each step composes one level's joints, all at once, with their parents'
-    world transforms. A tree up to :data:`UNROLL_LEVELS` deep (every humanoid) is written out
-    level by level, which XLA fuses with what surrounds it; a deeper one is a ``fori_loop`` over
-    its levels, whose program is the same size for any depth.
+    Level by level: each step of a ``fori_loop`` composes one level's joints, all at once, with
+    their parents' world transforms, so the program is the same size for any depth (written out
+    level by level, a humanoid's forward kinematics made a tenth of the tuning program's lines).
 
     Arguments:
         character: the character.
@@ -85,24 +79,9 @@ def fk_transforms(character, poses) -> tuple[Float[Array, "... J 4"], Float[Arra
     else:
         t_loc = jnp.asarray(trans, dtype)
     t_loc = jnp.concatenate([root.astype(dtype)[..., None, :], t_loc[..., 1:, :]], axis=-2)
-    lv = skel.levels
-    if lv.num_levels <= UNROLL_LEVELS:
-        return _fk_unrolled(lv, rot.astype(dtype), t_loc)
-    return _fk_loop(lv, rot.astype(dtype), t_loc)
-
-
-def _fk_unrolled(lv, q_loc, t_loc):
-    """The level walk written out: breadth-first slices, each level's parents gathered from the
-    one above (fast; its program grows with the depth)."""
-    q_loc, t_loc = q_loc[..., lv.order, :], t_loc[..., lv.order, :]
-    qs, ps = [q_loc[..., :1, :]], [t_loc[..., :1, :]]
-    for k in range(lv.num_levels):
-        s, e = lv.starts[k + 1], lv.starts[k + 2]
-        slot = lv.parent_slot[k]
-        q_par, p_par = qs[-1][..., slot, :], ps[-1][..., slot, :]
-        qs.append(quat.multiply(q_par, q_loc[..., s:e, :]))
-        ps.append(p_par + quat.rotate(q_par, t_loc[..., s:e, :]))
-    return jnp.concatenate(qs, axis=-2)[..., lv.inverse, :], jnp.concatenate(ps, axis=-2)[..., lv.inverse, :]
+    if skel.levels.num_levels == 0:  # a root alone: its world transform is its local one
+        return rot.astype(dtype), t_loc
+    return _fk_loop(skel.levels, rot.astype(dtype), t_loc)
 
 
 def _fk_loop(lv, q_loc, t_loc):

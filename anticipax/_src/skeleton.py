@@ -115,8 +115,7 @@ class Levels:
 
     ``joints (L, w)`` and ``parents (L, w)``: row ``k`` lists the joints at depth ``k + 1`` and
     their parents, padded to the widest level with ``J`` (a spare slot); ``L`` is the depth of
-    the deepest joint (the root alone is depth 0). ``depth (J,)`` each joint's depth. ``order``,
-    ``starts``, ``parent_slot``, ``inverse``: the same levels as slices of a breadth-first order.
+    the deepest joint (the root alone is depth 0). ``depth (J,)`` each joint's depth.
     """
 
     def __init__(self, parents: tuple[int, ...]):
@@ -132,16 +131,6 @@ class Levels:
         for k, r in enumerate(rows):
             self.joints[k, :len(r)] = r
             self.parents[k, :len(r)] = np.asarray(parents)[r]
-        # breadth-first order: level d is order[starts[d]:starts[d + 1]]; parent_slot[k] indexes
-        # the parents of level k + 1 inside level k; inverse maps back to topological order
-        self.order = np.argsort(depth, kind="stable")
-        self.inverse = np.argsort(self.order)
-        self.starts = np.searchsorted(depth[self.order], np.arange(len(rows) + 2))
-        self.parent_slot = []
-        for k in range(len(rows)):
-            prev = self.order[self.starts[k]:self.starts[k + 1]]
-            where = {int(j): i for i, j in enumerate(prev)}
-            self.parent_slot.append(np.array([where[parents[j]] for j in rows[k]], int))
 
     @property
     def num_levels(self) -> int:
