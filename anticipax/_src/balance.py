@@ -223,38 +223,47 @@ def _build(character, prob: _Problem, xz):
     rig = character.rig
     q0 = prob.q0
     chest = rig.spine[-1]
-    turn = quat.identity((), q0.dtype)
-    for _ in range(_HEIGHT_PASSES):  # the height moves the spine, which turns the pelvis
-        x, head_target = _pelvis_position(character, prob, xz, turn)
+
+    def height_pass(_, carry):  # the height moves the spine, which turns the pelvis
+        x, head_target = _pelvis_position(character, prob, xz, carry[0])
         head = _head_chain(character, prob, x, head_target)
-        turn = head.delta_root
+        return head.delta_root, head.delta_mid, x, head_target
+
+    # a loop, so that the passes are one copy of the program (the residual is differentiated)
+    ident = quat.identity((), q0.dtype)
+    zero = jnp.zeros(3, q0.dtype)
+    turn, mid, x, head_target = jax.lax.fori_loop(0, _HEIGHT_PASSES, height_pass, (ident, ident, zero, zero))
     offsets = quat.identity((character.num_joints,), q0.dtype)
-    offsets = compose_world(offsets, character, q0, (rig.pelvis, chest), jnp.stack([head.delta_root, head.delta_mid]))
+    offsets = compose_world(offsets, character, q0, (rig.pelvis, chest), jnp.stack([turn, mid]))
     rot1 = apply_offsets(prob.pose.rotations, offsets)
     root = prob.pose.root_position + (x - prob.p0[rig.pelvis])  # the root carries the pelvis
     q1, p1 = fk_transforms(character, Pose(root, rot1, prob.pose.translations))
     offsets = quat.identity((character.num_joints,), q0.dtype)
     th, sh, ft = (tuple(c[k] for c in rig.leg_chains) for k in range(3))
-    poles = quat.rotate(jnp.broadcast_to(head.delta_root, (2, 4)), prob.knee_poles)
-    # a knee near straight bends over its toes
-    # and does not swivel half a turn between frames where its pole points away from the knee
-    leg = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6], fade_half_turn=True))(
-        take_rows(p1, th), take_rows(p1, sh), take_rows(p1, ft), prob.feet_pos, poles, bend_axes(character, q1, sh),
-        prob.knee_forward)
-    offsets = compose_world(offsets, character, q1, sh, leg.delta_mid)
-    offsets = compose_world(offsets, character, q1, th, leg.delta_root)
-    parent = tuple(character.skeleton.parents[f] for f in ft)  # the shins or joints below them
-    new_shin = quat.multiply(leg.delta_root, quat.multiply(leg.delta_mid, take_rows(q1, parent)))
-    if prob.arms:  # each hand toward its world target by the smallest change of the arm
+    # a knee near straight bends over its toes (its bend pole), and does not swivel half a turn
+    # between frames where its pole points away from the knee (fade_half_turn)
+    roots, mids, ends, targets = list(th), list(sh), list(ft), prob.feet_pos
+    poles = quat.rotate(jnp.broadcast_to(turn, (2, 4)), prob.knee_poles)
+    bend_poles, legs = prob.knee_forward, [True, True]
+    if prob.arms:  # each hand toward its world target by the smallest change of the arm (no swivel)
         ua, fa, hd = (tuple(c[k] for c in rig.arm_chains) for k in range(3))
-        targets = take_rows(p1, hd) + prob.hand_weights[:, None] * (prob.hand_targets - take_rows(p1, hd))
+        hands = take_rows(p1, hd)
         # the elbow's own direction, and down a little: a straight arm still has a bend plane
         down = jnp.zeros(3, q1.dtype).at[1].set(-0.05 * jnp.asarray(character.body.stature_m, q1.dtype))
-        poles = _perp(take_rows(p1, fa), take_rows(p1, ua), take_rows(p1, hd)) + down[None]
-        arm = jax.vmap(lambda *a: two_bone_ik(*a, swivel=False))(take_rows(p1, ua), take_rows(p1, fa), take_rows(p1, hd), targets, poles,
-                                                                 bend_axes(character, q1, fa))
-        offsets = compose_world(offsets, character, q1, fa, arm.delta_mid)
-        offsets = compose_world(offsets, character, q1, ua, arm.delta_root)
+        arm_poles = _perp(take_rows(p1, fa), take_rows(p1, ua), hands) + down[None]
+        roots, mids, ends = roots + list(ua), mids + list(fa), ends + list(hd)
+        targets = jnp.concatenate([targets, hands + prob.hand_weights[:, None] * (prob.hand_targets - hands)])
+        poles, bend_poles = jnp.concatenate([poles, arm_poles]), jnp.concatenate([bend_poles, arm_poles])
+        legs += [False, False]
+    # the legs and the arms in one batched solve (one copy of the program, which is differentiated)
+    legs = jnp.asarray(legs)
+    limb = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6], swivel=a[7], fade_half_turn=a[7]))(
+        take_rows(p1, roots), take_rows(p1, mids), take_rows(p1, ends), targets, poles, bend_axes(character, q1, mids),
+        bend_poles, legs)
+    offsets = compose_world(offsets, character, q1, mids, limb.delta_mid)
+    offsets = compose_world(offsets, character, q1, roots, limb.delta_root)
+    parent = tuple(character.skeleton.parents[f] for f in ft)  # the shins or joints below them
+    new_shin = quat.multiply(limb.delta_root[:2], quat.multiply(limb.delta_mid[:2], take_rows(q1, parent)))
     rot2 = apply_offsets(rot1, offsets)
     # the feet's local rotations that give them their planted world rotations
     rot2 = put_rows(rot2, ft, quat.normalize(quat.multiply(quat.conjugate(new_shin), prob.feet_rot)))

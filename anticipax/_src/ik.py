@@ -103,7 +103,8 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     straight does not flip its bend. With ``fade_half_turn`` the swivel ``psi`` toward the pole
     is taken as ``psi (1 + cos psi) / 2``: whole near zero, none at a half turn, where a middle
     joint pointing away from its pole could swivel either way (a jump of a half turn between
-    neighbouring frames), continuous in between.
+    neighbouring frames), continuous in between. ``swivel`` and ``fade_half_turn`` may also be
+    boolean arrays (per limb of a batch: limbs of both kinds in one call).
     """
     u = mid - root
     f = end - mid
@@ -144,14 +145,16 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     axis = safe_normalize(to_t)
     e_perp = (mid_aimed - root) - axis * jnp.sum((mid_aimed - root) * axis, -1, keepdims=True)
     p_perp = pole - axis * jnp.sum(pole * axis, -1, keepdims=True)
-    if swivel:
+    if swivel is not False:
         ok = (jnp.sum(e_perp * e_perp, -1) > 1e-12) & (jnp.sum(p_perp * p_perp, -1) > 1e-12)
         # arctan2's gradient at (0, 0) is NaN: feed it a safe pair where the swivel is undefined
         sin_p = jnp.where(ok, jnp.sum(axis * jnp.cross(e_perp, p_perp), -1), 0.0)
         cos_p = jnp.where(ok, jnp.sum(e_perp * p_perp, -1), 1.0)
         psi = jnp.where(ok, jnp.arctan2(sin_p, cos_p), 0.0)
-        if fade_half_turn:
-            psi = psi * 0.5 * (1.0 + jnp.cos(psi))
+        if fade_half_turn is not False:
+            psi = jnp.where(fade_half_turn, psi * 0.5 * (1.0 + jnp.cos(psi)), psi)
+        if swivel is not True:
+            psi = jnp.where(swivel, psi, 0.0)
         delta_root = quat.multiply(quat.from_axis_angle(axis, psi), aim)
     else:
         delta_root = aim
