@@ -57,26 +57,28 @@ def _chest_point(character, p, axes):
 
 
 def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weights, rotations=None, swivels=12):
-    """Two-bone IK of two limbs at once, ``chains = ((root, mid, end), (root, mid, end))`` (left,
-    right; static) toward ``targets (2, 3)`` with ``poles (2, 3)``, composed into ``offsets`` with
-    ``weights (2,)``. Returns ``(offsets, results)`` (a batched :class:`~anticipax.ik.TwoBoneResult`).
+    """Two-bone IK of ``n`` limbs at once (one batched solve), ``chains = ((root, mid, end), ...)``
+    (static; distinct joints) toward ``targets (n, 3)`` with ``poles (n, 3)``, composed into
+    ``offsets`` with ``weights (n,)``. Returns ``(offsets, results)`` (a batched
+    :class:`~anticipax.ik.TwoBoneResult`).
 
     With the pose's local ``rotations`` given, each elbow (knee) swivels about the root-target
     axis to the first of ``swivels`` poles, in order of distance from its pole, that keeps the
     root and middle joints inside their limits (or, failing that, the least violating one).
     """
     r, m, e = (tuple(int(c[k]) for c in chains) for k in range(3))
+    n = len(chains)
     P = lambda x, index: take_rows(x, index)
     hinge = bend_axes(character, q_world, m)
     ik = jax.vmap(two_bone_ik)
     if rotations is not None and swivels > 1:
-        axis = safe_normalize(targets - P(p_world, r))  # (2, 3)
+        axis = safe_normalize(targets - P(p_world, r))  # (n, 3)
         steps = [0.0] + [sg * k for k in range(1, swivels // 2 + 1) for sg in (1.0, -1.0)][: swivels - 1]
         ang = jnp.asarray(steps, q_world.dtype) * (jnp.pi / (swivels // 2))  # (K,)
         K = ang.shape[0]
-        spin = quat.from_axis_angle(jnp.broadcast_to(axis[:, None], (2, K, 3)), jnp.broadcast_to(ang, (2, K)))
-        cand_poles = quat.rotate(spin, jnp.broadcast_to(poles[:, None], (2, K, 3)))  # (2, K, 3)
-        tile = lambda x: jnp.broadcast_to(x[:, None], (2, K, *x.shape[1:]))
+        spin = quat.from_axis_angle(jnp.broadcast_to(axis[:, None], (n, K, 3)), jnp.broadcast_to(ang, (n, K)))
+        cand_poles = quat.rotate(spin, jnp.broadcast_to(poles[:, None], (n, K, 3)))  # (n, K, 3)
+        tile = lambda x: jnp.broadcast_to(x[:, None], (n, K, *x.shape[1:]))
         cands = jax.vmap(ik)(tile(P(p_world, r)), tile(P(p_world, m)), tile(P(p_world, e)), tile(targets), cand_poles,
                              tile(hinge))
         q_par_m = parents_world(character, q_world, m)
@@ -86,13 +88,13 @@ def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weig
         q_m = quat.multiply(quat.multiply(o_m, tile(P(offsets, m))), tile(P(rotations, m)))
         q_r = quat.multiply(quat.multiply(o_r, tile(P(offsets, r))), tile(P(rotations, r)))
         viol = (jax.vmap(lambda q: limit_violation(character, r, q), in_axes=1, out_axes=1)(q_r)
-                + jax.vmap(lambda q: limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (2, K)
+                + jax.vmap(lambda q: limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (n, K)
         # order of preference: the given pole first, then swivelling away from it
-        k = jnp.argmax(viol <= 1e-9 + jnp.min(viol, axis=1, keepdims=True), axis=1)  # (2,)
-        res = jax.tree_util.tree_map(lambda x: x[jnp.arange(2), k], cands)
+        k = jnp.argmax(viol <= 1e-9 + jnp.min(viol, axis=1, keepdims=True), axis=1)  # (n,)
+        res = jax.tree_util.tree_map(lambda x: x[jnp.arange(n), k], cands)
     else:
         res = ik(P(p_world, r), P(p_world, m), P(p_world, e), targets, poles, hinge)
-    ident = quat.identity((2,), q_world.dtype)
+    ident = quat.identity((n,), q_world.dtype)
     d_mid = quat.slerp(ident, res.delta_mid, weights)
     d_root = quat.slerp(ident, res.delta_root, weights)
     # the middle joints first (their offsets do not depend on the roots' change: world_to_offset
@@ -205,17 +207,21 @@ def turn(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     return compose_world(offsets, character, q, (rig.neck, *rig.spine), deltas)
 
 
-def _pull_arms(character, q, p, axes, offsets, fraction, weights=(1.0, 1.0)):
-    """Bring both hands ``fraction`` of the way to the chest by IK (elbows out and down)."""
-    rig = character.rig
+def _arm_pull(character, q, p, axes, fraction):
+    """``(targets, poles)`` ``(2, 3)`` of the arms' IK that brings both hands ``fraction`` of the
+    way to the chest (elbows out and down)."""
     chest = _chest_point(character, p, axes)
     up = jnp.asarray(_UP, q.dtype)
-    hands = take_rows(p, rig.hands)
+    hands = take_rows(p, character.rig.hands)
     targets = hands + fraction * (chest[None] - hands)
     side = jnp.asarray([-1.0, 1.0], q.dtype)[:, None]
-    poles = -up[None] + 0.6 * side * axes[2][None] - 0.3 * axes[0][None]
-    offsets, _ = _limbs_ik(character, q, p, offsets, rig.arm_chains, targets, poles,
-                           jnp.broadcast_to(jnp.asarray(weights, q.dtype), (2,)))
+    return targets, -up[None] + 0.6 * side * axes[2][None] - 0.3 * axes[0][None]
+
+
+def _pull_arms(character, q, p, axes, offsets, fraction):
+    """Bring both hands ``fraction`` of the way to the chest by IK (:func:`_arm_pull`)."""
+    targets, poles = _arm_pull(character, q, p, axes, fraction)
+    offsets, _ = _limbs_ik(character, q, p, offsets, character.rig.arm_chains, targets, poles, jnp.ones(2, q.dtype))
     return offsets
 
 
@@ -248,14 +254,17 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     neck = quat.from_axis_angle(axes[2], -deg(params.recoil_neck_deg) * amount)
     offsets = compose_world(offsets, character, q, (rig.neck,), neck[None])
     offsets = _elevate_clavicles(character, q, p, offsets, deg(params.recoil_clavicle_deg) * amount)
-    offsets = _pull_arms(character, q, p, axes, offsets, amount)
+    arm_targets, arm_poles = _arm_pull(character, q, p, axes, amount)
     soles = foot_contact_points(character, pose)  # (2, P, 3)
     height = jnp.min(soles[..., 1], axis=-1)
     height = height - jnp.min(height)  # above the lower foot (clips stand on floors of their own)
     free = smoothstep((height - params.free_foot_height_m) / 0.05)
     feet = take_rows(p, rig.feet)
     targets = feet + 0.5 * amount * (take_rows(p, rig.thighs) - feet)
-    offsets, _ = _limbs_ik(character, q, p, offsets, rig.leg_chains, targets, jnp.stack([axes[0], axes[0]]), free)
+    # the arms and the legs in one batched IK (distinct joints, the same pose's frames)
+    offsets, _ = _limbs_ik(character, q, p, offsets, (*rig.arm_chains, *rig.leg_chains),
+                           jnp.concatenate([arm_targets, targets]), jnp.concatenate([arm_poles, jnp.stack([axes[0], axes[0]])]),
+                           jnp.concatenate([jnp.ones(2, q.dtype), free]))
     return offsets
 
 
