@@ -245,6 +245,10 @@ def test_bad_arguments_are_named(default_character):
         B.balance(character, pose, sup, jnp.zeros(2), solver="newton")
     with pytest.raises(ValueError, match="max_steps must be a positive integer; got 0"):
         B.balance(character, pose, sup, jnp.zeros(2), max_steps=0)
+    with pytest.raises(ValueError, match="derivative must be one of jvp, vjp; got 'reverse'"):
+        B.balance(character, pose, sup, jnp.zeros(2), derivative="reverse")
+    with pytest.raises(ValueError, match="derivative must be one of jvp, vjp; got 'reverse'"):
+        ax.respond(character, motion, ax.aimed_threat(character, motion, "front", "head"), derivative="reverse")
     with pytest.raises(ValueError, match=r"desired_com must be \(x, z\): 2 numbers"):
         B.balance(character, pose, sup, jnp.zeros(3))
 

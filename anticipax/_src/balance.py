@@ -40,7 +40,7 @@ from .limits import max_limit_excess
 from .kinematics import com, fk_transforms, foot_contact_points, ground
 from .maths import put_rows, safe_normalize, smoothstep, softmin, take_rows
 from .motion import Pose
-from .solver import solve
+from .solver import DERIVATIVES, solve
 from .support import Support, ground_pose
 from .rig import needs_roles
 
@@ -297,7 +297,7 @@ def _bfgs_solve(character, prob, x0, tol, max_steps):
 def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0,
             hand_targets=None, hand_weights=None, initial_xz=None, *, solver: str = DEFAULT_SOLVER,
             max_steps: int = 24, com_tol_m: float = 1e-4, foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3,
-            hand_tol_m: float = 1e-3, stand: bool = True) -> BalanceResult:
+            hand_tol_m: float = 1e-3, stand: bool = True, derivative: str = "jvp") -> BalanceResult:
     """Move the pelvis so the projected COM reaches ``desired_com (2,)`` ``(x, z)`` with both feet
     planted on ``support`` and the head on its target, keeping every other joint's local rotation
     (see the module docstring). The head target is ``head_target (3,)`` if given (held in the
@@ -312,8 +312,10 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     the pelvis of that pose, and is one of :data:`SOLVERS`; ``max_steps`` bounds
     it (under ``vmap`` every element runs until the last one stops). The tolerances decide
     ``converged``. Gradients with respect to every array input (the pose, the support, the targets,
-    hence the rule parameters and the threat) come by implicit differentiation at the solution.
-    One pose: batch with ``jax.vmap``.
+    hence the rule parameters and the threat) come by implicit differentiation at the solution,
+    its rule a JVP (``derivative="jvp"``: forward and reverse mode) or a VJP (``"vjp"``: reverse
+    mode only, a smaller program; the Gauss-Newton and secant searches). One pose: batch with
+    ``jax.vmap``.
 
     Arguments:
         character: the character.
@@ -332,6 +334,7 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         head_tol_m: the tolerance on the head, metres.
         hand_tol_m: the tolerance on the hands, metres.
         stand: stand the pose on the support first (:func:`ground_pose`).
+        derivative: ``"jvp"`` or ``"vjp"``, how the implicit derivative is defined.
 
     Returns:
         A :class:`BalanceResult`: the balanced pose, whether it converged, the steps, the COM and
@@ -341,6 +344,8 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         raise ValueError(f"balance: solver must be one of {', '.join(SOLVERS)}; got {solver!r}")
     if int(max_steps) < 1:
         raise ValueError(f"balance: max_steps must be a positive integer; got {max_steps!r}")
+    if derivative not in DERIVATIVES:
+        raise ValueError(f"balance: derivative must be one of {', '.join(DERIVATIVES)}; got {derivative!r}")
     rig, skel = character.rig, character.skeleton
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
@@ -380,7 +385,8 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         # Broyden's secant steps start from the moving mass fraction (about d COM / d pelvis)
         J0 = moving_fraction(character).astype(dtype) * jnp.eye(2, dtype=dtype) if solver == "broyden" else None
         x, k, (out, head_target) = solve(prob, x0, fn=_residuals, context=character, aux0=(prob.pose, prob.head_base),
-                                         tol=0.5 * com_tol_m, max_steps=int(max_steps), jacobian0=J0)
+                                         tol=0.5 * com_tol_m, max_steps=int(max_steps), jacobian0=J0,
+                                         derivative=derivative)
         k = k.astype(jnp.int32)
         ok = jnp.all(jnp.isfinite(x))
     else:

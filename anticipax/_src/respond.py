@@ -42,6 +42,7 @@ from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_d
 from .metrics import Metrics, measure
 from .motion import Motion, Pose, halt, sample
 from .params import RuleParams
+from .solver import DERIVATIVES
 from .support import Support, desired_com, plant_feet
 from .threat import Threat, inert_unless_usable, usable
 from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_offsets, foot_paths, hand_paths,
@@ -456,12 +457,12 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
 
 
 def balance_frames(character, frames: Frames, feet: FeetPlan, params: RuleParams, *, solver: str,
-                   max_steps: int, com_tol_m: float = 1e-4) -> BalanceResult:
+                   max_steps: int, com_tol_m: float = 1e-4, derivative: str = "jvp") -> BalanceResult:
     """Every frame re-balanced (:func:`~anticipax.balance`, ``vmap`` over the frames): the feet on
     their paths, the hands on theirs, the COM on its target."""
     solve = lambda p, s, d, h, hw, x: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
                                               hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps,
-                                              com_tol_m=com_tol_m)
+                                              com_tol_m=com_tol_m, derivative=derivative)
     return jax.vmap(solve)(frames.pose, feet.frames, frames.com_targets, frames.hand_targets, frames.hand_weights,
                            frames.initial_xz)
 
@@ -532,7 +533,7 @@ def measure_response(character, win: ClipWindow, feet: FeetPlan, final: Pose, so
 
 
 def respond_window(character, motion: Motion, n_frames, threat: Threat, params: RuleParams, *, startle: bool, W: int,
-                   solver: str, max_steps: int, com_tol_m: float = 1e-4) -> Response:
+                   solver: str, max_steps: int, com_tol_m: float = 1e-4, derivative: str = "jvp") -> Response:
     """The response program, stage by stage (``motion`` may be padded past its ``n_frames`` real
     frames, by repeating the last). The Response it returns holds the window's motion only
     (``W`` frames from ``window_start``); :func:`respond` puts it into the whole clip."""
@@ -548,7 +549,8 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     w = weights(tl, win.times_s)
     feet = plan_feet(character, motion, halted, win, tl, w, params)
     frames = blend_frames(character, a, tl, w, feet, params)
-    solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps, com_tol_m=com_tol_m)
+    solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps, com_tol_m=com_tol_m,
+                            derivative=derivative)
     final, solved = finish(character, frames, solved, feet, w)
     m = measure_response(character, win, feet, final, solved, a, tl, w, params)
     window = Motion(final.root_position, final.rotations, motion.frame_time_s, final.translations, None)
@@ -562,13 +564,16 @@ _respond_program = eqx.filter_jit(respond_window)
 @needs_roles
 def respond(character, motion: Motion, threat: Threat, params: RuleParams | None = None, *, startle: bool = True,
             window_s: float | None = None, solver: str = RESPONSE_SOLVER, max_steps: int = 12,
-            com_tol_m: float = 1e-4) -> Response:
+            com_tol_m: float = 1e-4, derivative: str = "jvp") -> Response:
     """The response of ``character`` playing ``motion`` to ``threat`` (see the module docstring
     and :mod:`anticipax.timeline` for the phases).
 
     ``startle``: include the startle pose (if there is time). ``window_s``: the response window
-    (static; see :func:`window_frames`), needed when ``params`` are traced. ``solver`` and
-    ``max_steps`` go to the per-frame balance. One threat: batch with ``jax.vmap``.
+    (static; see :func:`window_frames`), needed when ``params`` are traced. ``solver``,
+    ``max_steps`` and ``derivative`` go to the per-frame balance (``derivative="vjp"``: its
+    implicit derivative for reverse mode only, ``grad`` and ``vjp``, in a smaller program, as the
+    tuning program uses; the default ``"jvp"`` serves forward mode too). One threat: batch with
+    ``jax.vmap``.
 
     Compiled on its own: the character, the clip (padded to :func:`bucket_frames`), the threat and
     the parameters are arguments, so another clip of the same rig, frame rate and length bucket, or
@@ -589,6 +594,8 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
         solver: the per-frame balance search: ``"broyden"``, ``"gauss-newton"`` or ``"bfgs"``.
         max_steps: the most steps of each frame's balance search.
         com_tol_m: the balance search's tolerance on the projected COM, metres (static).
+        derivative: ``"jvp"`` (forward and reverse mode) or ``"vjp"`` (reverse mode only, a
+            smaller program): the per-frame balance's implicit derivative.
 
     Returns:
         A :class:`Response`: ``motion`` (the whole clip with the response in it), the timeline, the
@@ -597,8 +604,11 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     W = window_frames(motion, params, window_s)
     if solver not in ("gauss-newton", "broyden", "bfgs"):
         raise ValueError(f"respond: solver must be gauss-newton, broyden or bfgs; got {solver!r}")
+    if derivative not in DERIVATIVES:
+        raise ValueError(f"respond: derivative must be one of {', '.join(DERIVATIVES)}; got {derivative!r}")
     params = RuleParams() if params is None else params.arrays()
     args = (strip_metadata(character), pad_clip(motion), jnp.asarray(motion.num_frames, jnp.int32), threat, params)
-    static = dict(startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps), com_tol_m=float(com_tol_m))
+    static = dict(startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps), com_tol_m=float(com_tol_m),
+                  derivative=derivative)
     response = programs.run("respond", respond_window, args, static, _respond_program)
     return _assemble(motion, response)

@@ -65,7 +65,8 @@ def batch_terms(theta, base, scale, character, clip, threats, examples, objectiv
     params = params_from_vector(base + scale * theta)
 
     def one(threat, example):
-        r = respond(character, clip, threat, params, startle=startle, window_s=window_s)
+        # reverse mode only (batch_loss): the balance's smaller implicit derivative
+        r = respond(character, clip, threat, params, startle=startle, window_s=window_s, derivative="vjp")
         return objective.terms(character, clip, r, example)
 
     return jax.vmap(one)(threats, examples)
