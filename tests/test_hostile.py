@@ -510,6 +510,29 @@ def test_an_unusable_threat_under_jit_is_a_miss_with_every_output_finite(default
         ax.Threat([0.0, 1.0, 5.0], [0.0, 0.0, -2e4], 0.1, 0.5, 0.3)
 
 
+def test_ctrl_c_inside_a_garbage_collection_is_one_line_and_exit_130():
+    """Ctrl-C that lands while Python runs a garbage collector's callback (jax has one) raises
+    KeyboardInterrupt where it is lost: Python would print "Exception ignored in ..." and a
+    traceback, and the command would go on until the watch stops it. The command's handler stops it
+    at once with its one line (measured: in CI the generate test above caught this case)."""
+    script = (
+        "import gc, os, signal, sys, threading, time\n"
+        "from anticipax._src import cli\n"
+        "cli._on_ctrl_c('anticipax test: interrupted', threading.Event())\n"
+        "def callback(phase, info):\n"
+        "    if phase == 'start':\n"
+        "        os.kill(os.getpid(), signal.SIGINT)\n"
+        "        for _ in range(10**6): pass  # the handler runs here, inside the callback\n"
+        "gc.callbacks.append(callback)\n"
+        "gc.collect()\n"
+        "time.sleep(30)\n"
+        "print('not stopped', file=sys.stderr)\n")
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 130 and p.stderr == "anticipax test: interrupted\n", (p.returncode, p.stderr)
+    assert time.perf_counter() - t0 < 20  # at once, not after the 30 s sleep (the start-up is a few s)
+
+
 def test_ctrl_c_during_generate_is_one_line_and_exit_130(tmp_path):
     """Ctrl-C while a dataset is being made: exit status 130 and one line saying how to resume
     (after the notice of the default configuration), no traceback, nothing but the dataset's files.

@@ -738,24 +738,39 @@ _INTERRUPT_GRACE_S = 5.0
 
 
 def _on_ctrl_c(message: str, handled: threading.Event):
-    """Ctrl-C raises KeyboardInterrupt as usual, and also starts a watch: where the interrupt is
-    lost (raised inside a compile, whose callers swallow it) or cannot be raised (the main thread
-    waits in a computation), the command prints ``message`` and exits with status 130 after
-    :data:`_INTERRUPT_GRACE_S`. Every file is written to a temporary name and renamed, so what was
-    written is whole; a stopped run's temporary files are removed when it is resumed. Returns the
-    handler it replaced (None outside the main thread, where no handler can be set)."""
+    """Ctrl-C raises KeyboardInterrupt as usual, and also starts a watch: where the interrupt
+    cannot be raised (the main thread waits in a computation) or is swallowed (raised inside a
+    compile, whose callers catch it), the command prints ``message`` and exits with status 130
+    after :data:`_INTERRUPT_GRACE_S`. Where it is lost outright (raised inside a garbage
+    collector's callback, which Python reports as "Exception ignored in ..." with a traceback),
+    the command stops at once with the same line and nothing else. Every file is written to a
+    temporary name and renamed, so what was written is whole; a stopped run's temporary files are
+    removed when it is resumed. Returns what to restore: the handler and the unraisable hook it
+    replaced (None outside the main thread, where no handler can be set)."""
+    def stop():
+        print(message, file=sys.stderr, flush=True)
+        os._exit(130)
+
     def stop_later():
         if not handled.wait(_INTERRUPT_GRACE_S):
-            print(message, file=sys.stderr, flush=True)
-            os._exit(130)
+            stop()
 
     def on_interrupt(signum, frame):
         threading.Thread(target=stop_later, daemon=True).start()
         raise KeyboardInterrupt
 
+    hook = sys.unraisablehook
+
+    def on_unraisable(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            stop()
+        hook(unraisable)
+
     if threading.current_thread() is not threading.main_thread():
         return None
-    return signal.signal(signal.SIGINT, on_interrupt)
+    previous = signal.signal(signal.SIGINT, on_interrupt)
+    sys.unraisablehook = on_unraisable
+    return previous, hook
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -790,7 +805,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         warnings.showwarning = shown
         if previous is not None:
-            signal.signal(signal.SIGINT, previous)
+            signal.signal(signal.SIGINT, previous[0])
+            sys.unraisablehook = previous[1]
 
 
 if __name__ == "__main__":  # pragma: no cover
