@@ -93,7 +93,8 @@ def _programs(names):
                           (character, pad_clip(clip), jnp.asarray(clip.num_frames, jnp.int32),
                            jnp.arange(64, dtype=jnp.int32)))
     if "gradient" in names:
-        from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss
+        from anticipax._src.tune import PARAM_NAMES, as_program_input
+        from anticipax._src.tune.program import loss_and_grad
 
         import numpy as np
 
@@ -106,8 +107,7 @@ def _programs(names):
         tile = lambda x: jnp.broadcast_to(x, (TUNE_N, *x.shape))
         examples = ax.Motion(tile(clip_in.root_positions), tile(clip_in.rotations), clip.frame_time_s)
         window_s = ax.response_window_s() + 0.25
-        fn = getattr(batch_loss, "__wrapped__", batch_loss)
-        out["gradient"] = (lambda th_, b, s, c, m, t, e, o: fn(th_, b, s, c, m, t, e, o, window_s),
+        out["gradient"] = (lambda th_, b, s, c, m, t, e, o: loss_and_grad(th_, b, s, c, m, t, e, o, window_s),
                            (jnp.zeros(len(PARAM_NAMES), dtype), base, scale, character, clip_in,
                             as_program_input(threats), examples, ax.Objective.protect()))
     if "step" in names:

@@ -34,7 +34,8 @@ def main() -> None:
     import anticipax as ax
     from anticipax._src.io.clips import load_clip
     from anticipax._src.sampler import Sampler, draw
-    from anticipax._src.tune import PARAM_NAMES, as_program_input, batch_loss
+    from anticipax._src.tune import PARAM_NAMES, as_program_input
+    from anticipax._src.tune.program import batch_loss_program
     from common import header, table, time_compiled
 
     print(header("tuning gradient: reverse mode against central differences"))
@@ -53,7 +54,7 @@ def main() -> None:
         tile = lambda x: jnp.broadcast_to(x, (n, *x.shape))
         examples = ax.Motion(tile(clip_in.root_positions), tile(clip_in.rotations), clip.frame_time_s)
         theta = jnp.zeros(P, dtype)
-        grad_fn = batch_loss  # value, gradient and terms: one program
+        grad_fn = batch_loss_program  # value, gradient and terms: one program
         c_grad, t_grad = time_compiled(grad_fn, theta, base, scale, character, clip_in, threats, examples, objective,
                                        window_s, repeats=5, min_time=0.5)
 

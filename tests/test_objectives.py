@@ -9,6 +9,9 @@ whole module runs one compiled tuning program (compiling it is most of the modul
 """
 
 import json
+import os
+import subprocess
+import sys
 import types
 
 import equinox as eqx
@@ -356,6 +359,48 @@ def test_the_command_line_tunes_and_writes_its_files(setup, cli):
     got = np.asarray(r.motion.rotations)
     np.testing.assert_allclose(got, np.asarray(same.motion.rotations), atol=1e-6)
     assert np.abs(got - np.asarray(default.motion.rotations)).max() > 1e-2
+
+
+_KEPT_TUNE = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import anticipax as ax
+traced, hits = [], []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, fun_name=None, **kw: traced.append(fun_name)
+    if event == "/jax/core/compile/jaxpr_trace_duration" and duration > 0.2 else None)
+jax.monitoring.register_event_listener(
+    lambda event, **kw: hits.append(event) if event == "/jax/compilation_cache/cache_hits" else None)
+ax.keep_traced_programs(sys.argv[1])
+character, clip, train, _, holdout, _ = ax.read_tune_config(sys.argv[2]).load()
+r = ax.tune(character, clip, train, ax.Objective.protect(), holdout=holdout, steps=1, progress=False)
+print(json.dumps({"traced": traced, "hits": len(hits), "loss": [float(x) for x in r.history["loss"]],
+                  "holdout": [float(x) for x in r.history["holdout_loss"]]}))
+"""
+
+
+def test_a_new_process_tunes_with_the_kept_program_without_tracing_or_compiling(setup, tmp_path):
+    """The tuning program is an exported program in every process (``programs.run(always=True)``):
+    kept in a folder, a new process runs it without tracing it (half a minute) and finds its
+    compilation in the persistent cache (the session's, where this process compiled it for the
+    tests above), and its losses are this process's to the bit."""
+    s = setup
+    folder = tmp_path / "programs"
+    ax.keep_traced_programs(folder)
+    try:
+        here = ax.tune(s.character, s.clip, s.train, Objective.protect(), holdout=s.holdout, steps=1, progress=False)
+    finally:
+        ax.keep_traced_programs(None)
+    assert len(list(folder.glob("tune-*.jaxexport"))) == 1, list(folder.iterdir())
+    p = subprocess.run([sys.executable, "-c", _KEPT_TUNE, str(folder), str(s.cfg_path)], capture_output=True,
+                       text=True, env=dict(os.environ, JAX_ENABLE_X64="1"), timeout=600)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout.splitlines()[-1])
+    assert not [n for n in got["traced"] if n and "loss_and_grad" in n], got["traced"]
+    assert got["hits"] >= 1, got
+    np.testing.assert_array_equal(got["loss"], here.history["loss"])
+    np.testing.assert_array_equal(got["holdout"], here.history["holdout_loss"])
 
 
 # ---------------------------------------------------------------------------------------------

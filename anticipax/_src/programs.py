@@ -18,6 +18,10 @@ foreign file, a program that cannot be exported, a call the stored program refus
 the ordinary program, so the store can only make a call faster, never change its result: a stored
 program is the same StableHLO, and gives the same bits.
 
+A program run with ``always=True`` (the tuning program: half a minute of tracing) is that
+exported program in every process, a folder set or not; the folder only keeps it. So the program
+one process compiled is the one another finds in the persistent compilation cache, kept or traced.
+
 The command line keeps programs in ``anticipax-programs/`` inside its compilation cache folder.
 """
 
@@ -48,8 +52,9 @@ counts = {"loaded": 0}
 
 
 def keep_traced_programs(folder) -> None:
-    """Keep the traced programs of :func:`~anticipax.respond` in ``folder`` (created if needed),
-    so that a later process with the same folder runs them without tracing (see
+    """Keep the traced programs of :func:`~anticipax.respond` and of :func:`~anticipax.tune`
+    (its loss and gradient) in ``folder`` (created if needed), so that a later process with the
+    same folder runs them without tracing (see
     ``docs/guide/cli.md``; the command line keeps them beside its compilation cache). ``None``
     stops keeping them.
 
@@ -116,14 +121,15 @@ class _Unpickler(pickle.Unpickler):
         return MISSING
 
 
-def _load(path: pathlib.Path):
+def _load(path: pathlib.Path, compiler_options=None):
+    """``(call, output structure, exported)`` of the program kept in ``path``, or None."""
     try:
         with open(path, "rb") as f:
             doc = _Unpickler(f).load()
         if not (isinstance(doc, dict) and doc.get("format") == _FORMAT):
             return None
         exported = jax.export.deserialize(bytearray(doc["exported"]))
-        entry = jax.jit(exported.call), doc["out_tree"]
+        entry = jax.jit(exported.call, compiler_options=compiler_options), doc["out_tree"], None
         counts["loaded"] += 1
         return entry
     except FileNotFoundError:
@@ -150,7 +156,9 @@ def _save(path: pathlib.Path, exported, out_tree) -> None:
         raise
 
 
-def _export(path: pathlib.Path, fn, treedef, static, leaves, kwargs):
+def _export(fn, treedef, static, leaves, kwargs, compiler_options=None):
+    """``(call, output structure, exported)``: ``fn`` traced and exported, or None where
+    ``jax.export`` cannot serialize it."""
     out_trees = []
 
     def flat(*lv):
@@ -165,11 +173,16 @@ def _export(path: pathlib.Path, fn, treedef, static, leaves, kwargs):
         exported = jax.export.export(jax.jit(flat))(*specs)
     except Exception:  # a program jax.export cannot serialize: run it the ordinary way
         return None
+    return jax.jit(exported.call, compiler_options=compiler_options), out_trees[0], exported
+
+
+def _keep(name: str, path: pathlib.Path, exported, out_tree) -> None:
     try:
-        _save(path, exported, out_trees[0])
+        _save(path, exported, out_tree)
     except Exception as e:  # a read-only or full folder: this process still uses the program
-        warnings.warn(f"{path}: could not keep the traced program ({e})", RuntimeWarning, stacklevel=3)
-    return jax.jit(exported.call), out_trees[0]
+        warnings.warn(f"{path}: could not keep the traced program ({e})", RuntimeWarning, stacklevel=4)
+        return
+    _forget_older(name)
 
 
 def _forget_older(name: str) -> None:
@@ -183,11 +196,13 @@ def _forget_older(name: str) -> None:
                 pass
 
 
-def run(name: str, fn, args: tuple, kwargs: dict, program):
+def run(name: str, fn, args: tuple, kwargs: dict, program, compiler_options=None, always=False):
     """``program(*args, **kwargs)`` (the ordinary compiled program of ``fn``), or the stored
     program of ``fn`` with the same result where a folder is set (see the module docstring).
-    ``kwargs`` are static."""
-    if _folder is None:
+    ``kwargs`` are static; ``compiler_options``: XLA's options for compiling the stored program,
+    as ``program`` has them; ``always``: run the exported program with no folder too (kept in
+    this process), so that every process compiles the same program."""
+    if _folder is None and not always:
         return program(*args, **kwargs)
     dyn, static = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(dyn)
@@ -196,18 +211,18 @@ def run(name: str, fn, args: tuple, kwargs: dict, program):
     key = _key(name, treedef, static, leaves, kwargs)
     if key is None:
         return program(*args, **kwargs)
+    path = None if _folder is None else _folder / f"{_prefix(name)}{key[:32]}.jaxexport"
     entry = _programs.get(key)
+    if entry is None and path is not None:
+        entry = _load(path, compiler_options)
     if entry is None:
-        path = _folder / f"{_prefix(name)}{key[:32]}.jaxexport"
-        entry = _load(path)
-        if entry is None:
-            entry = _export(path, fn, treedef, static, leaves, kwargs)
-            if entry is not None:
-                _forget_older(name)
+        entry = _export(fn, treedef, static, leaves, kwargs, compiler_options)
         if entry is None:
             return program(*args, **kwargs)
-        _programs[key] = entry
-    call, out_tree = entry
+    call, out_tree, exported = entry
+    if path is not None and exported is not None and not path.exists():
+        _keep(name, path, exported, out_tree)  # traced in this process: kept for the next
+    _programs[key] = entry
     try:
         out = call(*leaves)
     except Exception:  # refused (another device, a layout): the ordinary program decides

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import programs
 from ..motion import Motion
 from ..params import FRACTIONS, RuleParams
 from ..respond import respond
@@ -72,7 +73,21 @@ def batch_terms(theta, base, scale, character, clip, threats, examples, objectiv
     return jax.vmap(one)(threats, examples)
 
 
-@eqx.filter_jit(compiler_options=DIFFERENTIATED)
+def loss_and_grad(theta, base, scale, character, clip, threats, examples, objective, window_s, startle=True):
+    """What :func:`batch_loss` computes, as a function to trace: ``(loss, gradient, terms)``."""
+
+    def loss(th):
+        terms = batch_terms(th, base, scale, character, clip, threats, examples, objective, window_s, startle)
+        return jnp.mean(terms @ objective.weights.astype(terms.dtype)), terms
+
+    (value, terms), grad = jax.value_and_grad(loss, has_aux=True)(theta)
+    return value, grad, terms
+
+
+#: The tuning program compiled on its own, at XLA's default optimisation whatever ``XLA_FLAGS`` say.
+batch_loss_program = eqx.filter_jit(loss_and_grad, compiler_options=DIFFERENTIATED)
+
+
 def batch_loss(theta, base, scale, character, clip, threats, examples, objective, window_s, startle=True):
     """The tuning program: ``(loss, gradient with respect to theta, terms (N, 4))`` of the
     parameters ``base + scale * theta`` (vectors in :class:`~anticipax.RuleParams` field order),
@@ -81,14 +96,14 @@ def batch_loss(theta, base, scale, character, clip, threats, examples, objective
     response window.
 
     A top-level program (not for use inside another ``jit``): it compiles at XLA's default
-    optimisation whatever ``XLA_FLAGS`` say (:data:`anticipax._src.xla.DIFFERENTIATED`)."""
-
-    def loss(th):
-        terms = batch_terms(th, base, scale, character, clip, threats, examples, objective, window_s, startle)
-        return jnp.mean(terms @ objective.weights.astype(terms.dtype)), terms
-
-    (value, terms), grad = jax.value_and_grad(loss, has_aux=True)(theta)
-    return value, grad, terms
+    optimisation whatever ``XLA_FLAGS`` say (:data:`anticipax._src.xla.DIFFERENTIATED`). It runs
+    as an exported program (:mod:`anticipax._src.programs`, ``always``): where
+    :func:`~anticipax.keep_traced_programs` names a folder (the command line does), a new process
+    runs it from there without tracing it (half a minute for this program), and finds its
+    compilation in the persistent cache whichever process traced it."""
+    args = (theta, base, scale, character, clip, threats, examples, objective)
+    return programs.run("tune", loss_and_grad, args, dict(window_s=float(window_s), startle=bool(startle)),
+                        batch_loss_program, compiler_options=DIFFERENTIATED, always=True)
 
 
 def batched_threats(threats, where):
