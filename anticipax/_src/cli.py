@@ -560,7 +560,8 @@ def cmd_tune(args) -> int:
         options["steps"] = args.steps
     n_h = 0 if holdout is None else int(holdout.radius_m.shape[0])
     print(f"tuning {len(cfg.free)} fields ({cfg.kind}) on {int(threats.radius_m.shape[0])} threats"
-          f"{f', judged on {n_h} held out' if n_h else ''}; the first step compiles (minutes) ...", flush=True)
+          f"{f', judged on {n_h} held out' if n_h else ''}; the first step compiles (minutes; seconds where an "
+          f"earlier run kept the program and the cache holds it) ...", flush=True)
     os.makedirs(args.out, exist_ok=True)
     result = tune_params(character, clip, threats, cfg.objective, cfg.params0, examples=examples, holdout=holdout,
                      holdout_examples=holdout_examples, free=cfg.free, progress=not args.quiet, **options)
