@@ -411,3 +411,41 @@ def test_a_knee_the_clip_overextends_still_bends_forward_over_the_toes(default_c
         excess = np.asarray(jax.vmap(limit_excess, in_axes=(None, 0, 0))(widened, run.rotations, r.motion.rotations))
         assert float(np.max(excess[:, list(character.rig.thighs) + list(knees)])) <= 1e-6, k
     assert engaged >= 4
+
+
+def test_lower_m_lowers_the_pelvis_by_that_much_with_the_feet_planted():
+    """``balance(..., lower_m=)`` (what a response plans ahead of the legs' reach) lowers the
+    pelvis's input height. On eight of the sweep's sustained poses (humanoid3d, float64), whose
+    legs mostly cannot reach their planted feet from the rules' height: ``leg_lowering`` says how
+    far the legs lower it, and balance without ``lower_m`` stands the pelvis that far below the
+    input (within 5 mm: the soft min, and the search moves the pelvis a little); lowered 2 and 4
+    cm beyond that, where both legs reach, the two pelvises stand 2 cm apart (1e-9 m), the COM
+    on its target (0.1 mm) and every sole point where it is planted (1e-12 m), by the numpy
+    reference's FK."""
+    character, motion, _, ant = _sweep_results("humanoid3d")
+    rig = character.rig
+    owns = []
+    solve = jax.jit(lambda p, s, d, lo: B.balance(character, p, s, d, lower_m=lo))  # lower_m 0: the default
+    for i in range(8):
+        a = jax.tree_util.tree_map(lambda x: x[i], ant)
+        support = S.plant_feet(character, motion, a.sustained_time_s)
+        pose = S.ground_pose(character, a.sustained, support)
+        target = np.asarray(ax.com(character, pose))[[0, 2]]
+        p_in = reference.fk(character.skeleton, np.asarray(pose.root_position)[None], np.asarray(pose.rotations)[None])[1]
+        y_in = p_in[0, rig.pelvis, 1]
+        own = float(B.leg_lowering(character, pose, support, jnp.asarray(p_in[0, rig.pelvis, [0, 2]])))
+        owns.append(own)
+        out = {}
+        for extra in (0.0, 0.02, 0.04):
+            res = solve(pose, support, jnp.asarray(target), jnp.asarray(own + extra if extra else 0.0))
+            qw, pw = reference.fk(character.skeleton, np.asarray(res.pose.root_position)[None],
+                                  np.asarray(res.pose.rotations)[None])
+            com_err = np.linalg.norm(reference.com(character, qw, pw)[0, [0, 2]] - target)
+            soles = reference.soles(character, qw, pw)[0]
+            want = reference.sole_points(character, np.asarray(support.rotations)[None],
+                                         np.asarray(support.positions_m)[None])[0]
+            assert com_err < 1e-4 and np.abs(soles - want).max() < 1e-12, (i, extra, com_err)
+            out[extra] = pw[0, rig.pelvis, 1]
+        assert abs((y_in - out[0.0]) - own) < 5e-3, (i, y_in - out[0.0], own)
+        np.testing.assert_allclose(out[0.02] - out[0.04], 0.02, atol=1e-9)
+    assert max(owns) > 0.01, owns  # the sweep's poses do need lowering

@@ -79,3 +79,15 @@ def test_the_brace_stands_flat_and_the_return_does_not_crouch(judged):
     else:
         stature = float(ax.load_bvh(shared_path("bandai", "dataset-2_walk_normal_001.bvh"))[0].body.stature_m)
     assert drop <= 0.15 * stature, (name, drop, stature)
+
+
+def test_the_return_steps_without_snapping_a_leg(judged):
+    """Responses with a single-frame spike in the legs during the return (the steps back to the
+    clip): at most 20 % on both rigs. Measured at the change that plans the pelvis's lowering over
+    the frames (respond.plan_lowering): 12.5 % on humanoid3d and 17 % on Bandai; before it, where
+    a leg running out of reach dropped the pelvis in one frame and snapped the other leg's knee out
+    of straight, 27 % and 38 %. The any-rig issue asks none; what is left is mostly in the last
+    tenth of a second of the return."""
+    name, rows = judged
+    share = np.mean([f["spikes_by_phase"]["return_legs"] > 0 for f, _ in rows])
+    assert share <= 0.2, (name, share)

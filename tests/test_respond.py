@@ -435,3 +435,33 @@ def test_key_poses_blend_on_a_straight_line_inside_the_limits():
         v = slerped.as_rotvec()
         outside += bool(np.any(v < lo - 1e-6) or np.any(v > hi + 1e-6))
     assert outside >= 15, outside  # of 21
+
+
+def test_the_pelvis_is_lowered_ahead_of_the_legs_reach():
+    """``respond.plan_lowering`` on a made-up lowering (a 3 cm plateau and a one-frame 5 cm pop,
+    30 fps) against a numpy dilation written out here: equal to 1e-12; never less than a frame's
+    own lowering where it has faded in (from the startle to as long before the end); changing by
+    at most ``max e^-1/2 / 0.06 s`` per second there; zero at and before the appearance and from
+    the end on; and zero for no lowering."""
+    from anticipax._src import respond as R
+    from anticipax._src.timeline import make_timeline
+
+    t = np.arange(90) / 30.0
+    own = np.zeros(90)
+    own[40:50] = 0.03
+    own[60] = 0.05
+    tl = make_timeline(jnp.asarray(0.5), jnp.asarray(1.2), jnp.asarray(True), RuleParams())
+    plan = np.asarray(R.plan_lowering(jnp.asarray(own), jnp.asarray(t), tl))
+    sigma = R._LOWER_AHEAD_S
+    want = np.array([max(own[j] * np.exp(-0.5 * ((t[i] - t[j]) / sigma) ** 2) for j in range(90)) for i in range(90)])
+    a, s, e = float(tl.appear_s), float(tl.startle_s), float(tl.end_s)
+    lead = s - a
+    mj = lambda u: np.clip(u, 0, 1) ** 3 * (10 - 15 * np.clip(u, 0, 1) + 6 * np.clip(u, 0, 1) ** 2)
+    np.testing.assert_allclose(plan, mj((t - a) / lead) * mj((e - t) / lead) * want, atol=1e-12)
+    full = (t >= s) & (t <= e - lead)
+    assert np.all(plan[full] >= own[full] - 1e-15)
+    rate = np.abs(np.diff(plan)) * 30.0
+    both = full[1:] & full[:-1]
+    assert rate[both].max() <= 0.05 * np.exp(-0.5) / sigma * 1.001, rate[both].max()
+    assert np.all(plan[(t <= a) | (t >= e)] == 0.0)
+    assert not np.any(np.asarray(R.plan_lowering(jnp.zeros(90), jnp.asarray(t), tl)))

@@ -35,7 +35,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .character import upper_body_mask
-from .ik import apply_offsets, bend_axes, compose_world, two_bone_ik
+from .ik import apply_offsets, bend_axes, compose_world, soft_reach, two_bone_ik
 from .limits import max_limit_excess
 from .kinematics import com, fk_transforms, foot_contact_points, ground
 from .maths import put_rows, safe_normalize, smoothstep, softmin, take_rows
@@ -111,6 +111,7 @@ class _Problem(eqx.Module):
     softness: Float[Array, ""]
     hand_targets: Float[Array, "2 3"]
     hand_weights: Float[Array, "2"]
+    lower: Float[Array, ""]
     arms: bool = eqx.field(static=True, default=False)
 
 
@@ -121,7 +122,17 @@ def _perp(x, a, b):
     return r - axis * jnp.sum(r * axis, -1, keepdims=True)
 
 
-def _make_problem(character, pose, support, target_com, head_base, head_follow, hand_targets=None, hand_weights=None):
+def _leg_reach(character, p0):
+    """Each leg's reach ``(2,)``: hip to knee to ankle at a world pose ``p0``, a little short of
+    straight."""
+    rig = character.rig
+    L = lambda a, b: jnp.linalg.norm(p0[a] - p0[b])
+    return jnp.stack([(L(sh, th) + L(ft, sh)) * (1.0 - _LEG_REACH_MARGIN)
+                      for th, sh, ft in rig.leg_chains])
+
+
+def _make_problem(character, pose, support, target_com, head_base, head_follow, hand_targets=None, hand_weights=None,
+                  lower=None):
     rig = character.rig
     q0, p0 = fk_transforms(character, pose)
     chest = rig.spine[-1]
@@ -134,32 +145,56 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     head_pole = _perp(p0[chest], p0[rig.pelvis], p0[rig.head])
     local = jnp.asarray(character.body.foot_contacts_local_m, q0.dtype)
     toe_dir = quat.rotate(support.rotations, 0.5 * (local[:, 2] + local[:, 3]) - 0.5 * (local[:, 0] + local[:, 1]))
-    knee_poles, reach = [], []
+    knee_poles = []
     for s in range(2):
         th, sh, ft = rig.thighs[s], rig.shins[s], rig.feet[s]
         own = jnp.exp(-jnp.sum(jnp.square(p0[ft] - support.positions_m[s])) / jnp.square(_KNEE_OWN_REACH * H))
         knee_poles.append(own * _perp(p0[sh], p0[th], p0[ft]) + _KNEE_TOE_BIAS * H * safe_normalize(toe_dir[s]))
-        L = jnp.linalg.norm(p0[sh] - p0[th]) + jnp.linalg.norm(p0[ft] - p0[sh])
-        reach.append(L * (1.0 - _LEG_REACH_MARGIN))
     trunk = jnp.linalg.norm(p0[chest] - p0[rig.pelvis]) + jnp.linalg.norm(p0[rig.head] - p0[chest])
     arms = hand_targets is not None
     hand_targets = jnp.zeros((2, 3), q0.dtype) if hand_targets is None else hand_targets
     hand_weights = jnp.zeros((2,), q0.dtype) if hand_weights is None else hand_weights
+    lower = jnp.zeros((), q0.dtype) if lower is None else jnp.asarray(lower, q0.dtype)
     return _Problem(pose, q0, p0, support.positions_m, support.rotations, target_com, head_base, head_follow,
-                    head_pole, jnp.stack(knee_poles), safe_normalize(toe_dir), jnp.stack(reach), trunk - 2e-4, _SOFTNESS * H,
-                    hand_targets, hand_weights, arms)
+                    head_pole, jnp.stack(knee_poles), safe_normalize(toe_dir), _leg_reach(character, p0), trunk - 2e-4,
+                    _SOFTNESS * H, hand_targets, hand_weights, lower, arms)
 
 
 _SOFT_REACH = 0.01  # of a leg's reach: where soft IK starts to hold the leg back from straight
+#: of an arm's length: where soft IK starts to hold a reaching arm back from straight (a hand
+#: target moving out of reach no longer snaps the elbow straight and stops it dead)
+_ARM_SOFT_REACH = 0.05
 
 
-def _soft_reach(d, reach):
-    """Soft IK: the distance ``d`` a leg is asked to span, unchanged up to ``1 - _SOFT_REACH`` of
-    its ``reach`` and then approaching the reach exponentially (continuous slope), so the knee
-    angle changes at a bounded rate as the leg nears straight."""
-    start = (1.0 - _SOFT_REACH) * reach
-    band = _SOFT_REACH * reach
-    return jnp.where(d <= start, d, start + band * (1.0 - jnp.exp(-(jnp.maximum(d, start) - start) / band)))
+def _leg_caps(character, p0, feet_pos, leg_reach, xz, y, turn):
+    """The highest each leg lets the pelvis stand over ``xz`` (2 heights): ``y`` where its hip
+    (``p0``'s, turned by ``turn`` about the pelvis) is within reach of its planted ankle
+    ``feet_pos``, lower where soft IK holds the leg back from straight."""
+    rig = character.rig
+    caps = []
+    for s in range(2):
+        off = quat.rotate(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
+        h2 = jnp.sum(jnp.square(xz + off[jnp.asarray([0, 2])] - feet_pos[s, jnp.asarray([0, 2])]))
+        # the hip-to-ankle distance the height asks for, softened as it nears the leg's reach
+        # (soft IK: the knee straightens gradually instead of snapping to and from straight)
+        rise_in = jax.nn.relu(y + off[1] - feet_pos[s, 1])
+        d = soft_reach(jnp.sqrt(h2 + jnp.square(rise_in) + 1e-12), leg_reach[s], _SOFT_REACH * leg_reach[s])
+        rise = jnp.sqrt(jax.nn.relu(d * d - h2) + 1e-12)
+        caps.append(feet_pos[s, 1] + rise - off[1])
+    return caps
+
+
+def leg_lowering(character, pose: Pose, support: Support, xz):
+    """How far the legs' reach lowers the pelvis of ``pose``, stood on ``support``
+    (:func:`ground_pose`), with the pelvis over ``xz (2,)`` and its rotation kept: the input
+    height less the lower leg's cap (0 where both legs reach their feet). A response plans the
+    lowering over its frames with it (:func:`balance`'s ``lower_m``)."""
+    pose = ground_pose(character, pose, support)
+    p0 = fk_transforms(character, pose)[1]
+    y0 = p0[character.rig.pelvis, 1]
+    caps = _leg_caps(character, p0, support.positions_m, _leg_reach(character, p0), xz, y0,
+                     quat.identity((), p0.dtype))
+    return jax.nn.relu(y0 - jnp.minimum(*caps))
 
 
 def _pelvis_position(character, prob: _Problem, xz, turn):
@@ -174,7 +209,7 @@ def _pelvis_position(character, prob: _Problem, xz, turn):
     """
     rig = character.rig
     p0 = prob.p0
-    y0 = p0[rig.pelvis, 1]
+    y0 = p0[rig.pelvis, 1] - prob.lower
     tau = prob.softness
     f = prob.head_follow
     xz0 = p0[rig.pelvis, jnp.asarray([0, 2])]
@@ -192,20 +227,11 @@ def _pelvis_position(character, prob: _Problem, xz, turn):
     u = g / jnp.maximum(1.0 - f, 1e-6)
     raise_ = jnp.maximum(jnp.minimum(u, 3.0 * reach_out - 2.0 * u), -reach_out)
     y = y0 + smoothstep((1.0 - f) / _FOLLOW_BAND) * -softmin([jnp.zeros_like(u), -raise_], tau)  # soft max
-    caps = []
-    for s in range(2):
-        off = quat.rotate(turn, p0[rig.thighs[s]] - p0[rig.pelvis])
-        h2 = jnp.sum(jnp.square(xz + off[jnp.asarray([0, 2])] - prob.feet_pos[s, jnp.asarray([0, 2])]))
-        # the hip-to-ankle distance the height asks for, softened as it nears the leg's reach
-        # (soft IK: the knee straightens gradually instead of snapping to and from straight)
-        rise_in = jax.nn.relu(y + off[1] - prob.feet_pos[s, 1])
-        d = _soft_reach(jnp.sqrt(h2 + jnp.square(rise_in) + 1e-12), prob.leg_reach[s])
-        rise = jnp.sqrt(jax.nn.relu(d * d - h2) + 1e-12)
-        caps.append(prob.feet_pos[s, 1] + rise - off[1])
+    caps = _leg_caps(character, p0, prob.feet_pos, prob.leg_reach, xz, y, turn)
     y = softmin([y, *caps], tau)
     # the legs lower the pelvis to reach their feet, but never into a crouch: past a drop of
     # _MAX_DROP of the stature a foot out of reach is missed (its leg points at it) instead
-    y = -softmin([-y, -(y0 - _MAX_DROP * prob.softness / _SOFTNESS)], tau)  # soft max
+    y = -softmin([-y, -(p0[rig.pelvis, 1] - _MAX_DROP * prob.softness / _SOFTNESS)], tau)  # soft max
     x = jnp.stack([xz[0], y, xz[1]])
     return x, prob.head_base + f * (x - p0[rig.pelvis])
 
@@ -244,7 +270,7 @@ def _build(character, prob: _Problem, xz):
     # between frames where its pole points away from the knee (fade_half_turn)
     roots, mids, ends, targets = list(th), list(sh), list(ft), prob.feet_pos
     poles = quat.rotate(jnp.broadcast_to(turn, (2, 4)), prob.knee_poles)
-    bend_poles, legs = prob.knee_forward, [True, True]
+    bend_poles, legs = prob.knee_forward, [True, True]  # the legs' reach is softened by the pelvis height
     if prob.arms:  # each hand toward its world target by the smallest change of the arm (no swivel)
         ua, fa, hd = (tuple(c[k] for c in rig.arm_chains) for k in range(3))
         hands = take_rows(p1, hd)
@@ -256,10 +282,11 @@ def _build(character, prob: _Problem, xz):
         poles, bend_poles = jnp.concatenate([poles, arm_poles]), jnp.concatenate([bend_poles, arm_poles])
         legs += [False, False]
     # the legs and the arms in one batched solve (one copy of the program, which is differentiated)
+    soft = jnp.asarray([0.0 if leg else _ARM_SOFT_REACH for leg in legs], q1.dtype)
     legs = jnp.asarray(legs)
-    limb = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6], swivel=a[7], fade_half_turn=a[7]))(
+    limb = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6], swivel=a[7], fade_half_turn=a[7], soft=a[8]))(
         take_rows(p1, roots), take_rows(p1, mids), take_rows(p1, ends), targets, poles, bend_axes(character, q1, mids),
-        bend_poles, legs)
+        bend_poles, legs, soft)
     offsets = compose_world(offsets, character, q1, mids, limb.delta_mid)
     offsets = compose_world(offsets, character, q1, roots, limb.delta_root)
     parent = tuple(character.skeleton.parents[f] for f in ft)  # the shins or joints below them
@@ -297,7 +324,7 @@ def _bfgs_solve(character, prob, x0, tol, max_steps):
 def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0,
             hand_targets=None, hand_weights=None, initial_xz=None, *, solver: str = DEFAULT_SOLVER,
             max_steps: int = 24, com_tol_m: float = 1e-4, foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3,
-            hand_tol_m: float = 1e-3, stand: bool = True, derivative: str = "jvp") -> BalanceResult:
+            hand_tol_m: float = 1e-3, stand: bool = True, derivative: str = "jvp", lower_m=None) -> BalanceResult:
     """Move the pelvis so the projected COM reaches ``desired_com (2,)`` ``(x, z)`` with both feet
     planted on ``support`` and the head on its target, keeping every other joint's local rotation
     (see the module docstring). The head target is ``head_target (3,)`` if given (held in the
@@ -311,7 +338,9 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     search starts from ``initial_xz (2,)`` (a warm start: the pelvis's ground position), by default
     the pelvis of that pose, and is one of :data:`SOLVERS`; ``max_steps`` bounds
     it (under ``vmap`` every element runs until the last one stops). The tolerances decide
-    ``converged``. Gradients with respect to every array input (the pose, the support, the targets,
+    ``converged``. ``lower_m`` lowers the pelvis's input height by that much before the spine's
+    raise and the legs' caps (a response plans it over its frames, so the pelvis goes down before
+    a leg runs out of reach rather than in that frame). Gradients with respect to every array input (the pose, the support, the targets,
     hence the rule parameters and the threat) come by implicit differentiation at the solution,
     its rule a JVP (``derivative="jvp"``: forward and reverse mode) or a VJP (``"vjp"``: reverse
     mode only, a smaller program; the Gauss-Newton and secant searches). One pose: batch with
@@ -335,6 +364,7 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         hand_tol_m: the tolerance on the hands, metres.
         stand: stand the pose on the support first (:func:`ground_pose`).
         derivative: ``"jvp"`` or ``"vjp"``, how the implicit derivative is defined.
+        lower_m: metres to lower the pelvis's input height first (default none).
 
     Returns:
         A :class:`BalanceResult`: the balanced pose, whether it converged, the steps, the COM and
@@ -374,7 +404,8 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         if hand_targets.shape != (2, 3) or hand_weights.shape != (2,):
             raise ValueError(f"balance: hand_targets must be (2, 3) and hand_weights (2,) (left, right); got shapes "
                              f"{hand_targets.shape} and {hand_weights.shape}")
-    prob = _make_problem(character, pose, support, desired_com, head_base, follow, hand_targets, hand_weights)
+    prob = _make_problem(character, pose, support, desired_com, head_base, follow, hand_targets, hand_weights,
+                         None if lower_m is None else jnp.asarray(lower_m, dtype))
     x0 = prob.p0[rig.pelvis, jnp.asarray([0, 2])]
     if initial_xz is not None:
         initial_xz = jnp.asarray(initial_xz, dtype)
@@ -403,10 +434,11 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     if prob.arms:
         hands = jnp.asarray(rig.hands)
         hand_err = jnp.where(prob.hand_weights > 0, quat.safe_norm(p[hands] - prob.hand_targets, axis=-1), 0.0)
-        # a target beyond the arm's reach is missed by design (the arm points at it)
+        # a target beyond the arm's soft reach is missed by design (the arm points at it, held
+        # back from straight)
         ua, fa = jnp.asarray(rig.upper_arms), jnp.asarray(rig.forearms)
         arm = jnp.linalg.norm(p[fa] - p[ua], axis=-1) + jnp.linalg.norm(p[hands] - p[fa], axis=-1)
-        reach = jnp.linalg.norm(prob.hand_targets - p[ua], axis=-1) < arm - 1e-3
+        reach = jnp.linalg.norm(prob.hand_targets - p[ua], axis=-1) < arm * (1.0 - _ARM_SOFT_REACH) - 1e-3
         # a hand only partly sent to its target (weight < 1) is not held to it
         hands_ok = jnp.all((hand_err <= hand_tol_m) | ~reach | (prob.hand_weights < 1.0))
     else:

@@ -9,6 +9,7 @@ world into that form.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
@@ -17,7 +18,7 @@ from . import quaternion as quat
 from .maths import put_rows, safe_normalize, smoothstep, take_rows
 
 __all__ = ["world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "identity_offsets",
-           "parents_world", "compose_world", "bend_axes", "offset_pose"]
+           "parents_world", "compose_world", "bend_axes", "offset_pose", "soft_reach"]
 
 
 def world_to_offset(q_parent_world, delta_world):
@@ -48,6 +49,19 @@ def aim_rotation(a, b):
     q = jnp.concatenate([1.0 + d, axis], axis=-1)
     q = jnp.where(near_anti, jnp.concatenate([jnp.zeros_like(d), safe_normalize(alt)], -1), q)
     return quat.normalize(q)
+
+
+def soft_reach(d, reach, band):
+    """Soft IK: the distance a limb of ``reach`` is asked to span for a target ``d`` away,
+    unchanged up to ``reach - band`` and then approaching ``reach`` exponentially (a continuous
+    slope), so that the middle joint straightens at a bounded rate and comes to rest gradually as
+    a target moves out of reach, instead of snapping straight and stopping dead. ``band <= 0``
+    leaves ``d`` as it is."""
+    band = jnp.asarray(band, jnp.result_type(d))
+    safe = jnp.where(band > 0, band, 1.0)
+    start = reach - band
+    soft = start + band * (1.0 - jnp.exp(-jax.nn.relu(d - start) / safe))
+    return jnp.where((band > 0) & (d > start), soft, d)
 
 
 class TwoBoneResult(eqx.Module):
@@ -86,7 +100,7 @@ def _bend_to(u, f, n, bend):
 
 
 def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4, swivel=True,
-                bend_pole=None, fade_half_turn=False) -> TwoBoneResult:
+                bend_pole=None, fade_half_turn=False, soft=0.0) -> TwoBoneResult:
     """Analytic two-bone IK (shoulder-elbow-wrist, hip-knee-ankle) in world space.
 
     ``root, mid, end, target (..., 3)`` positions; ``pole (..., 3)`` the direction the middle joint
@@ -104,7 +118,10 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     is taken as ``psi (1 + cos psi) / 2``: whole near zero, none at a half turn, where a middle
     joint pointing away from its pole could swivel either way (a jump of a half turn between
     neighbouring frames), continuous in between. ``swivel`` and ``fade_half_turn`` may also be
-    boolean arrays (per limb of a batch: limbs of both kinds in one call).
+    boolean arrays (per limb of a batch: limbs of both kinds in one call). ``soft`` (a fraction
+    of the limb's length, per limb if an array) softens the reach (:func:`soft_reach`): a target
+    in the last ``soft`` of the reach or beyond it is approached by a limb that straightens
+    gradually, and is missed by at most ``0.37 soft`` of the length at full reach.
     """
     u = mid - root
     f = end - mid
@@ -115,7 +132,7 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     lo = jnp.abs(a - b) + reach_margin
     hi = a + b - reach_margin
     reachable = (dist <= hi) & (dist >= lo)
-    d = jnp.clip(dist, lo, hi)
+    d = jnp.clip(soft_reach(dist, hi, soft * (a + b)), lo, hi)
     # current and wanted bend angle (0 = straight)
     # arccos has an infinite slope at +-1: keep clear of it by a few ulps of the working precision
     # (1 - 1e-12 is 1 in float32)

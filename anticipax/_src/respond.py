@@ -31,12 +31,12 @@ from jaxtyping import Array, Bool, Float, Int
 from . import programs
 from . import quaternion as quat
 from .anticipation import Anticipation, anticipate
-from .balance import BalanceResult, balance, moving_fraction
+from .balance import BalanceResult, balance, leg_lowering, moving_fraction
 from .character import strip_metadata, upper_body_mask
 from .ik import apply_offsets
 from .io.archive import ArchiveError, load_tree, save_tree
 from .limits import blend_within_limits, enforce_limits, limit_excess, rotvec_offsets, with_clip_range
-from .maths import smooth_norm, smoothstep, take_rows
+from .maths import minimum_jerk, smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
 from .metrics import Metrics, measure
@@ -404,16 +404,41 @@ def plan_feet(character, motion: Motion, halted: Motion, win: ClipWindow, tl: Ti
 class Frames(eqx.Module):
     """Every frame of the window before balance: the blended ``pose`` (the key poses' offsets on
     the clip, limits enforced), and what balance aims each frame at: ``com_targets (W, 2)``,
-    ``hand_targets (W, 2, 3)`` with ``hand_weights (W, 2)``, and the warm start ``initial_xz (W, 2)``."""
+    ``hand_targets (W, 2, 3)`` with ``hand_weights (W, 2)``, the warm start ``initial_xz (W, 2)``
+    and how far the pelvis is lowered in advance of the legs' reach, ``lower_m (W,)``
+    (:func:`plan_lowering`)."""
 
     pose: Pose
     com_targets: Float[Array, "W 2"]
     hand_targets: Float[Array, "W 2 3"]
     hand_weights: Float[Array, "W 2"]
     initial_xz: Float[Array, "W 2"]
+    lower_m: Float[Array, " W"]
 
 
-def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: FeetPlan, params: RuleParams) -> Frames:
+#: s: the legs' lowering of the pelvis is planned this far ahead and behind (a Gaussian reach)
+_LOWER_AHEAD_S = 0.06
+
+
+def plan_lowering(own, times_s, tl: Timeline):
+    """How far ``(W,)`` to lower the pelvis of every frame before balance, so that it goes down
+    smoothly where the legs will need it instead of in the frame a leg runs out of reach: each
+    frame's lowering by the legs' reach, ``own (W,)``
+    (:func:`~anticipax._src.balance.leg_lowering`), spread over time as the largest of the
+    frames' around it, each weighted by a Gaussian of :data:`_LOWER_AHEAD_S` in their time apart
+    (a dilation: never less than the frame's own, and changing at most ``max(own) e^-1/2 /
+    _LOWER_AHEAD_S`` per second). It fades in from the appearance to the startle and out over as
+    long before the end (minimum-jerk), where the caps in balance take over, so the response
+    still starts and ends on the clip."""
+    d = (times_s[:, None] - times_s[None, :]) / _LOWER_AHEAD_S
+    spread = jnp.max(own[None, :] * jnp.exp(-0.5 * d * d).astype(own.dtype), axis=1)
+    lead = jnp.maximum(tl.startle_s - tl.appear_s, 1e-6)
+    fade = minimum_jerk((times_s - tl.appear_s) / lead) * minimum_jerk((tl.end_s - times_s) / lead)
+    return fade.astype(own.dtype) * spread
+
+
+def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: FeetPlan, params: RuleParams,
+                 times_s) -> Frames:
     """The frames the timeline blends from the clip and the key poses, with their targets: the
     COM from the clip's to the braced target while the feet settle, and straight hand paths
     between the key poses' hands (where balance will carry them)."""
@@ -453,18 +478,20 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     # each frame starts at its predicted pelvis shift
     q_0, p_0 = fk_transforms(character, pose)
     x_init = ground(p_0[:, rig.pelvis]) + (targets - ground(com_at(character, q_0, p_0))) / frac
-    return Frames(pose, targets, hand_targets, hand_weights, x_init)
+    own = jax.vmap(lambda p, s, x: leg_lowering(character, p, s, x))(pose, feet.frames, x_init)
+    lower = plan_lowering(own, times_s, tl)
+    return Frames(pose, targets, hand_targets, hand_weights, x_init, lower)
 
 
 def balance_frames(character, frames: Frames, feet: FeetPlan, params: RuleParams, *, solver: str,
                    max_steps: int, com_tol_m: float = 1e-4, derivative: str = "jvp") -> BalanceResult:
     """Every frame re-balanced (:func:`~anticipax.balance`, ``vmap`` over the frames): the feet on
     their paths, the hands on theirs, the COM on its target."""
-    solve = lambda p, s, d, h, hw, x: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
-                                              hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps,
-                                              com_tol_m=com_tol_m, derivative=derivative)
+    solve = lambda p, s, d, h, hw, x, lo: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
+                                                  hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps,
+                                                  com_tol_m=com_tol_m, derivative=derivative, lower_m=lo)
     return jax.vmap(solve)(frames.pose, feet.frames, frames.com_targets, frames.hand_targets, frames.hand_weights,
-                           frames.initial_xz)
+                           frames.initial_xz, frames.lower_m)
 
 
 def _trunk_mask(character) -> np.ndarray:
@@ -548,7 +575,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     tl = make_timeline(t_a, a.features.contact_time_s, a.features.will_hit, params, startle, win.end_limit_s)
     w = weights(tl, win.times_s)
     feet = plan_feet(character, motion, halted, win, tl, w, params)
-    frames = blend_frames(character, a, tl, w, feet, params)
+    frames = blend_frames(character, a, tl, w, feet, params, win.times_s)
     solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps, com_tol_m=com_tol_m,
                             derivative=derivative)
     final, solved = finish(character, frames, solved, feet, w)
