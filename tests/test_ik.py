@@ -1,12 +1,14 @@
 """Two-bone IK's soft reach (ik.soft_reach), against the law of cosines in numpy: a limb whose
 target moves out of reach straightens gradually, and reaches exactly what lies inside its soft
-reach."""
+reach; and bend planes carried over frames (ik.continued_bend_planes) keep a limb's side where its
+input passes through straight."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anticipax._src.ik import two_bone_ik
+from anticipax import quaternion as quat
+from anticipax._src.ik import continued_bend_planes, two_bone_ik
 
 
 def _limb():
@@ -67,3 +69,41 @@ def test_a_limb_reaching_out_straightens_gradually_and_reaches_within_its_soft_r
         at_reach = np.argmin(np.abs(d - L))
         assert 0.0 < d[at_reach] - span[at_reach] <= 0.37 * soft * L + 1e-4
         assert rate.max() <= max_rate, rate.max()
+
+
+def test_a_bend_plane_carried_over_frames_keeps_its_side_through_straight():
+    """An input arm that straightens and bends on through straight (its lower bone turning from
+    +0.6 to -0.6 rad about a fixed axis, 61 frames) turns its own plane ``cross(upper, lower)``
+    over at straight; ``continued_bend_planes`` keeps the first frame's side (every plane within
+    1e-9 of it: the motion is in one plane) and is its own where the limb is free. Solving the
+    same held target (the elbow bent 90 degrees) on each frame's input, the elbow stays where it
+    is with the carried plane (it moves less than 1e-9 m), and swings to the other side with the
+    limb's own (the one-frame elbow pop of a Bandai block in its hold)."""
+    T = 61
+    axis = np.array([0.0, 0.0, 1.0])
+    upper = np.broadcast_to([0.0, -0.30, 0.0], (T, 3))
+    ang = np.linspace(0.6, -0.6, T)
+    lower = 0.26 * np.stack([np.sin(ang), -np.cos(ang), np.zeros(T)], -1)  # about +z from straight down
+    own = np.cross(upper, lower)
+    own /= np.maximum(np.linalg.norm(own, axis=-1, keepdims=True), 1e-300)
+    assert own[0] @ own[-1] < -0.99  # the own plane turns over
+    fallback = np.broadcast_to([1.0, 0.0, 0.0], (T, 1, 3))
+    carried = np.asarray(continued_bend_planes(jnp.asarray(upper[:, None]), jnp.asarray(lower[:, None]),
+                                               jnp.asarray(fallback), jnp.zeros((T, 1), bool)))[:, 0]
+    np.testing.assert_allclose(carried, np.broadcast_to(own[0], (T, 3)), atol=1e-9)
+    free = np.asarray(continued_bend_planes(jnp.asarray(upper[:, None]), jnp.asarray(lower[:, None]),
+                                            jnp.asarray(fallback), jnp.ones((T, 1), bool)))[:, 0]
+    bent = np.abs(ang) > 0.2
+    np.testing.assert_allclose(free[bent], own[bent], atol=1e-9)
+    # a held target, the elbow bent 90 degrees: solved on every frame's input
+    root = np.zeros(3)
+    target = np.array([0.0, -0.30, 0.0]) + np.array([0.26, 0.0, 0.0])  # forearm out along +x
+    solve = jax.vmap(lambda m, e, pl: two_bone_ik(jnp.asarray(root), m, e, jnp.asarray(target),
+                                                 jnp.asarray([1.0, 0.0, 0.0]), swivel=False, plane=pl))
+    mid = jnp.asarray(upper)
+    end = jnp.asarray(upper + lower)
+    elbow = lambda r: root[None] + np.asarray(quat.rotate(r.delta_root, mid))  # root + turned upper bone
+    with_plane = elbow(solve(mid, end, jnp.asarray(carried)))
+    with_own = elbow(solve(mid, end, jnp.zeros((T, 3))))
+    assert np.abs(with_plane - with_plane[0]).max() < 1e-9
+    assert np.linalg.norm(with_own - with_own[0], axis=-1).max() > 0.1  # the own plane swings the elbow across

@@ -112,6 +112,7 @@ class _Problem(eqx.Module):
     hand_targets: Float[Array, "2 3"]
     hand_weights: Float[Array, "2"]
     lower: Float[Array, ""]
+    arm_planes: Float[Array, "2 3"]
     arms: bool = eqx.field(static=True, default=False)
 
 
@@ -132,7 +133,7 @@ def _leg_reach(character, p0):
 
 
 def _make_problem(character, pose, support, target_com, head_base, head_follow, hand_targets=None, hand_weights=None,
-                  lower=None):
+                  lower=None, arm_planes=None):
     rig = character.rig
     q0, p0 = fk_transforms(character, pose)
     chest = rig.spine[-1]
@@ -155,9 +156,10 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
     hand_targets = jnp.zeros((2, 3), q0.dtype) if hand_targets is None else hand_targets
     hand_weights = jnp.zeros((2,), q0.dtype) if hand_weights is None else hand_weights
     lower = jnp.zeros((), q0.dtype) if lower is None else jnp.asarray(lower, q0.dtype)
+    arm_planes = jnp.zeros((2, 3), q0.dtype) if arm_planes is None else jnp.asarray(arm_planes, q0.dtype)
     return _Problem(pose, q0, p0, support.positions_m, support.rotations, target_com, head_base, head_follow,
                     head_pole, jnp.stack(knee_poles), safe_normalize(toe_dir), _leg_reach(character, p0), trunk - 2e-4,
-                    _SOFTNESS * H, hand_targets, hand_weights, lower, arms)
+                    _SOFTNESS * H, hand_targets, hand_weights, lower, arm_planes, arms)
 
 
 _SOFT_REACH = 0.01  # of a leg's reach: where soft IK starts to hold the leg back from straight
@@ -283,10 +285,15 @@ def _build(character, prob: _Problem, xz):
         legs += [False, False]
     # the legs and the arms in one batched solve (one copy of the program, which is differentiated)
     soft = jnp.asarray([0.0 if leg else _ARM_SOFT_REACH for leg in legs], q1.dtype)
+    # the arms' bend planes carried over the frames where given (zero: the limb's own)
+    planes = jnp.zeros((len(legs), 3), q1.dtype)
+    if prob.arms:
+        planes = planes.at[2:].set(quat.rotate(jnp.broadcast_to(turn, (2, 4)), prob.arm_planes))
     legs = jnp.asarray(legs)
-    limb = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6], swivel=a[7], fade_half_turn=a[7], soft=a[8]))(
+    limb = jax.vmap(lambda *a: two_bone_ik(*a[:6], bend_pole=a[6], swivel=a[7], fade_half_turn=a[7], soft=a[8],
+                                           plane=a[9]))(
         take_rows(p1, roots), take_rows(p1, mids), take_rows(p1, ends), targets, poles, bend_axes(character, q1, mids),
-        bend_poles, legs, soft)
+        bend_poles, legs, soft, planes)
     offsets = compose_world(offsets, character, q1, mids, limb.delta_mid)
     offsets = compose_world(offsets, character, q1, roots, limb.delta_root)
     parent = tuple(character.skeleton.parents[f] for f in ft)  # the shins or joints below them
@@ -324,7 +331,8 @@ def _bfgs_solve(character, prob, x0, tol, max_steps):
 def balance(character, pose: Pose, support: Support, desired_com, head_target=None, head_follow=1.0,
             hand_targets=None, hand_weights=None, initial_xz=None, *, solver: str = DEFAULT_SOLVER,
             max_steps: int = 24, com_tol_m: float = 1e-4, foot_tol_m: float = 1e-4, head_tol_m: float = 1e-3,
-            hand_tol_m: float = 1e-3, stand: bool = True, derivative: str = "jvp", lower_m=None) -> BalanceResult:
+            hand_tol_m: float = 1e-3, stand: bool = True, derivative: str = "jvp", lower_m=None,
+            arm_planes=None) -> BalanceResult:
     """Move the pelvis so the projected COM reaches ``desired_com (2,)`` ``(x, z)`` with both feet
     planted on ``support`` and the head on its target, keeping every other joint's local rotation
     (see the module docstring). The head target is ``head_target (3,)`` if given (held in the
@@ -340,7 +348,10 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
     it (under ``vmap`` every element runs until the last one stops). The tolerances decide
     ``converged``. ``lower_m`` lowers the pelvis's input height by that much before the spine's
     raise and the legs' caps (a response plans it over its frames, so the pelvis goes down before
-    a leg runs out of reach rather than in that frame). Gradients with respect to every array input (the pose, the support, the targets,
+    a leg runs out of reach rather than in that frame). ``arm_planes (2, 3)``, with
+    ``hand_targets``, are the arms' bend-plane normals (world, at the input pose) in place of
+    the arms' own (:func:`~anticipax._src.ik.continued_bend_planes`: a response carries them over
+    its frames). Gradients with respect to every array input (the pose, the support, the targets,
     hence the rule parameters and the threat) come by implicit differentiation at the solution,
     its rule a JVP (``derivative="jvp"``: forward and reverse mode) or a VJP (``"vjp"``: reverse
     mode only, a smaller program; the Gauss-Newton and secant searches). One pose: batch with
@@ -365,6 +376,7 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         stand: stand the pose on the support first (:func:`ground_pose`).
         derivative: ``"jvp"`` or ``"vjp"``, how the implicit derivative is defined.
         lower_m: metres to lower the pelvis's input height first (default none).
+        arm_planes: the arms' bend-plane normals ``(2, 3)``, or None for their own.
 
     Returns:
         A :class:`BalanceResult`: the balanced pose, whether it converged, the steps, the COM and
@@ -405,7 +417,8 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
             raise ValueError(f"balance: hand_targets must be (2, 3) and hand_weights (2,) (left, right); got shapes "
                              f"{hand_targets.shape} and {hand_weights.shape}")
     prob = _make_problem(character, pose, support, desired_com, head_base, follow, hand_targets, hand_weights,
-                         None if lower_m is None else jnp.asarray(lower_m, dtype))
+                         None if lower_m is None else jnp.asarray(lower_m, dtype),
+                         None if arm_planes is None else jnp.asarray(arm_planes, dtype))
     x0 = prob.p0[rig.pelvis, jnp.asarray([0, 2])]
     if initial_xz is not None:
         initial_xz = jnp.asarray(initial_xz, dtype)

@@ -18,7 +18,7 @@ from . import quaternion as quat
 from .maths import put_rows, safe_normalize, smoothstep, take_rows
 
 __all__ = ["world_to_offset", "apply_offsets", "aim_rotation", "two_bone_ik", "TwoBoneResult", "identity_offsets",
-           "parents_world", "compose_world", "bend_axes", "offset_pose", "soft_reach"]
+           "parents_world", "compose_world", "bend_axes", "offset_pose", "soft_reach", "continued_bend_planes"]
 
 
 def world_to_offset(q_parent_world, delta_world):
@@ -100,7 +100,7 @@ def _bend_to(u, f, n, bend):
 
 
 def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4, swivel=True,
-                bend_pole=None, fade_half_turn=False, soft=0.0) -> TwoBoneResult:
+                bend_pole=None, fade_half_turn=False, soft=0.0, plane=None) -> TwoBoneResult:
     """Analytic two-bone IK (shoulder-elbow-wrist, hip-knee-ankle) in world space.
 
     ``root, mid, end, target (..., 3)`` positions; ``pole (..., 3)`` the direction the middle joint
@@ -121,7 +121,11 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     boolean arrays (per limb of a batch: limbs of both kinds in one call). ``soft`` (a fraction
     of the limb's length, per limb if an array) softens the reach (:func:`soft_reach`): a target
     in the last ``soft`` of the reach or beyond it is approached by a limb that straightens
-    gradually, and is missed by at most ``0.37 soft`` of the length at full reach.
+    gradually, and is missed by at most ``0.37 soft`` of the length at full reach. ``plane``
+    ``(..., 3)``, where given and not along the upper bone, is a ball joint's bend-plane normal
+    (the convention of ``cross(upper, lower)``) in place of its own: a plane carried over the
+    frames of a motion (:func:`continued_bend_planes`), which keeps the side a limb bends to
+    where the pose's own plane turns over as the limb passes through straight.
     """
     u = mid - root
     f = end - mid
@@ -147,6 +151,11 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     toward = _bend_plane(u, pole if bend_pole is None else bend_pole)
     w_own = smoothstep(bend_cur / _STRAIGHT_RAD)[..., None]
     n_ball = safe_normalize(w_own * safe_normalize(n_plane) + (1.0 - w_own) * toward)
+    if plane is not None:
+        u_hat = safe_normalize(u)
+        given = plane - u_hat * jnp.sum(plane * u_hat, -1, keepdims=True)
+        ok = jnp.sum(given * given, -1, keepdims=True) > 1e-12
+        n_ball = jnp.where(ok, safe_normalize(given), n_ball)
     delta_mid = _bend_to(u, f, n_ball, bend_des)
     if hinge_axis is not None:
         # a zero axis marks a ball joint, so limbs of both kinds share one batched call
@@ -177,6 +186,34 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
         delta_root = aim
     end_world = root + quat.rotate(delta_root, end_bent - root)
     return TwoBoneResult(delta_root, delta_mid, reachable, end_world)
+
+
+def continued_bend_planes(upper, lower, fallback, free):
+    """Bend-plane normals ``(T, n, 3)`` of ``n`` limbs over ``T`` frames of a motion (upper and
+    lower bone vectors ``upper, lower (T, n, 3)``), continuous in time: each frame's own plane
+    ``cross(upper, lower)``, turned to the side of the previous frame's (a ball joint passing
+    through straight turns its own plane over, and a limb bent by IK in that plane would swing
+    to the other side in one frame), and where the limb is within ``_STRAIGHT_RAD`` of straight
+    (its plane is noise) the previous frame's, carried on (a scan over frames). Where ``free (T,
+    n)`` (the limb is not driven: it keeps its pose) and in the first frame, the plane is the
+    frame's own, or ``fallback (T, n, 3)`` as the limb nears straight."""
+    cos_b = jnp.sum(safe_normalize(upper) * safe_normalize(lower), -1)
+    w = smoothstep(jnp.arccos(jnp.clip(cos_b, -1.0, 1.0)) / _STRAIGHT_RAD)[..., None]
+    own = safe_normalize(jnp.cross(upper, lower))
+    start = safe_normalize(w * own + (1.0 - w) * fallback)  # (T, n, 3)
+
+    def step(prev, x):
+        n, wt, u, st, f = x
+        n = jnp.where(jnp.sum(n * prev, -1, keepdims=True) < 0, -n, n)
+        u_hat = safe_normalize(u)
+        carried = safe_normalize(prev - u_hat * jnp.sum(prev * u_hat, -1, keepdims=True))
+        out = safe_normalize(wt * n + (1.0 - wt) * carried)
+        out = jnp.where(jnp.sum(out * out, -1, keepdims=True) > 0.5, out, st)
+        out = jnp.where(f[..., None], st, out)
+        return out, out
+
+    _, planes = jax.lax.scan(step, start[0], (own, w, upper, start, free))
+    return planes
 
 
 def identity_offsets(num_joints: int, dtype):

@@ -33,10 +33,10 @@ from . import quaternion as quat
 from .anticipation import Anticipation, anticipate
 from .balance import BalanceResult, balance, leg_lowering, moving_fraction
 from .character import strip_metadata, upper_body_mask
-from .ik import apply_offsets
+from .ik import apply_offsets, continued_bend_planes
 from .io.archive import ArchiveError, load_tree, save_tree
 from .limits import blend_within_limits, enforce_limits, limit_excess, rotvec_offsets, with_clip_range
-from .maths import minimum_jerk, smooth_norm, smoothstep, take_rows
+from .maths import minimum_jerk, safe_normalize, smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
 from .metrics import Metrics, measure
@@ -405,8 +405,9 @@ class Frames(eqx.Module):
     """Every frame of the window before balance: the blended ``pose`` (the key poses' offsets on
     the clip, limits enforced), and what balance aims each frame at: ``com_targets (W, 2)``,
     ``hand_targets (W, 2, 3)`` with ``hand_weights (W, 2)``, the warm start ``initial_xz (W, 2)``
-    and how far the pelvis is lowered in advance of the legs' reach, ``lower_m (W,)``
-    (:func:`plan_lowering`)."""
+    how far the pelvis is lowered in advance of the legs' reach, ``lower_m (W,)``
+    (:func:`plan_lowering`), and the arms' bend planes carried over the frames, ``arm_planes (W,
+    2, 3)`` (:func:`~anticipax._src.ik.continued_bend_planes`)."""
 
     pose: Pose
     com_targets: Float[Array, "W 2"]
@@ -414,6 +415,7 @@ class Frames(eqx.Module):
     hand_weights: Float[Array, "W 2"]
     initial_xz: Float[Array, "W 2"]
     lower_m: Float[Array, " W"]
+    arm_planes: Float[Array, "W 2 3"]
 
 
 #: s: the legs' lowering of the pelvis is planned this far ahead and behind (a Gaussian reach)
@@ -480,18 +482,25 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     x_init = ground(p_0[:, rig.pelvis]) + (targets - ground(com_at(character, q_0, p_0))) / frac
     own = jax.vmap(lambda p, s, x: leg_lowering(character, p, s, x))(pose, feet.frames, x_init)
     lower = plan_lowering(own, times_s, tl)
-    return Frames(pose, targets, hand_targets, hand_weights, x_init, lower)
+    # the blocking arms bend to the side they bent to in the frame before, where the blended arm
+    # passes through straight (its own plane turns over there): carried over the frames
+    ua, fa, hd = (list(c[k] for c in rig.arm_chains) for k in range(3))
+    upper, fore = p_0[:, fa] - p_0[:, ua], p_0[:, hd] - p_0[:, fa]
+    down = jnp.zeros(3, dtype).at[1].set(-1.0)
+    planes = continued_bend_planes(upper, fore, safe_normalize(jnp.cross(down, upper)), hand_weights <= 0.0)
+    return Frames(pose, targets, hand_targets, hand_weights, x_init, lower, planes)
 
 
 def balance_frames(character, frames: Frames, feet: FeetPlan, params: RuleParams, *, solver: str,
                    max_steps: int, com_tol_m: float = 1e-4, derivative: str = "jvp") -> BalanceResult:
     """Every frame re-balanced (:func:`~anticipax.balance`, ``vmap`` over the frames): the feet on
     their paths, the hands on theirs, the COM on its target."""
-    solve = lambda p, s, d, h, hw, x, lo: balance(character, p, s, d, head_follow=params.head_follow, hand_targets=h,
-                                                  hand_weights=hw, initial_xz=x, solver=solver, max_steps=max_steps,
-                                                  com_tol_m=com_tol_m, derivative=derivative, lower_m=lo)
+    solve = lambda p, s, d, h, hw, x, lo, ap: balance(character, p, s, d, head_follow=params.head_follow,
+                                                      hand_targets=h, hand_weights=hw, initial_xz=x, solver=solver,
+                                                      max_steps=max_steps, com_tol_m=com_tol_m, derivative=derivative,
+                                                      lower_m=lo, arm_planes=ap)
     return jax.vmap(solve)(frames.pose, feet.frames, frames.com_targets, frames.hand_targets, frames.hand_weights,
-                           frames.initial_xz, frames.lower_m)
+                           frames.initial_xz, frames.lower_m, frames.arm_planes)
 
 
 def _trunk_mask(character) -> np.ndarray:
