@@ -75,7 +75,8 @@ def test_a_bend_plane_carried_over_frames_keeps_its_side_through_straight():
     """An input arm that straightens and bends on through straight (its lower bone turning from
     +0.6 to -0.6 rad about a fixed axis, 61 frames) turns its own plane ``cross(upper, lower)``
     over at straight; ``continued_bend_planes`` keeps the first frame's side (every plane within
-    1e-9 of it: the motion is in one plane) and is its own where the limb is free. Solving the
+    1e-9 of it: the motion is in one plane) and is its own where the limb is free; handed back
+    (the drive going to zero) it turns to the limb's own side gradually. Solving the
     same held target (the elbow bent 90 degrees) on each frame's input, the elbow stays where it
     is with the carried plane (it moves less than 1e-9 m), and swings to the other side with the
     limb's own (the one-frame elbow pop of a Bandai block in its hold)."""
@@ -89,12 +90,23 @@ def test_a_bend_plane_carried_over_frames_keeps_its_side_through_straight():
     assert own[0] @ own[-1] < -0.99  # the own plane turns over
     fallback = np.broadcast_to([1.0, 0.0, 0.0], (T, 1, 3))
     carried = np.asarray(continued_bend_planes(jnp.asarray(upper[:, None]), jnp.asarray(lower[:, None]),
-                                               jnp.asarray(fallback), jnp.zeros((T, 1), bool)))[:, 0]
+                                               jnp.asarray(fallback), jnp.ones((T, 1))))[:, 0]
     np.testing.assert_allclose(carried, np.broadcast_to(own[0], (T, 3)), atol=1e-9)
     free = np.asarray(continued_bend_planes(jnp.asarray(upper[:, None]), jnp.asarray(lower[:, None]),
-                                            jnp.asarray(fallback), jnp.ones((T, 1), bool)))[:, 0]
+                                            jnp.asarray(fallback), jnp.zeros((T, 1))))[:, 0]
     bent = np.abs(ang) > 0.2
     np.testing.assert_allclose(free[bent], own[bent], atol=1e-9)
+    # handed back: driven wholly for the first 31 frames, then the drive going to zero over the
+    # rest; the plane turns from the carried side to the arm's own, half a turn over 30 frames
+    # (0.105 rad a frame, and the own plane's own turn near straight: at most 0.15), never in one
+    # frame (1.8 rad where the gap's sign near half a turn was left to noise), its own at the end
+    drive = np.concatenate([np.ones(31), np.linspace(1.0, 0.0, 30)])[:, None]
+    back = np.asarray(continued_bend_planes(jnp.asarray(upper[:, None]), jnp.asarray(lower[:, None]),
+                                            jnp.asarray(fallback), jnp.asarray(drive)))[:, 0]
+    np.testing.assert_allclose(back[:31], carried[:31], atol=1e-9)
+    np.testing.assert_allclose(back[-1], own[-1], atol=1e-9)
+    step = np.arccos(np.clip(np.sum(back[1:] * back[:-1], -1), -1, 1))
+    assert step.max() <= 0.15, step.max()
     # a held target, the elbow bent 90 degrees: solved on every frame's input
     root = np.zeros(3)
     target = np.array([0.0, -0.30, 0.0]) + np.array([0.26, 0.0, 0.0])  # forearm out along +x

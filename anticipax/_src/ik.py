@@ -188,32 +188,43 @@ def two_bone_ik(root, mid, end, target, pole, hinge_axis=None, reach_margin=1e-4
     return TwoBoneResult(delta_root, delta_mid, reachable, end_world)
 
 
-def continued_bend_planes(upper, lower, fallback, free):
+def continued_bend_planes(upper, lower, fallback, drive):
     """Bend-plane normals ``(T, n, 3)`` of ``n`` limbs over ``T`` frames of a motion (upper and
-    lower bone vectors ``upper, lower (T, n, 3)``), continuous in time: each frame's own plane
-    ``cross(upper, lower)``, turned to the side of the previous frame's (a ball joint passing
-    through straight turns its own plane over, and a limb bent by IK in that plane would swing
-    to the other side in one frame), and where the limb is within ``_STRAIGHT_RAD`` of straight
-    (its plane is noise) the previous frame's, carried on (a scan over frames). Where ``free (T,
-    n)`` (the limb is not driven: it keeps its pose) and in the first frame, the plane is the
-    frame's own, or ``fallback (T, n, 3)`` as the limb nears straight."""
+    lower bone vectors ``upper, lower (T, n, 3)``), continuous in time, for limbs driven by IK
+    with weight ``drive (T, n)`` (0: the limb keeps its pose). The carried plane is each frame's
+    own plane ``cross(upper, lower)`` turned to the side of the previous frame's (a ball joint
+    passing through straight turns its own plane over, and a limb bent by IK in that plane would
+    swing to the other side in one frame), and where the limb is within ``_STRAIGHT_RAD`` of
+    straight (its plane is noise) the previous frame's, carried on (a scan over frames); it
+    starts again from the frame's own (``fallback (T, n, 3)`` as the limb nears straight) where
+    the limb is not driven. The plane returned is the carried one turned about the upper bone
+    toward the frame's own by ``1 - drive`` of the angle between them: the carried plane where
+    the limb is driven wholly, its own where it is not, and between them as the drive comes in
+    and goes (a limb handed back to its pose turns back to its own side over the hand-over)."""
     cos_b = jnp.sum(safe_normalize(upper) * safe_normalize(lower), -1)
     w = smoothstep(jnp.arccos(jnp.clip(cos_b, -1.0, 1.0)) / _STRAIGHT_RAD)[..., None]
     own = safe_normalize(jnp.cross(upper, lower))
     start = safe_normalize(w * own + (1.0 - w) * fallback)  # (T, n, 3)
+    u_hat = safe_normalize(upper)
 
     def step(prev, x):
-        n, wt, u, st, f = x
+        n, wt, u, st, free = x
         n = jnp.where(jnp.sum(n * prev, -1, keepdims=True) < 0, -n, n)
-        u_hat = safe_normalize(u)
-        carried = safe_normalize(prev - u_hat * jnp.sum(prev * u_hat, -1, keepdims=True))
+        carried = safe_normalize(prev - u * jnp.sum(prev * u, -1, keepdims=True))
         out = safe_normalize(wt * n + (1.0 - wt) * carried)
         out = jnp.where(jnp.sum(out * out, -1, keepdims=True) > 0.5, out, st)
-        out = jnp.where(f[..., None], st, out)
+        out = jnp.where(free[..., None], st, out)
         return out, out
 
-    _, planes = jax.lax.scan(step, start[0], (own, w, upper, start, free))
-    return planes
+    _, carried = jax.lax.scan(step, start[0], (own, w, u_hat, start, drive <= 0.0))
+    # turned toward the frame's own plane (start) about the upper bone by (1 - drive) of the gap
+    sin_g = jnp.sum(u_hat * jnp.cross(carried, start), -1)
+    cos_g = jnp.sum(carried * start, -1)
+    ok = (sin_g * sin_g + cos_g * cos_g) > 1e-12
+    # unwrapped over the frames: a gap near half a turn keeps the way it turns (its sign is noise)
+    gap = jnp.unwrap(jnp.arctan2(jnp.where(ok, sin_g, 0.0), jnp.where(ok, cos_g, 1.0)), axis=0)
+    turn = (1.0 - jnp.clip(drive, 0.0, 1.0)) * gap
+    return quat.rotate(quat.from_axis_angle(u_hat, turn), carried)
 
 
 def identity_offsets(num_joints: int, dtype):

@@ -483,11 +483,12 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     own = jax.vmap(lambda p, s, x: leg_lowering(character, p, s, x))(pose, feet.frames, x_init)
     lower = plan_lowering(own, times_s, tl)
     # the blocking arms bend to the side they bent to in the frame before, where the blended arm
-    # passes through straight (its own plane turns over there): carried over the frames
+    # passes through straight (its own plane turns over there): carried over the frames, and
+    # turned back to the arm's own side as the hand path hands back to the blend
     ua, fa, hd = (list(c[k] for c in rig.arm_chains) for k in range(3))
     upper, fore = p_0[:, fa] - p_0[:, ua], p_0[:, hd] - p_0[:, fa]
     down = jnp.zeros(3, dtype).at[1].set(-1.0)
-    planes = continued_bend_planes(upper, fore, safe_normalize(jnp.cross(down, upper)), hand_weights <= 0.0)
+    planes = continued_bend_planes(upper, fore, safe_normalize(jnp.cross(down, upper)), hand_weights)
     return Frames(pose, targets, hand_targets, hand_weights, x_init, lower, planes)
 
 
