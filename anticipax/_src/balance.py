@@ -417,8 +417,7 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
             raise ValueError(f"balance: hand_targets must be (2, 3) and hand_weights (2,) (left, right); got shapes "
                              f"{hand_targets.shape} and {hand_weights.shape}")
     prob = _make_problem(character, pose, support, desired_com, head_base, follow, hand_targets, hand_weights,
-                         None if lower_m is None else jnp.asarray(lower_m, dtype),
-                         None if arm_planes is None else jnp.asarray(arm_planes, dtype))
+                         lower_m, arm_planes)
     x0 = prob.p0[rig.pelvis, jnp.asarray([0, 2])]
     if initial_xz is not None:
         initial_xz = jnp.asarray(initial_xz, dtype)

@@ -404,7 +404,7 @@ def plan_feet(character, motion: Motion, halted: Motion, win: ClipWindow, tl: Ti
 class Frames(eqx.Module):
     """Every frame of the window before balance: the blended ``pose`` (the key poses' offsets on
     the clip, limits enforced), and what balance aims each frame at: ``com_targets (W, 2)``,
-    ``hand_targets (W, 2, 3)`` with ``hand_weights (W, 2)``, the warm start ``initial_xz (W, 2)``
+    ``hand_targets (W, 2, 3)`` with ``hand_weights (W, 2)``, the warm start ``initial_xz (W, 2)``,
     how far the pelvis is lowered in advance of the legs' reach, ``lower_m (W,)``
     (:func:`plan_lowering`), and the arms' bend planes carried over the frames, ``arm_planes (W,
     2, 3)`` (:func:`~anticipax._src.ik.continued_bend_planes`)."""
