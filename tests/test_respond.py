@@ -285,6 +285,63 @@ def test_timeline_weights_are_smooth_and_phased():
     assert not bool(fast.startle_on)
     late = make_timeline(jnp.asarray(0.3), jnp.asarray(0.35), jnp.asarray(True), p)
     assert bool(late.late)
+    # the approach to the sustained pose takes approach_min_s at least (0.2 s): from the startle
+    # (contact 0.3 s after the appearance: sustained at 0.58, not 0.55) or, without one, from the
+    # appearance (sustained at 0.5, when the threat arrives; 0.15 s after it for a threat 0.05 s away)
+    assert float(p.approach_min_s) == 0.2
+    quick = make_timeline(jnp.asarray(0.3), jnp.asarray(0.6), jnp.asarray(True), p)
+    assert bool(quick.startle_on) and float(quick.sustain_s) == pytest.approx(0.58) and not bool(quick.late)
+    assert float(fast.sustain_s) == pytest.approx(0.5) and not bool(fast.late)
+    assert float(late.sustain_s) == pytest.approx(0.5) and float(late.release_s) == pytest.approx(0.65)
+    slow = make_timeline(jnp.asarray(0.3), jnp.asarray(0.6), jnp.asarray(True), RuleParams(approach_min_s=0.0))
+    assert float(slow.sustain_s) == pytest.approx(0.55)
+
+
+def _numpy_pace(hands, shoulders, upper, fore, band):
+    """The arm's joint-space distance travelled along hand positions ``hands (N, 3)`` (shoulder
+    ``shoulders (N, 3)``), cumulative: the hand's moves over the arm's length, the turns of the
+    shoulder-to-hand direction, the changes of the elbow's inner angle (law of cosines on the
+    soft-reach distance), taken together, written out in numpy."""
+    rel = hands - shoulders
+    d = np.linalg.norm(rel, axis=-1)
+    L = upper + fore
+    s0 = L - band
+    d = np.where(d > s0, s0 + band * (1.0 - np.exp(-(d - s0) / band)), d)
+    bend = np.arccos(np.clip((upper ** 2 + fore ** 2 - d ** 2) / (2 * upper * fore), -1.0, 1.0))
+    u = rel / np.linalg.norm(rel, axis=-1, keepdims=True)
+    turn = np.arccos(np.clip(np.sum(u[1:] * u[:-1], -1), -1.0, 1.0))
+    step = np.sqrt((np.linalg.norm(np.diff(hands, axis=0), axis=-1) / L) ** 2 + np.diff(bend) ** 2 + turn ** 2)
+    return np.concatenate([[0.0], np.cumsum(step)]), bend
+
+
+def test_a_hand_keeps_its_straight_path_at_the_arms_even_pace():
+    """``paced_progress`` retimes a hand along its straight path so that the arm's joints move at
+    an even pace (the method's straight-line hand paths, with the elbow no longer straightening
+    in the few frames where the path crosses the arm's length). A hand from beside the shoulder
+    out past the arm's reach (a 30 + 26 cm arm, its shoulder moving 5 cm), at a minimum-jerk
+    progress over 61 frames: the ends are kept (1e-12) and the progress rises; the hand stays on
+    its line; the joint-space distance it has covered (``_numpy_pace``) is the timeline's
+    progress to 2 % of the whole (the pace is measured on 17 points); and the elbow's largest
+    change in a frame is under 0.8 of the untimed path's (measured 0.73: the turn of the
+    shoulder-to-hand direction and the hand's own move share the pace)."""
+    from anticipax._src.timeline import paced_progress
+
+    upper, fore = np.array([0.30]), np.array([0.26])
+    band = 0.15 * (upper + fore)
+    start, end = np.array([[0.12, -0.22, 0.10]]), np.array([[0.62, 0.12, 0.28]])
+    sh0, sh1 = np.zeros((1, 3)), np.array([[-0.05, 0.0, 0.0]])
+    w = np.asarray(minimum_jerk(jnp.linspace(0.0, 1.0, 61)))
+    s = np.asarray(paced_progress(jnp.asarray(w), *(jnp.asarray(x) for x in (start, end, sh0, sh1, upper, fore, band))))[:, 0]
+    assert abs(s[0]) <= 1e-12 and abs(s[-1] - 1.0) <= 1e-12 and np.all(np.diff(s) >= 0.0)
+    hands, shoulders = start + s[:, None] * (end - start), sh0 + s[:, None] * (sh1 - sh0)
+    along = np.cross(hands - start, (end - start) / np.linalg.norm(end - start))
+    assert np.abs(along).max() <= 1e-12
+    pace, bend = _numpy_pace(hands, shoulders, upper[0], fore[0], band[0])
+    assert np.abs(pace / pace[-1] - w).max() <= 0.02, np.abs(pace / pace[-1] - w).max()
+    plain = start + w[:, None] * (end - start)
+    _, bend_plain = _numpy_pace(plain, sh0 + w[:, None] * (sh1 - sh0), upper[0], fore[0], band[0])
+    assert np.abs(np.diff(bend)).max() < 0.8 * np.abs(np.diff(bend_plain)).max(), (
+        np.abs(np.diff(bend)).max(), np.abs(np.diff(bend_plain)).max())
 
 
 def test_bvh_export_reimports_with_bvhio(tmp_path):

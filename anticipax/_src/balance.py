@@ -35,7 +35,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .character import upper_body_mask
-from .ik import apply_offsets, bend_axes, compose_world, soft_reach, two_bone_ik
+from .ik import ARM_SOFT_REACH, apply_offsets, bend_axes, compose_world, soft_reach, two_bone_ik
 from .limits import max_limit_excess
 from .kinematics import com, fk_transforms, foot_contact_points, ground
 from .maths import put_rows, safe_normalize, smoothstep, softmin, take_rows
@@ -163,9 +163,6 @@ def _make_problem(character, pose, support, target_com, head_base, head_follow, 
 
 
 _SOFT_REACH = 0.01  # of a leg's reach: where soft IK starts to hold the leg back from straight
-#: of an arm's length: where soft IK starts to hold a reaching arm back from straight (a hand
-#: target moving out of reach no longer snaps the elbow straight and stops it dead)
-_ARM_SOFT_REACH = 0.05
 
 
 def _leg_caps(character, p0, feet_pos, leg_reach, xz, y, turn):
@@ -284,7 +281,10 @@ def _build(character, prob: _Problem, xz):
         poles, bend_poles = jnp.concatenate([poles, arm_poles]), jnp.concatenate([bend_poles, arm_poles])
         legs += [False, False]
     # the legs and the arms in one batched solve (one copy of the program, which is differentiated)
-    soft = jnp.asarray([0.0 if leg else _ARM_SOFT_REACH for leg in legs], q1.dtype)
+    # (an arm by as much as its hand is sent to its target: one that keeps its pose keeps it)
+    soft = jnp.zeros(len(legs), q1.dtype)
+    if prob.arms:
+        soft = soft.at[2:].set(ARM_SOFT_REACH * prob.hand_weights)
     # the arms' bend planes carried over the frames where given (zero: the limb's own)
     planes = jnp.zeros((len(legs), 3), q1.dtype)
     if prob.arms:
@@ -450,7 +450,7 @@ def balance(character, pose: Pose, support: Support, desired_com, head_target=No
         # back from straight)
         ua, fa = jnp.asarray(rig.upper_arms), jnp.asarray(rig.forearms)
         arm = jnp.linalg.norm(p[fa] - p[ua], axis=-1) + jnp.linalg.norm(p[hands] - p[fa], axis=-1)
-        reach = jnp.linalg.norm(prob.hand_targets - p[ua], axis=-1) < arm * (1.0 - _ARM_SOFT_REACH) - 1e-3
+        reach = jnp.linalg.norm(prob.hand_targets - p[ua], axis=-1) < arm * (1.0 - ARM_SOFT_REACH) - 1e-3
         # a hand only partly sent to its target (weight < 1) is not held to it
         hands_ok = jnp.all((hand_err <= hand_tol_m) | ~reach | (prob.hand_weights < 1.0))
     else:

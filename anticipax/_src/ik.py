@@ -51,6 +51,14 @@ def aim_rotation(a, b):
     return quat.normalize(q)
 
 
+#: of an arm's length: where soft IK starts to hold a reaching arm back from straight. A hand
+#: target moving out of reach then straightens the elbow gradually, never snapping it straight in
+#: the frame it passes the arm's length; a target beyond ``1 - ARM_SOFT_REACH`` of the length is
+#: missed by design (the arm points at it, held back from straight: at the arm's length, by
+#: 5.5 % of it, the elbow bent 38 degrees).
+ARM_SOFT_REACH = 0.15
+
+
 def soft_reach(d, reach, band):
     """Soft IK: the distance a limb of ``reach`` is asked to span for a target ``d`` away,
     unchanged up to ``reach - band`` and then approaching ``reach`` exponentially (a continuous

@@ -12,6 +12,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import quaternion as quat
 from .maths import safe_normalize
+from .ik import ARM_SOFT_REACH
 from .kinematics import ground
 from .threat import body_frame
 
@@ -155,7 +156,7 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
     block_err = quat.safe_norm(perp, axis=-1)
     ua, fa = jnp.asarray(rig.upper_arms), jnp.asarray(rig.forearms)
     arm = jnp.linalg.norm(p[fa] - p[ua], axis=-1) + jnp.linalg.norm(hands - p[fa], axis=-1)
-    reachable = ((jnp.linalg.norm(block.targets - p[ua], axis=-1) <= arm) & block.reachable & ~block.limited
+    reachable = ((jnp.linalg.norm(block.targets - p[ua], axis=-1) <= (1.0 - ARM_SOFT_REACH) * arm) & block.reachable & ~block.limited
                  & (block.weights >= 0.5) & tl.active)
     toward = -anticipation.features.threat_dir_world
     face = _face_away(character, q, p, q_clip, toward)

@@ -73,11 +73,12 @@ class RuleParams(eqx.Module):
     # timeline: the sustained pose is reached sustain_lead_s before contact and held hold_s past
     # it, then the clip returns over return_s (each foot following its clip foot's gait, lifted
     # step_height_m while it steps); the startle is left out when it would come less than startle_min_gap_s
-    # before the sustained pose
+    # before the sustained pose; the approach to the sustained pose takes approach_min_s at least
     sustain_lead_s: Float[Array, ""] = eqx.field(default=0.05, converter=_as_float)
     hold_s: Float[Array, ""] = eqx.field(default=0.15, converter=_as_float)
     return_s: Float[Array, ""] = eqx.field(default=0.6, converter=_as_float)
     startle_min_gap_s: Float[Array, ""] = eqx.field(default=0.1, converter=_as_float)
+    approach_min_s: Float[Array, ""] = eqx.field(default=0.2, converter=_as_float)
     step_height_m: Float[Array, ""] = eqx.field(default=0.06, converter=_as_float)
 
     def __check_init__(self):

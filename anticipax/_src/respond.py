@@ -33,7 +33,7 @@ from . import quaternion as quat
 from .anticipation import Anticipation, anticipate
 from .balance import BalanceResult, balance, leg_lowering, moving_fraction
 from .character import strip_metadata, upper_body_mask
-from .ik import apply_offsets, continued_bend_planes
+from .ik import ARM_SOFT_REACH, apply_offsets, continued_bend_planes
 from .io.archive import ArchiveError, load_tree, save_tree
 from .limits import blend_within_limits, enforce_limits, limit_excess, rotvec_offsets, with_clip_range
 from .maths import minimum_jerk, safe_normalize, smooth_norm, smoothstep, take_rows
@@ -46,7 +46,7 @@ from .solver import DERIVATIVES
 from .support import Support, desired_com, plant_feet
 from .threat import Threat, inert_unless_usable, usable
 from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_offsets, foot_paths, hand_paths,
-                       make_timeline, response_window_s, weights)
+                       make_timeline, paced_progress, response_window_s, weights)
 from .rig import needs_roles
 
 __all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip", "resumed_clip",
@@ -466,13 +466,24 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     q_k, p_k = fk_transforms(character, keys)  # the startle, the sustained pose, the clip at the startle
     target_s = ground(com_at(character, q_k[2], p_k[2]))
     target_s = target_s + w_s.balance * (centre + w_s.sustained * (braced - centre) - target_s)
-    hands_s = take_rows(p_k[0], rig.hands) + _predicted_shift(character, q_k[0], p_k[0], feet.planted, target_s,
-                                                              frac)[None]
+    shift_s = _predicted_shift(character, q_k[0], p_k[0], feet.planted, target_s, frac)
+    hands_s = take_rows(p_k[0], rig.hands) + shift_s[None]
     # a blocking hand stays where the rules put it (on the threat's path, inside the arm's limits);
     # the other moves with the body
-    hands_p = a.hands_m + (1.0 - a.block.weights[:, None]) * _predicted_shift(character, q_k[1], p_k[1], feet.planted,
-                                                                              braced, frac)[None]
-    hand_targets = hand_paths(w, take_rows(feet.p_world, rig.hands), hands_s, hands_p)
+    shift_p = _predicted_shift(character, q_k[1], p_k[1], feet.planted, braced, frac)
+    hands_p = a.hands_m + (1.0 - a.block.weights[:, None]) * shift_p[None]
+    # the approach's hands keep their straight paths at the arm joints' even pace (from the
+    # startle's hands, or the clip's at the appearance without a startle, to the sustained pose's)
+    clip_hands = take_rows(feet.p_world, rig.hands)
+    ua, fa, hd = (list(c[k] for c in rig.arm_chains) for k in range(3))
+    from_pose = jnp.where(tl.startle_on, p_k[0], p_k[2])
+    from_hands = jnp.where(tl.startle_on, hands_s, at_time(times_s, clip_hands, tl.appear_s))
+    upper = quat.safe_norm(take_rows(p_k[1], fa) - take_rows(p_k[1], ua), axis=-1)
+    fore = quat.safe_norm(take_rows(p_k[1], hd) - take_rows(p_k[1], fa), axis=-1)
+    paced = paced_progress(w.sustained, from_hands, hands_p, take_rows(from_pose, ua) + shift_s[None],
+                           take_rows(p_k[1], ua) + shift_p[None], upper, fore, ARM_SOFT_REACH * (upper + fore))
+    progress = jnp.where((times_s < tl.release_s)[:, None], paced, w.sustained[:, None])
+    hand_targets = hand_paths(w, clip_hands, hands_s, hands_p, progress)
     # a blocking hand follows its straight path as the sustained pose comes in (from the startle
     # through the hold), handing back to the joint-space blend over the return; an arm that does
     # not block keeps the blend (the rules' recoil and startle already place it)
@@ -485,7 +496,6 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     # the blocking arms bend to the side they bent to in the frame before, where the blended arm
     # passes through straight (its own plane turns over there): carried over the frames, and
     # turned back to the arm's own side as the hand path hands back to the blend
-    ua, fa, hd = (list(c[k] for c in rig.arm_chains) for k in range(3))
     upper, fore = p_0[:, fa] - p_0[:, ua], p_0[:, hd] - p_0[:, fa]
     down = jnp.zeros(3, dtype).at[1].set(-1.0)
     planes = continued_bend_planes(upper, fore, safe_normalize(jnp.cross(down, upper)), hand_weights)

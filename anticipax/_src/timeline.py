@@ -12,8 +12,10 @@ Phases, on the clip's clock (seconds)::
        clip → startle   startle → sustained   held            sustained → clip
 
 ``settle = appear + plant_lookahead_s`` (both feet down, the COM on its target);
-``startle = appear + startle_latency_s``; ``sustain = contact - sustain_lead_s`` (never sooner
-than the startle latency after the threat appears); ``release = max(contact, sustain) + hold_s``;
+``startle = appear + startle_latency_s``; ``sustain = contact - sustain_lead_s``, never sooner
+than the startle latency after the threat appears nor than ``approach_min_s`` after the approach
+starts (at the startle, or at the appearance without one: a limb needs that long to get into the
+sustained pose, so a sudden threat is blocked late rather than at a speed no arm reaches); ``release = max(contact, sustain) + hold_s``;
 ``end = release + return_s``. The startle is left out (the clip blends straight to the sustained
 pose) when the caller asks or when less than ``startle_min_gap_s`` would separate it from the
 sustained pose. Every weight is a minimum-jerk ramp (zero velocity and acceleration at both ends).
@@ -30,12 +32,13 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
+from .ik import soft_reach
 from .kinematics import ground
 from .maths import minimum_jerk, smooth_norm, smoothstep
 from .params import RuleParams
 
 __all__ = ["response_window_s", "Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "blend_rotvec_offsets", "hand_paths",
-           "foot_paths"]
+           "paced_progress", "foot_paths"]
 
 
 _LANDING_CLEARANCE_M = 0.03  # a landing foot keeps this much of the ground until over its spot
@@ -77,7 +80,9 @@ def make_timeline(appear_s, contact_s, hit, params, startle: bool = True, end_li
     t_s = t_a + params.startle_latency_s
     want = t_c - params.sustain_lead_s
     on = jnp.asarray(bool(startle)) & (want - t_s >= params.startle_min_gap_s)
-    t_p = jnp.maximum(want, t_s)
+    # the limbs take approach_min_s at least to get from where the approach starts (the startle
+    # pose, or the clip at the appearance) to the sustained pose
+    t_p = jnp.maximum(jnp.maximum(want, t_s), jnp.where(on, t_s, t_a) + params.approach_min_s)
     t_r = jnp.maximum(t_c, t_p) + params.hold_s
     t_e = t_r + params.return_s
     compressed = jnp.asarray(False)
@@ -138,12 +143,50 @@ def blend_rotvec_offsets(w: Weights, startle_offsets, sustained_offsets):
     return a * lead(startle_offsets) + w.sustained[..., None, None] * lead(sustained_offsets)
 
 
-def hand_paths(w: Weights, clip_hands, startle_hands, sustained_hands):
+def hand_paths(w: Weights, clip_hands, startle_hands, sustained_hands, progress=None):
     """World hand targets ``(..., 2, 3)``: from the clip's hands ``clip_hands (..., 2, 3)`` to
     ``startle_hands (2, 3)``, then in straight lines to ``sustained_hands (2, 3)`` (the block's
-    intercepts), held, and back to the clip's."""
+    intercepts), held, and back to the clip's. ``progress (..., 2)``: how far each hand is along
+    the way to the sustained pose's (default ``w.sustained``; :func:`paced_progress`)."""
+    progress = w.sustained[..., None] if progress is None else progress
     base = clip_hands + w.startle[..., None, None] * (jnp.broadcast_to(startle_hands, clip_hands.shape) - clip_hands)
-    return base + w.sustained[..., None, None] * (jnp.broadcast_to(sustained_hands, base.shape) - base)
+    return base + progress[..., None] * (jnp.broadcast_to(sustained_hands, base.shape) - base)
+
+
+_PACE_SAMPLES = 17  # points along a hand path at which its joint-space pace is measured
+
+
+def paced_progress(progress, start, end, shoulder_start, shoulder_end, upper_m, fore_m, band_m):
+    """How far ``(..., H)`` along their straight paths the hands are, at the timeline's
+    ``progress (...)`` (a weight from 0 to 1), so that the arm's joints move at an even pace.
+    Each hand ``h`` goes from ``start (H, 3)`` to ``end (H, 3)`` while its shoulder goes from
+    ``shoulder_start`` to ``shoulder_end`` (``H`` arms of ``upper_m``, ``fore_m`` segments, held
+    back from straight over ``band_m`` by soft IK). The pace of a step along the path is the
+    hand's move over the arm's length, the turn of the shoulder-to-hand direction and the
+    elbow's change of bend, taken together (as a distance); a path that passes close to the
+    shoulder, or that takes the arm out to straight, then turns the arm as evenly as any other
+    instead of in the frames where the bend or the direction changes fastest. The path and its
+    ends are unchanged: only the timing along it."""
+    dtype = start.dtype
+    s = jnp.linspace(0.0, 1.0, _PACE_SAMPLES, dtype=dtype)[:, None, None]  # (K, 1, 1)
+    hand = start[None] + s * (end - start)[None]  # (K, H, 3)
+    rel = hand - (shoulder_start[None] + s * (shoulder_end - shoulder_start)[None])
+    d = smooth_norm(rel)  # (K, H)
+    u, f = upper_m[None], fore_m[None]
+    reach = u + f
+    d = soft_reach(d, reach, band_m[None])
+    cos_in = (u * u + f * f - d * d) / (2.0 * u * f)
+    bend = jnp.arccos(jnp.clip(cos_in, -1.0 + 1e-7, 1.0 - 1e-7))  # the elbow's inner angle
+    direction = rel / smooth_norm(rel)[..., None]
+    turn = 2.0 * jnp.arctan2(smooth_norm(direction[1:] - direction[:-1]), smooth_norm(direction[1:] + direction[:-1]))
+    step = jnp.sqrt(jnp.square(smooth_norm(hand[1:] - hand[:-1]) / reach) + jnp.square(bend[1:] - bend[:-1])
+                    + jnp.square(turn))  # (K-1, H)
+    pace = jnp.concatenate([jnp.zeros_like(step[:1]), jnp.cumsum(step, axis=0)], axis=0)
+    pace = pace / pace[-1:]
+    grid = s[:, 0, 0]
+    flat = jnp.reshape(progress, (-1,))
+    out = jax.vmap(lambda e: jnp.interp(flat, e, grid), in_axes=1, out_axes=-1)(pace)  # (N, H)
+    return jnp.reshape(out, jnp.shape(progress) + (start.shape[0],))
 
 
 def at_time(t, values, t0):
