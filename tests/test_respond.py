@@ -23,10 +23,10 @@ N = {"humanoid3d": 96, "cmu": 48}
 WINDOW_S = 2.4  # covers the longest response of the default parameters (2.33 s)
 #: Peak joint angular speed may exceed the clip's own peak by this much (rad/s). The median
 #: excess is 6 rad/s on humanoid3d and 17 on the CMU rig (its knees in the return step, at 60 fps;
-#: the startle is reached in 80 ms, a block in as little as 0.2 s); the worst are blocking arms
-#: whose per-frame IK switches branch for two or three frames (measured up to 28 rad/s on
-#: humanoid3d, 51 on the CMU rig after the despike filter, a known defect). README, "The response".
-PEAK_SPEED_BOUND_RPS = 55.0
+#: the startle is reached in 80 ms, a block in 0.2 s at the least); the worst measured 15 and 31
+#: rad/s (28 and 51 before the blocking arms' bend planes were carried over the frames).
+#: docs/guide/response.md, "Measured by the tests".
+PEAK_SPEED_BOUND_RPS = 35.0
 TYPICAL_SPEED_EXCESS_RPS = {True: 8.0, False: 20.0}  # keyed by "is humanoid3d"
 
 

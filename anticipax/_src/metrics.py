@@ -44,8 +44,9 @@ class Metrics(eqx.Module):
     - ``block_error_m (2,)``: each hand's distance, in the frame nearest contact, from its
       intercept line: the threat's path (the line of its motion at contact), or for a two-handed
       block the parallel line through the hand's intercept, half the hand spacing to the side; ``block_weight (2,)``: how much each arm blocks;
-      ``block_reachable (2,)``: its intercept was within the arm's length of the shoulder then,
-      and the rules reached it inside the joint limits.
+      ``block_reachable (2,)``: its intercept was within the arm's soft reach of the shoulder
+      then (``1 - ik.ARM_SOFT_REACH`` of the arm's length: beyond it the arm is held back from
+      straight by design), and the rules reached it inside the joint limits.
     - ``face_away_deg``: angle between where the face points at contact and the direction of the
       threat (0 facing it, 180 facing straight away); ``clip_face_away_deg``: the clip's.
     - ``startle_latency_s``: from the appearance to the frame whose neck, clavicles and lower
