@@ -478,10 +478,10 @@ def blend_frames(character, a: Anticipation, tl: Timeline, w: Weights, feet: Fee
     ua, fa, hd = (list(c[k] for c in rig.arm_chains) for k in range(3))
     from_pose = jnp.where(tl.startle_on, p_k[0], p_k[2])
     from_hands = jnp.where(tl.startle_on, hands_s, at_time(times_s, clip_hands, tl.appear_s))
-    upper = quat.safe_norm(take_rows(p_k[1], fa) - take_rows(p_k[1], ua), axis=-1)
-    fore = quat.safe_norm(take_rows(p_k[1], hd) - take_rows(p_k[1], fa), axis=-1)
+    upper_m = quat.safe_norm(take_rows(p_k[1], fa) - take_rows(p_k[1], ua), axis=-1)
+    fore_m = quat.safe_norm(take_rows(p_k[1], hd) - take_rows(p_k[1], fa), axis=-1)
     paced = paced_progress(w.sustained, from_hands, hands_p, take_rows(from_pose, ua) + shift_s[None],
-                           take_rows(p_k[1], ua) + shift_p[None], upper, fore, ARM_SOFT_REACH * (upper + fore))
+                           take_rows(p_k[1], ua) + shift_p[None], upper_m, fore_m, ARM_SOFT_REACH * (upper_m + fore_m))
     progress = jnp.where((times_s < tl.release_s)[:, None], paced, w.sustained[:, None])
     hand_targets = hand_paths(w, clip_hands, hands_s, hands_p, progress)
     # a blocking hand follows its straight path as the sustained pose comes in (from the startle

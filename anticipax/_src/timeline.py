@@ -171,13 +171,13 @@ def paced_progress(progress, start, end, shoulder_start, shoulder_end, upper_m, 
     s = jnp.linspace(0.0, 1.0, _PACE_SAMPLES, dtype=dtype)[:, None, None]  # (K, 1, 1)
     hand = start[None] + s * (end - start)[None]  # (K, H, 3)
     rel = hand - (shoulder_start[None] + s * (shoulder_end - shoulder_start)[None])
-    d = smooth_norm(rel)  # (K, H)
+    dist = smooth_norm(rel)  # (K, H)
     u, f = upper_m[None], fore_m[None]
     reach = u + f
-    d = soft_reach(d, reach, band_m[None])
+    d = soft_reach(dist, reach, band_m[None])
     cos_in = (u * u + f * f - d * d) / (2.0 * u * f)
     bend = jnp.arccos(jnp.clip(cos_in, -1.0 + 1e-7, 1.0 - 1e-7))  # the elbow's inner angle
-    direction = rel / smooth_norm(rel)[..., None]
+    direction = rel / dist[..., None]
     turn = 2.0 * jnp.arctan2(smooth_norm(direction[1:] - direction[:-1]), smooth_norm(direction[1:] + direction[:-1]))
     step = jnp.sqrt(jnp.square(smooth_norm(hand[1:] - hand[:-1]) / reach) + jnp.square(bend[1:] - bend[:-1])
                     + jnp.square(turn))  # (K-1, H)
