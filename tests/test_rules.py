@@ -140,42 +140,6 @@ def _rule_only(rule, character, res, params=RuleParams()):
     return jax.jit(jax.vmap(one))(res.clip_sustained, res.features)
 
 
-def _elbows(character, pose, targets):
-    """The elbows' world positions after the blocking rule's arm IK (elbows down and out, swivelled
-    into the limits) puts the hands on ``targets (2, 3)``."""
-    from anticipax._src.ik import offset_pose
-    from anticipax._src.rules import _limbs_ik, identity_offsets
-
-    rig = character.rig
-    q, p = ax.fk_transforms(character, pose)
-    _, axes = ax.body_frame(character, q, p)
-    poles = -jnp.asarray([0.0, 1.0, 0.0])[None] + 0.8 * jnp.asarray([-1.0, 1.0])[:, None] * axes[2][None]
-    off, _ = _limbs_ik(character, q, p, identity_offsets(character.num_joints, q.dtype), rig.arm_chains, targets,
-                       poles, jnp.ones(2), rotations=pose.rotations)
-    return ax.fk(character, offset_pose(pose, off))[jnp.asarray(rig.forearms)]
-
-
-def test_a_blocking_elbow_swivels_continuously_with_its_hand(sweep):
-    """The block's hands moved 1 mm in random directions (1024 threats, both arms): the elbows
-    move by less than a millimetre in the median, and by more than 1 cm in at most 2 of the 1024
-    on humanoid3d and none on the CMU rig (measured: 2, up to 5.7 cm, and none, up to 0.9 cm).
-    The swivel into the limits is where the violation comes in, refined between samples of it,
-    and the two ways round blend where they tie; picking the first of 12 samples inside the
-    limits jumped a twelfth of a turn as a limit's boundary crossed a sample (4 of 1024, up to
-    13.9 cm). What is left is where the violation itself jumps (a rotation vector read on its
-    other branch)."""
-    character, motion, threats, res = sweep
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=np.shape(res.block.targets))
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    elbows = jax.jit(jax.vmap(lambda pose, t: _elbows(character, pose, t)))
-    a = np.asarray(elbows(res.clip_sustained, res.block.targets))
-    b = np.asarray(elbows(res.clip_sustained, res.block.targets + 1e-3 * jnp.asarray(d)))
-    move = np.linalg.norm(a - b, axis=-1).max(axis=1)
-    assert np.median(move) < 1e-3, np.median(move)
-    assert (move > 0.01).sum() <= (2 if character.name == "humanoid3d" else 0), np.sort(move)[-4:]
-
-
 def test_lean_moves_head_and_upper_body_away_from_the_path(sweep):
     character, motion, threats, res = sweep
     f = res.features

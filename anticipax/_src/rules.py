@@ -56,26 +56,15 @@ def _chest_point(character, p, axes):
     return p[character.rig.spine[-1]] + axes[0] * (0.08 * character.body.stature_m)
 
 
-#: rad: the softness of the choice between swivelling an elbow one way or the other to keep it
-#: inside its limits: where one way needs this much less swivel than the other, it weighs e times
-#: as much
-_SWIVEL_SOFTNESS_RAD = 0.1
-
-
-def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weights, rotations=None, swivels=24):
+def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weights, rotations=None, swivels=12):
     """Two-bone IK of ``n`` limbs at once (one batched solve), ``chains = ((root, mid, end), ...)``
     (static; distinct joints) toward ``targets (n, 3)`` with ``poles (n, 3)``, composed into
     ``offsets`` with ``weights (n,)``. Returns ``(offsets, results)`` (a batched
     :class:`~anticipax.ik.TwoBoneResult`).
 
     With the pose's local ``rotations`` given, each elbow (knee) swivels about the root-target
-    axis, away from its pole, to where the root and middle joints come inside their limits (or,
-    failing that, least outside): the violation is sampled at ``swivels`` steps around the turn,
-    and on each side of the pole the first sample within it is refined to where the violation
-    comes down to it (linear between the samples, then one step of regula falsi). The two sides' swivels are blended by a logistic of
-    how much nearer the pole each is (:data:`_SWIVEL_SOFTNESS_RAD`), so the swivel is continuous
-    in the target: it moves across as a boundary of the limits does, and goes through the pole
-    (where the limits then clamp it) rather than jumping from one side to the other at a tie.
+    axis to the first of ``swivels`` poles, in order of distance from its pole, that keeps the
+    root and middle joints inside their limits (or, failing that, the least violating one).
     """
     r, m, e = (tuple(int(c[k]) for c in chains) for k in range(3))
     n = len(chains)
@@ -84,52 +73,25 @@ def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weig
     ik = jax.vmap(two_bone_ik)
     if rotations is not None and swivels > 1:
         axis = safe_normalize(targets - P(p_world, r))  # (n, 3)
+        steps = [0.0] + [sg * k for k in range(1, swivels // 2 + 1) for sg in (1.0, -1.0)][: swivels - 1]
+        ang = jnp.asarray(steps, q_world.dtype) * (jnp.pi / (swivels // 2))  # (K,)
+        K = ang.shape[0]
+        spin = quat.from_axis_angle(jnp.broadcast_to(axis[:, None], (n, K, 3)), jnp.broadcast_to(ang, (n, K)))
+        cand_poles = quat.rotate(spin, jnp.broadcast_to(poles[:, None], (n, K, 3)))  # (n, K, 3)
+        tile = lambda x: jnp.broadcast_to(x[:, None], (n, K, *x.shape[1:]))
+        cands = jax.vmap(ik)(tile(P(p_world, r)), tile(P(p_world, m)), tile(P(p_world, e)), tile(targets), cand_poles,
+                             tile(hinge))
         q_par_m = parents_world(character, q_world, m)
         q_par_r = parents_world(character, q_world, r)
-
-        def violation(ang):  # swivels (n, K) away from the poles: the joints' excursions past the limits
-            K = ang.shape[1]
-            spin = quat.from_axis_angle(jnp.broadcast_to(axis[:, None], (n, K, 3)), ang)
-            turned = quat.rotate(spin, jnp.broadcast_to(poles[:, None], (n, K, 3)))
-            tile = lambda x: jnp.broadcast_to(x[:, None], (n, K, *x.shape[1:]))
-            cands = jax.vmap(ik)(tile(P(p_world, r)), tile(P(p_world, m)), tile(P(p_world, e)), tile(targets), turned,
-                                 tile(hinge))
-            o_m = world_to_offset(tile(q_par_m), cands.delta_mid)
-            o_r = world_to_offset(tile(q_par_r), cands.delta_root)
-            q_m = quat.multiply(quat.multiply(o_m, tile(P(offsets, m))), tile(P(rotations, m)))
-            q_r = quat.multiply(quat.multiply(o_r, tile(P(offsets, r))), tile(P(rotations, r)))
-            return (jax.vmap(lambda q: limit_violation(character, r, q), in_axes=1, out_axes=1)(q_r)
-                    + jax.vmap(lambda q: limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (n, K)
-
-        half = swivels // 2
-        step = jnp.pi / half
-        grid = jnp.arange(-half, half + 1, dtype=q_world.dtype) * step  # from -pi to pi
-        viol = violation(jnp.broadcast_to(grid, (n, grid.shape[0])))
-        level = jnp.min(viol, axis=1) + 2e-3
-
-        def first_within(v):  # (n, half + 1) violations going away from the pole: where they come in
-            j = jnp.argmax(v <= level[:, None], axis=1)
-            found = jnp.any(v <= level[:, None], axis=1)
-            v_a = jnp.take_along_axis(v, jnp.maximum(j - 1, 0)[:, None], 1)[:, 0]
-            v_b = jnp.take_along_axis(v, j[:, None], 1)[:, 0]
-            a = jnp.maximum(j - 1, 0).astype(v.dtype) * step
-            frac = jnp.clip((v_a - level) / jnp.maximum(v_a - v_b, 1e-12), 0.0, 1.0)
-            return j > 0, found, a, a + step, v_a, v_b, a + frac * step
-
-        sides = [first_within(viol[:, half:]), first_within(viol[:, half::-1])]
-        # one step of regula falsi on each side: the violation is not linear between samples
-        v_x = violation(jnp.stack([sides[0][-1], -sides[1][-1]], axis=1))
-        sizes = []
-        for (away, found, a, b, v_a, v_b, x), vx in zip(sides, (v_x[:, 0], v_x[:, 1])):
-            past = a + (x - a) * jnp.clip((v_a - level) / jnp.maximum(v_a - vx, 1e-12), 0.0, 1.0)
-            short = x + (b - x) * jnp.clip((vx - level) / jnp.maximum(vx - v_b, 1e-12), 0.0, 1.0)
-            x = jnp.where(vx > level, short, past)
-            sizes.append(jnp.where(found, jnp.where(away, x, 0.0), 2.0 * jnp.pi))
-        up_, down = sizes
-        w_up = jax.nn.sigmoid((down - up_) / _SWIVEL_SOFTNESS_RAD)
-        psi = w_up * jnp.minimum(up_, jnp.pi) - (1.0 - w_up) * jnp.minimum(down, jnp.pi)
-        turned = quat.rotate(quat.from_axis_angle(axis, psi), poles)
-        res = ik(P(p_world, r), P(p_world, m), P(p_world, e), targets, turned, hinge)
+        o_m = world_to_offset(tile(q_par_m), cands.delta_mid)
+        o_r = world_to_offset(tile(q_par_r), cands.delta_root)
+        q_m = quat.multiply(quat.multiply(o_m, tile(P(offsets, m))), tile(P(rotations, m)))
+        q_r = quat.multiply(quat.multiply(o_r, tile(P(offsets, r))), tile(P(rotations, r)))
+        viol = (jax.vmap(lambda q: limit_violation(character, r, q), in_axes=1, out_axes=1)(q_r)
+                + jax.vmap(lambda q: limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (n, K)
+        # order of preference: the given pole first, then swivelling away from it
+        k = jnp.argmax(viol <= 1e-9 + jnp.min(viol, axis=1, keepdims=True), axis=1)  # (n,)
+        res = jax.tree_util.tree_map(lambda x: x[jnp.arange(n), k], cands)
     else:
         res = ik(P(p_world, r), P(p_world, m), P(p_world, e), targets, poles, hinge)
     ident = quat.identity((n,), q_world.dtype)
