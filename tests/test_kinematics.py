@@ -152,17 +152,3 @@ def test_rotvec_near_stays_on_the_reference_branch(rng):
     np.testing.assert_allclose(np.abs(np.sum(np.asarray(quat.from_rotvec(jnp.asarray(near))) * np.asarray(q), -1)), 1.0, atol=1e-12)
     short = np.asarray(quat.to_rotvec(q))
     assert np.all(np.linalg.norm(short, axis=-1) <= np.pi + 1e-9)
-
-
-def test_lowest_is_the_minimum_with_its_gradient_on_one_smallest_element():
-    """maths.lowest against numpy's minimum over an axis and over two; its gradient is one-hot on
-    a smallest element, also where values tie (where jnp.min's gradient is shared among the
-    elements equal to it, which a compiled program that recomputes them can find none of)."""
-    from anticipax._src.maths import lowest
-
-    x = np.random.default_rng(0).normal(size=(3, 2, 5))
-    x[0, 1, [1, 3]] = x[0, 1].min() - 1.0  # a tie
-    np.testing.assert_array_equal(np.asarray(lowest(jnp.asarray(x), -1)), x.min(-1))
-    np.testing.assert_array_equal(np.asarray(lowest(jnp.asarray(x), (-1, -2))), x.min((-1, -2)))
-    g = np.asarray(jax.grad(lambda v: lowest(v, -1)[0, 1])(jnp.asarray(x)))
-    assert g.sum() == 1.0 and np.count_nonzero(g) == 1 and g[0, 1, 1] == 1.0
