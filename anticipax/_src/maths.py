@@ -99,20 +99,6 @@ def segment_segment(p0, p1, q0, q1):
     return s, t, jnp.where(ok, jnp.sqrt(jnp.where(ok, d2sum, 1.0)), 0.0)
 
 
-def lowest(x, axis=-1):
-    """The minimum of ``x`` over ``axis`` (an int or a tuple of them), its gradient going to one
-    smallest element. ``jnp.min``'s gradient is shared by the elements equal to the minimum, and a
-    compiled program that recomputes them (fused, in another order) can find none equal: 0/0, a
-    NaN gradient (met on the sole points' heights, in XLA's CPU programs with LLVM's optimisation
-    off, where two soles stood level)."""
-    axes = (axis,) if isinstance(axis, int) else tuple(axis)
-    axes = tuple(a % x.ndim for a in axes)
-    keep = [a for a in range(x.ndim) if a not in axes]
-    flat = jnp.transpose(x, keep + list(axes)).reshape(*(x.shape[a] for a in keep), -1)
-    i = jnp.argmin(flat, axis=-1, keepdims=True)
-    return jnp.take_along_axis(flat, i, axis=-1)[..., 0]
-
-
 def softmin(values, tau):
     """Soft minimum of a list of arrays, within ``tau`` of the true one (``-tau logsumexp(-v/tau)``)."""
     v = jnp.stack(values)

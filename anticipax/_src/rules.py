@@ -22,7 +22,7 @@ from .character import upper_body_mask
 from .ik import bend_axes, compose_world, identity_offsets, offset_pose, parents_world, two_bone_ik, world_to_offset
 from .kinematics import fk_transforms, foot_contact_points
 from .limits import limit_violation
-from .maths import deg, dist_to_line, lowest, safe_normalize, smoothstep, take_rows
+from .maths import deg, dist_to_line, safe_normalize, smoothstep, take_rows
 from .motion import Pose
 from .params import RuleParams
 from .threat import ThreatFeatures, body_frame
@@ -256,8 +256,8 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     offsets = _elevate_clavicles(character, q, p, offsets, deg(params.recoil_clavicle_deg) * amount)
     arm_targets, arm_poles = _arm_pull(character, q, p, axes, amount)
     soles = foot_contact_points(character, pose)  # (2, P, 3)
-    height = lowest(soles[..., 1], -1)
-    height = height - lowest(height)  # above the lower foot (clips stand on floors of their own)
+    height = jnp.min(soles[..., 1], axis=-1)
+    height = height - jnp.min(height)  # above the lower foot (clips stand on floors of their own)
     free = smoothstep((height - params.free_foot_height_m) / 0.05)
     feet = take_rows(p, rig.feet)
     targets = feet + 0.5 * amount * (take_rows(p, rig.thighs) - feet)
