@@ -12,8 +12,10 @@ spikes (% of responses with one; % with one in the legs during the return; the j
 response's peak joint speed over the clip's (median, max); the largest limit excess; skate (max,
 cm, beyond the clip's own); both feet flat through the hold (% of responses); the pelvis's
 largest drop below the clip's (cm); the smallest COM margin; the head off the threat's line by
-more than 1 cm (% of hits aimed at the head); the block error (median, cm); convergence; compile
-seconds and milliseconds per response (a batch under ``vmap``).
+more than 1 cm (% of hits aimed at the head); the block error (median, cm); continuity: each
+threat moved 1 mm in a random direction, the largest move of a joint in any frame (% of the pairs
+over 2 cm, the any-rig issue's bound, and the worst, cm); convergence; compile seconds and
+milliseconds per response (a batch under ``vmap``).
 """
 
 from __future__ import annotations
@@ -80,6 +82,7 @@ def main():
     args = ap.parse_args()
     import equinox as eqx
     import jax
+    import jax.numpy as jnp
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
@@ -92,7 +95,7 @@ def main():
     print(header(f"fidelity: {args.n} threats per clip, seed {args.seed}"))
     cols = ("clip", "joints", "engaged", "spikes %", "return leg spikes %", "spike joints", "peak x clip (med/max)",
             "limit excess rad", "skate cm", "flat in hold %", "pelvis drop cm", "min margin cm", "head off line %",
-            "block err cm", "converged", "compile s", "ms/resp")
+            "block err cm", "1 mm: over 2 cm % / worst cm", "converged", "compile s", "ms/resp")
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     # the character and the clip are arguments: another clip of a rig runs the same program
@@ -108,6 +111,14 @@ def main():
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(character, clip, threats))
         ms = 1e3 * (time.perf_counter() - t0) / args.n
+        # continuity: the same threats moved 1 mm (the same program)
+        d = np.random.default_rng(args.seed + 1).normal(size=np.shape(threats.position_m))
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        moved = eqx.tree_at(lambda t: t.position_m, threats, threats.position_m + 1e-3 * jnp.asarray(d))
+        again = compiled(character, clip, moved)
+        fk = jax.jit(ax.fk)
+        moves = np.linalg.norm(np.asarray(fk(character, out.motion)) - np.asarray(fk(character, again.motion)),
+                               axis=-1).max(axis=(1, 2))
         rows = []
         for i in range(args.n):
             r = jax.tree_util.tree_map(lambda x: x[i], out)
@@ -132,6 +143,7 @@ def main():
                  f"{100 * min(m for _, _, m in rows):.1f}",
                  f"{100 * np.mean(head):.0f}" if head else "-",
                  f"{100 * statistics.median(blocks):.1f}" if blocks else "-",
+                 f"{100 * np.mean(moves > 0.02):.0f} / {100 * moves.max():.1f}",
                  f"{min(x['converged'] for x in f):.2f}", f"{c_s:.1f}", f"{ms:.1f}"]
         print("| " + " | ".join(cells) + " |", flush=True)
 
