@@ -100,6 +100,7 @@ def main():
     print("|" + "---|" * len(cols))
     # the character and the clip are arguments: another clip of a rig runs the same program
     run = eqx.filter_jit(jax.vmap(ax.respond, in_axes=(None, None, 0)))
+    fk = jax.jit(ax.fk)
     for name, character, clip in library([c for c in args.clips.split(",") if c]):
         threats, aimed_head = sweep(character, clip, args.n, args.seed)
         # padded to its length bucket (its last frame held, after the latest response): the clips
@@ -116,7 +117,6 @@ def main():
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         moved = eqx.tree_at(lambda t: t.position_m, threats, threats.position_m + 1e-3 * jnp.asarray(d))
         again = compiled(character, clip, moved)
-        fk = jax.jit(ax.fk)
         moves = np.linalg.norm(np.asarray(fk(character, out.motion)) - np.asarray(fk(character, again.motion)),
                                axis=-1).max(axis=(1, 2))
         rows = []
