@@ -119,6 +119,44 @@ def test_quaternion_singular_points_have_finite_gradients():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
+def test_the_lowest_sole_point_has_a_finite_gradient_on_every_frame(default_character):
+    """The lowest sole point of each foot (``maths.lowest``, as the rules, the support and the
+    response take it) on every frame of the walk, one compiled gradient per frame as the suite
+    compiles it (LLVM's optimisation off): finite, and equal to the gradient of the sole points
+    numpy finds lowest (their mean where two lie within 1e-9 m), to 1e-12. ``jnp.min`` in its
+    place gave NaN on 14 of the 39 frames: its gradient divides by the count of points equal to
+    the minimum, and the compiled program found none equal in the last bit."""
+    from anticipax._src.kinematics import foot_contact_points
+    from anticipax._src.maths import highest, lowest
+
+    character, motion = default_character
+    weights = jnp.asarray([1.0, 2.0])
+    heights = lambda root, rot: foot_contact_points(character, ax.Pose(root, rot))[..., 1]  # (2, P)
+    grad = jax.jit(jax.grad(lambda root, rot: jnp.sum(weights * lowest(heights(root, rot), axis=-1)), argnums=(0, 1)))
+    point_grad = jax.jit(jax.grad(lambda root, rot, pick: jnp.sum(pick * heights(root, rot)), argnums=(0, 1)))
+    for i in range(motion.num_frames):
+        root, rot = motion.root_positions[i], motion.rotations[i]
+        g_root, g_rot = (np.asarray(g) for g in grad(root, rot))
+        assert np.all(np.isfinite(g_rot)), i
+        h = np.asarray(heights(root, rot))
+        near = h <= h.min(axis=-1, keepdims=True) + 1e-9
+        pick = np.asarray(weights)[:, None] * near / near.sum(-1, keepdims=True)
+        want_root, want_rot = (np.asarray(g) for g in point_grad(root, rot, jnp.asarray(pick)))
+        np.testing.assert_allclose(g_root, [0.0, 3.0, 0.0], atol=1e-12)
+        np.testing.assert_allclose(g_rot, want_rot, atol=1e-12, err_msg=f"frame {i}")
+    # ties share the gradient; values are jnp.min's and jnp.max's exactly
+    x = jnp.asarray([[1.0, 1.0, 2.0], [3.0, -1.0, 3.0]])
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda v: jnp.sum(lowest(v, axis=-1)))(x)),
+                                  [[0.5, 0.5, 0.0], [0.0, 1.0, 0.0]])
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda v: jnp.sum(highest(v, axis=-1)))(x)),
+                                  [[0.0, 0.0, 1.0], [0.5, 0.0, 0.5]])
+    np.testing.assert_array_equal(np.asarray(lowest(x, axis=0)), np.asarray(x).min(0))
+    np.testing.assert_array_equal(np.asarray(highest(x)), np.asarray(x).max())
+    # an infinite element (an edge that is not one) takes no gradient, and all infinite gives zero
+    np.testing.assert_array_equal(np.asarray(jax.grad(lowest)(jnp.asarray([jnp.inf, 2.0]))), [0.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(jax.grad(lowest)(jnp.asarray([jnp.inf, jnp.inf]))), [0.0, 0.0])
+
+
 def test_rotvec_and_slerp_against_scipy(rng):
     from scipy.spatial.transform import Rotation, Slerp
 

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import quaternion as quat
+from .maths import lowest
 from .rig import needs_roles
 
 __all__ = [
@@ -302,10 +303,10 @@ def _sdf_one(point, pts, mask):
     d_vec = ap - t[..., None] * ab
     d2 = jnp.sum(d_vec * d_vec, -1)
     big = jnp.asarray(jnp.inf, pts.dtype)
-    d2_edges = jnp.min(jnp.where(is_edge, d2, big), axis=(-1, -2))
+    d2_edges = lowest(jnp.where(is_edge, d2, big), axis=(-1, -2))
     # distance to single points covers hulls with no edge (one bearing point, or all coincident)
     pd = point[..., None, :] - pts
-    d2_pts = jnp.min(jnp.where(mask, jnp.sum(pd * pd, -1), big), axis=-1)
+    d2_pts = lowest(jnp.where(mask, jnp.sum(pd * pd, -1), big), axis=-1)
     has_edge = jnp.any(is_edge, axis=(-1, -2))
     d2_min = jnp.where(has_edge, d2_edges, d2_pts)
     ok = jnp.isfinite(d2_min) & (d2_min > 0)

@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import quaternion as quat
-from .maths import take_rows
+from .maths import highest, lowest, take_rows
 from .rig import Rig
 from .skeleton import Skeleton
 
@@ -98,8 +98,8 @@ def with_clip_range(character, clip_rotations):
 
     rv = read_rotvec(character, clip_rotations)
     lim = character.limits
-    lo = jnp.minimum(jnp.asarray(lim.lo, rv.dtype), jnp.min(rv, 0))
-    hi = jnp.maximum(jnp.asarray(lim.hi, rv.dtype), jnp.max(rv, 0))
+    lo = jnp.minimum(jnp.asarray(lim.lo, rv.dtype), lowest(rv, 0))
+    hi = jnp.maximum(jnp.asarray(lim.hi, rv.dtype), highest(rv, 0))
     return dataclasses.replace(character, limits=dataclasses.replace(lim, lo=lo, hi=hi))
 
 

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["safe_normalize", "take_rows", "put_rows", "smoothstep", "minimum_jerk", "deg", "dist_to_line",
-           "point_segment", "softmin"]
+           "point_segment", "softmin", "lowest", "highest"]
 
 
 def safe_normalize(v, eps=1e-9):
@@ -103,3 +103,24 @@ def softmin(values, tau):
     """Soft minimum of a list of arrays, within ``tau`` of the true one (``-tau logsumexp(-v/tau)``)."""
     v = jnp.stack(values)
     return -tau * jax.nn.logsumexp(-v / tau, axis=0)
+
+
+def lowest(x, axis=None, keepdims=False):
+    """``jnp.min(x, axis)``, with a gradient that stays finite under any compilation: shared
+    equally among the elements within ``1e-9 (1 + |min|)`` of the minimum (ties of two soles level
+    get half each), none to infinite ones. ``jnp.min`` divides its gradient by the count of the
+    elements *equal* to the minimum, and a compiled program that computes the elements in one
+    fused loop and the minimum in another may find none equal in the last bit (0 / 0: the
+    response's gradient came out NaN at XLA's optimisation level 0)."""
+    x = jnp.asarray(x)
+    m = jax.lax.stop_gradient(jnp.min(x, axis=axis, keepdims=True))
+    near = jax.lax.stop_gradient((x <= m + 1e-9 * (1.0 + jnp.abs(m))) & jnp.isfinite(x))
+    count = jnp.maximum(jnp.sum(near, axis=axis, keepdims=True), 1).astype(x.dtype)
+    share = jnp.sum(jnp.where(near, x, jnp.zeros_like(x)), axis=axis, keepdims=True) / count
+    out = m + (share - jax.lax.stop_gradient(share))
+    return out if keepdims else jnp.squeeze(out, axis=axis)
+
+
+def highest(x, axis=None, keepdims=False):
+    """``jnp.max(x, axis)`` with :func:`lowest`'s finite gradient."""
+    return -lowest(-jnp.asarray(x), axis=axis, keepdims=keepdims)

@@ -36,7 +36,7 @@ from .character import strip_metadata, upper_body_mask
 from .ik import ARM_SOFT_REACH, apply_offsets, continued_bend_planes
 from .io.archive import ArchiveError, load_tree, save_tree
 from .limits import blend_within_limits, enforce_limits, limit_excess, rotvec_offsets, with_clip_range
-from .maths import minimum_jerk, safe_normalize, smooth_norm, smoothstep, take_rows
+from .maths import highest, lowest, minimum_jerk, safe_normalize, smooth_norm, smoothstep, take_rows
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
 from .metrics import Metrics, measure
@@ -157,7 +157,7 @@ def _arms_within_limits(character, blended, solved):
     out = solved
     for s in range(2):
         joints = jnp.asarray([rig.upper_arms[s], rig.forearms[s]])
-        e = jnp.max(excess[:, joints], axis=-1)  # (W,)
+        e = highest(excess[:, joints], axis=-1)  # (W,)
         keep = jnp.exp(-jnp.square(e / _ARM_LIMIT_SOFTNESS_RAD))
         mixed = quat.slerp(blended[:, joints], solved[:, joints], jnp.broadcast_to(keep[:, None], (keep.shape[0], 2)))
         out = out.at[:, joints].set(mixed)
@@ -190,8 +190,8 @@ def _predicted_shift(character, q, p, support: Support, target_xz, fraction):
     support (as :func:`~anticipax.balance.ground_pose` does) and the horizontal shift that takes
     its COM to ``target_xz``."""
     feet = character.rig.feet
-    have = jnp.min(sole_points(character, take_rows(q, feet), take_rows(p, feet))[..., 1])
-    want = jnp.min(support.contact_points(character)[..., 1])
+    have = lowest(sole_points(character, take_rows(q, feet), take_rows(p, feet))[..., 1])
+    want = lowest(support.contact_points(character)[..., 1])
     dxz = (target_xz - ground(com_at(character, q, p))) / fraction
     return jnp.stack([dxz[0], want - have, dxz[1]])
 
@@ -347,7 +347,7 @@ def _resume_shift(times_s, feet_world, planted_m, release_s, dt):
     at = lambda t: at_time(times_s, feet_world, t)  # (2, 3)
     now = at(release_s)
     speed = smooth_norm(ground(at(release_s + 0.5 * dt) - at(release_s - 0.5 * dt))) / dt
-    height = now[:, 1] - jnp.min(now[:, 1])
+    height = now[:, 1] - lowest(now[:, 1])
     stands = jnp.exp(-jnp.square(speed / _STANCE_SPEED_MPS) - jnp.square(height / _STANCE_HEIGHT_M)) + 1e-3
     offset = jnp.sum(stands[:, None] * (planted_m - now), axis=0) / jnp.sum(stands)
     return offset * jnp.asarray([1.0, 0.0, 1.0], offset.dtype)
@@ -433,7 +433,7 @@ def plan_lowering(own, times_s, tl: Timeline):
     long before the end (minimum-jerk), where the caps in balance take over, so the response
     still starts and ends on the clip."""
     d = (times_s[:, None] - times_s[None, :]) / _LOWER_AHEAD_S
-    spread = jnp.max(own[None, :] * jnp.exp(-0.5 * d * d).astype(own.dtype), axis=1)
+    spread = highest(own[None, :] * jnp.exp(-0.5 * d * d).astype(own.dtype), axis=1)
     lead = jnp.maximum(tl.startle_s - tl.appear_s, 1e-6)
     fade = minimum_jerk((times_s - tl.appear_s) / lead) * minimum_jerk((tl.end_s - times_s) / lead)
     return fade.astype(own.dtype) * spread

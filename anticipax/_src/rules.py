@@ -22,7 +22,7 @@ from .character import upper_body_mask
 from .ik import bend_axes, compose_world, identity_offsets, offset_pose, parents_world, two_bone_ik, world_to_offset
 from .kinematics import fk_transforms, foot_contact_points
 from .limits import limit_violation
-from .maths import deg, dist_to_line, safe_normalize, smoothstep, take_rows
+from .maths import deg, dist_to_line, highest, lowest, safe_normalize, smoothstep, take_rows
 from .motion import Pose
 from .params import RuleParams
 from .threat import ThreatFeatures, body_frame
@@ -146,8 +146,8 @@ def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     d0 = dist_to_line(pts, feats.closest_point_m, feats.path_dir_world)[None, :]
     # a direction is as good as its worst gain, over both points and over the way to the full
     # lean (a path can be crossed: far on the other side at the end, on it half way)
-    gain = jnp.min(jnp.stack([
-        jnp.min(dist_to_line(moved_points(alpha_max * s), feats.closest_point_m, feats.path_dir_world) - d0, axis=-1)
+    gain = lowest(jnp.stack([
+        lowest(dist_to_line(moved_points(alpha_max * s), feats.closest_point_m, feats.path_dir_world) - d0, axis=-1)
         for s in (0.25, 0.5, 0.75, 1.0)]), axis=0)
     # best of the 16, refined by a parabola through its neighbours (continuous within a basin;
     # a soft arg-max would average two good but opposite directions into a bad one)
@@ -160,7 +160,7 @@ def lean(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     d = jnp.stack([jnp.cos(phi), jnp.zeros_like(phi), jnp.sin(phi)])
     k = safe_normalize(jnp.cross(up, d))
     # direction and fade are judged up to the largest lean, so neither depends on the threat size
-    alpha = alpha_max * jnp.tanh(params.lean_gain * feats.size_rel_head) * smoothstep(jnp.max(gain) / 0.0025)
+    alpha = alpha_max * jnp.tanh(params.lean_gain * feats.size_rel_head) * smoothstep(highest(gain) / 0.0025)
     a_p = alpha * params.lean_pelvis_fraction
     a_s = alpha * (1.0 - params.lean_pelvis_fraction) / len(rig.spine)
     offsets = identity_offsets(character.num_joints, q.dtype)
@@ -256,8 +256,8 @@ def recoil(character, pose: Pose, feats: ThreatFeatures, params: RuleParams):
     offsets = _elevate_clavicles(character, q, p, offsets, deg(params.recoil_clavicle_deg) * amount)
     arm_targets, arm_poles = _arm_pull(character, q, p, axes, amount)
     soles = foot_contact_points(character, pose)  # (2, P, 3)
-    height = jnp.min(soles[..., 1], axis=-1)
-    height = height - jnp.min(height)  # above the lower foot (clips stand on floors of their own)
+    height = lowest(soles[..., 1], axis=-1)
+    height = height - lowest(height)  # above the lower foot (clips stand on floors of their own)
     free = smoothstep((height - params.free_foot_height_m) / 0.05)
     feet = take_rows(p, rig.feet)
     targets = feet + 0.5 * amount * (take_rows(p, rig.thighs) - feet)

@@ -19,7 +19,7 @@ from . import quaternion as quat
 from .character import compiled
 from .ik import aim_rotation
 from .kinematics import SupportPolygon, fk_transforms, ground, sole_points, support_from_soles
-from .maths import safe_normalize
+from .maths import lowest, safe_normalize
 from .motion import Motion, Pose, sample
 from .params import RuleParams
 from .threat import ThreatFeatures
@@ -53,7 +53,7 @@ class Support(eqx.Module):
 def _sole_heights(character, q, p):
     """Lowest sole point of each foot, ``(..., 2)``, from world transforms."""
     feet = jnp.asarray(character.rig.feet)
-    return jnp.min(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
+    return lowest(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
 
 
 #: Number of clip samples from which :func:`clip_floor` finds the clip's floor (static).
@@ -66,7 +66,7 @@ def clip_floor(character, motion: Motion):
     dtype = jnp.result_type(motion.rotations)
     ts = (motion.num_frames - 1) * motion.frame_time_s * jnp.linspace(0.0, 1.0, FLOOR_SAMPLES, dtype=dtype)
     q, p = fk_transforms(character, sample(motion, ts))
-    return jnp.min(_sole_heights(character, q, p))
+    return lowest(_sole_heights(character, q, p))
 
 
 def _level(character, rot, pos, on_ground):
@@ -115,13 +115,13 @@ def plant_feet(character, motion: Motion, t_s, params: RuleParams | None = None)
     height = _sole_heights(character, q, p) - floor  # (K, 2)
     low = height <= params.free_foot_height_m
     first = jnp.argmax(low, axis=0)  # (2,)
-    lowest = jnp.argmin(height, axis=0)
+    least = jnp.argmin(height, axis=0)
     lands = jnp.any(low, axis=0)
-    k = jnp.where(lands, first, lowest)
+    k = jnp.where(lands, first, least)
     feet = jnp.asarray(character.rig.feet)
     rot, pos = _level(character, q[k, feet], p[k, feet], lands)
     held = lands & (k == 0)
-    drop = jnp.min(sole_points(character, rot, pos)[..., 1], axis=-1) - floor
+    drop = lowest(sole_points(character, rot, pos)[..., 1], axis=-1) - floor
     return Support(pos.at[:, 1].add(-drop), rot, ~held)
 
 
@@ -151,6 +151,6 @@ def ground_pose(character, pose: Pose, support: Support) -> Pose:
     """Shift ``pose`` vertically so its lower foot is as high as the lower planted foot (a rule
     that bends the knees with the pelvis fixed lifts the feet; standing on them lowers the body)."""
     q, p = fk_transforms(character, pose)
-    have = jnp.min(_sole_heights(character, q, p), -1)
-    want = jnp.min(support.contact_points(character)[..., 1], axis=(-1, -2))
+    have = lowest(_sole_heights(character, q, p), -1)
+    want = lowest(support.contact_points(character)[..., 1], axis=(-1, -2))
     return Pose(pose.root_position.at[..., 1].add(-(have - want)), pose.rotations, pose.translations)

@@ -22,7 +22,7 @@ from . import quaternion as quat
 from .character import compiled
 from .body import REGIONS, body_capsules, capsule_segments
 from .kinematics import fk_transforms
-from .maths import point_segment, safe_normalize, segment_segment
+from .maths import lowest, point_segment, safe_normalize, segment_segment
 from .motion import Motion, halt, sample
 from .params import RuleParams
 from .rig import needs_roles
@@ -303,7 +303,7 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     C = seg.shape[1]
     _, dist = point_segment(jnp.broadcast_to(c[:, None, :], (LOOKAHEAD_SAMPLES, C, 3)), seg[..., 0, :], seg[..., 1, :])
     surf = dist - jnp.asarray(radii, dtype)[None, :] - threat.radius_m  # (N, C) surface gaps
-    d_k = jnp.min(surf, axis=-1)  # (N,)
+    d_k = lowest(surf, axis=-1)  # (N,)
     k_min = jnp.argmin(d_k)
     hit_k = d_k <= 0
     k_hit = jnp.argmax(hit_k)  # first sample at or inside contact
@@ -318,9 +318,9 @@ def threat_features(character, motion: Motion, threat: Threat, params=None) -> T
     # cross the body between two samples is not judged a miss
     u, _, between = segment_segment(c[:-1, None, :], c[1:, None, :], seg[:-1, :, 0, :], seg[:-1, :, 1, :])
     gap_i = between - jnp.asarray(radii, dtype)[None, :] - threat.radius_m  # (N-1, C)
-    d_i = jnp.min(gap_i, axis=-1)
+    d_i = lowest(gap_i, axis=-1)
     i_hit = jnp.argmax(d_i <= 0)  # first interval that reaches contact
-    nearest = jnp.minimum(jnp.min(d_k), jnp.min(d_i))  # surface to surface at closest approach
+    nearest = jnp.minimum(lowest(d_k), lowest(d_i))  # surface to surface at closest approach
     sampled_hit = jnp.any(hit_k)
     # through the body unseen by the samples: contact in an interval before the one the samples see
     crossed = jnp.any(d_i <= 0) & (~sampled_hit | (i_hit < k_hit - 1))

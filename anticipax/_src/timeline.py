@@ -34,7 +34,7 @@ from jaxtyping import Array, Bool, Float
 from . import quaternion as quat
 from .ik import soft_reach
 from .kinematics import ground
-from .maths import minimum_jerk, smooth_norm, smoothstep
+from .maths import lowest, minimum_jerk, smooth_norm, smoothstep
 from .params import RuleParams
 
 __all__ = ["response_window_s", "Timeline", "Weights", "make_timeline", "weights", "minimum_jerk", "blend_offsets", "blend_rotvec_offsets", "hand_paths",
@@ -338,7 +338,7 @@ def foot_paths(tl: Timeline, t, support, clip_foot_rot, clip_foot_pos, params, b
         # a foot turned from flat (toe down as it lands or steps off) is raised so that no sole
         # point goes lower than its flat sole would at the same height; the return still ends on
         # the clip's foot
-        below = lambda r: jnp.min(quat.rotate(r[..., None, :], jnp.broadcast_to(sole_local, r.shape[:-2] + sole_local.shape))[
+        below = lambda r: lowest(quat.rotate(r[..., None, :], jnp.broadcast_to(sole_local, r.shape[:-2] + sole_local.shape))[
             ..., 1], axis=-1)  # (..., 2)
         raise_m = jax.nn.relu(below(planted_rot[:1]) - below(rot))
         keep = jnp.where(returning, 1.0 - late, jnp.where(t >= tl.appear_s, 1.0, 0.0))

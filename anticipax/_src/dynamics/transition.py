@@ -26,7 +26,7 @@ from ..kinematics import foot_contact_points
 from ..motion import Motion, Pose, sample
 from ..threat import threat_position, threat_velocity
 from .model import Model, make_model
-from ..maths import smoothstep
+from ..maths import lowest, smoothstep
 from .physics import Ball, SimParams, joint_index_tables, hinge_angles, initial_state, local_pose, local_rates, rollout
 from ..rig import needs_roles
 
@@ -219,7 +219,7 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     # the blend keeps the soles where the two poses have them: its lowest sole point is lifted or
     # lowered to the blend of theirs (a crouched body blending up to a standing clip would
     # otherwise push its feet through the ground)
-    low = lambda r, q: jnp.min(foot_contact_points(character, Pose(r, q))[..., 1], axis=(-1, -2))
+    low = lambda r, q: lowest(foot_contact_points(character, Pose(r, q))[..., 1], axis=(-1, -2))
     want = low(s_root, s_rot) + u * (low(al_root, al_rot) - low(s_root, s_rot))
     blend_root = blend_root.at[:, 1].add(want - low(blend_root, blend_rot))
     use_blend = in_sim & (out_frames < reentry + int(math.ceil(blend_s / ft)))
