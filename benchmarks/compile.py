@@ -168,7 +168,7 @@ def _hits():
 def run(names, cache, x64):
     import jax
 
-    from anticipax._src.xla import DIFFERENTIATED
+    from anticipax._src.xla import TUNING
 
     jax.config.update("jax_enable_x64", x64)
     jax.config.update("jax_compilation_cache_dir", cache)
@@ -180,8 +180,8 @@ def run(names, cache, x64):
     for name in names:
         before = dict(counts)
         fn, args = progs[name]
-        # the tuning program compiles at XLA's default whatever the flags (xla.DIFFERENTIATED)
-        r = _measure(fn, args, DIFFERENTIATED if name == "gradient" else None)
+        # the tuning program compiles at XLA's default whatever the flags (xla.TUNING)
+        r = _measure(fn, args, TUNING if name == "gradient" else None)
         r["cache hits"] = counts["hits"] - before["hits"]
         results[name] = r
         print(json.dumps({name: r}), file=sys.stderr, flush=True)

@@ -21,7 +21,7 @@ from anticipax._src.xla import quick_compile  # noqa: E402
 # LLVM's optimisation off, as the command line's demo does: the suite compiles far more than it
 # runs (a response compiles in about half the time, and runs 2-3x slower). The HLO programs are the
 # same: a response agrees with the default's to 1e-9 rad (test_compile), and the tuning program
-# keeps the default (xla.DIFFERENTIATED)
+# keeps the default (xla.TUNING: it runs once per step)
 quick_compile()
 
 # a persistent compilation cache for the session, shared with the processes it starts (the

@@ -18,7 +18,6 @@ import pytest
 import anticipax as ax
 from anticipax._src import programs
 from anticipax._src.respond import bucket_frames
-from anticipax._src.xla import DIFFERENTIATED
 
 
 class _Compiles:
@@ -112,10 +111,10 @@ def test_response_gradient_matches_central_differences(default_character):
         return jnp.concatenate([r.motion.root_positions.ravel(), r.motion.rotations[:, rig.upper_arms[0]].ravel()])
 
     theta = jnp.zeros(len(names))
-    # one program: its primal output gives the central differences, its tangent the derivative
-    # at XLA's default optimisation, as the tuning program (the suite compiles at level 0, where
-    # these tangents came out NaN: anticipax._src.xla.DIFFERENTIATED)
-    jvp = jax.jit(lambda t, v: jax.jvp(out, (t,), (v,)), compiler_options=DIFFERENTIATED)
+    # one program: its primal output gives the central differences, its tangent the derivative;
+    # compiled as the suite compiles, with LLVM's optimisation off (its tangents came out NaN there
+    # until the minima it differentiates were maths.lowest)
+    jvp = jax.jit(lambda t, v: jax.jvp(out, (t,), (v,)))
     J = np.stack([np.asarray(jvp(theta, jnp.eye(len(names))[k])[1]) for k in range(len(names))], -1)
     h = 1e-6
     f = lambda t: np.asarray(jvp(t, jnp.zeros_like(t))[0])

@@ -715,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: commands that compile more than they run: compiled with LLVM's optimisation off (:mod:`.xla`);
 #: ``generate`` runs its program over many batches and keeps XLA's default, and ``tune``'s program
-#: compiles at the default whatever the flags say (``xla.DIFFERENTIATED``)
+#: compiles at the default whatever the flags say (``xla.TUNING``: it runs once per step)
 QUICK_COMMANDS = ("demo", "respond", "rig", "info", "view", "plot")
 
 

@@ -11,8 +11,8 @@ setting would not apply), or ``ANTICIPAX_XLA_DEFAULTS=0``.
 (``--xla_backend_optimization_level=0``), which compiles a response program in about half the
 time of XLA's default level 3, for code that runs 2-3.6 times slower (docs/benchmarks.md). The
 programs (their HLO) are the same; only the machine code differs. ``anticipax generate``, which
-runs its program over many batches, keeps the default, and so do the programs that differentiate
-whole responses (:data:`DIFFERENTIATED`).
+runs its program over many batches, keeps the default, and so does the tuning program, which runs
+once per step (:data:`TUNING`).
 """
 
 from __future__ import annotations
@@ -22,12 +22,14 @@ import os
 FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 #: what :func:`quick_compile` adds
 QUICK_FLAGS = ("--xla_backend_optimization_level=0",)
-#: compiler options of the programs that differentiate whole responses (the tuning program): XLA's
-#: default optimisation, level 3, whatever ``XLA_FLAGS`` say. At level 0, forward tangents of the
-#: response came out NaN inside ``jit(anticipate)`` where the same operations run one by one gave
-#: finite ones (jax_debug_nans; XLA CPU, jax 0.10.2): a difference of the generated code, which
-#: these programs are kept clear of
-DIFFERENTIATED = {"xla_backend_optimization_level": 3}
+#: compiler options of the tuning program: XLA's default optimisation, level 3, whatever
+#: ``XLA_FLAGS`` say. A tuning run evaluates its program once per step, hundreds of times, and at
+#: level 0 a step takes about 1.6 times as long (0.8 s against 0.5 s: float64, 4 threats, 2 cores)
+#: for a compile a tenth to a fifth shorter (177-226 s against 224-252 s with the trace, two runs
+#: each, with other work beside them). Its gradients are the same at both levels (to 1e-13 relative), and finite at both
+#: since the minima it differentiates are :func:`anticipax._src.maths.lowest` (``jnp.min``'s
+#: gradient came out NaN at level 0)
+TUNING = {"xla_backend_optimization_level": 3}
 
 
 def apply_defaults() -> bool:

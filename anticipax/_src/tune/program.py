@@ -16,7 +16,7 @@ from ..motion import Motion
 from ..params import FRACTIONS, RuleParams
 from ..respond import respond
 from ..threat import Threat
-from ..xla import DIFFERENTIATED
+from ..xla import TUNING
 
 
 PARAM_NAMES = tuple(f.name for f in dataclasses.fields(RuleParams))
@@ -85,7 +85,7 @@ def loss_and_grad(theta, base, scale, character, clip, threats, examples, object
 
 
 #: The tuning program compiled on its own, at XLA's default optimisation whatever ``XLA_FLAGS`` say.
-batch_loss_program = eqx.filter_jit(loss_and_grad, compiler_options=DIFFERENTIATED)
+batch_loss_program = eqx.filter_jit(loss_and_grad, compiler_options=TUNING)
 
 
 def batch_loss(theta, base, scale, character, clip, threats, examples, objective, window_s, startle=True):
@@ -96,14 +96,14 @@ def batch_loss(theta, base, scale, character, clip, threats, examples, objective
     response window.
 
     A top-level program (not for use inside another ``jit``): it compiles at XLA's default
-    optimisation whatever ``XLA_FLAGS`` say (:data:`anticipax._src.xla.DIFFERENTIATED`). It runs
+    optimisation whatever ``XLA_FLAGS`` say (:data:`anticipax._src.xla.TUNING`). It runs
     as an exported program (:mod:`anticipax._src.programs`, ``always``): where
     :func:`~anticipax.keep_traced_programs` names a folder (the command line does), a new process
     runs it from there without tracing it (half a minute for this program), and finds its
     compilation in the persistent cache whichever process traced it."""
     args = (theta, base, scale, character, clip, threats, examples, objective)
     return programs.run("tune", loss_and_grad, args, dict(window_s=float(window_s), startle=bool(startle)),
-                        batch_loss_program, compiler_options=DIFFERENTIATED, always=True)
+                        batch_loss_program, compiler_options=TUNING, always=True)
 
 
 def batched_threats(threats, where):
