@@ -3,6 +3,8 @@ singular points, and written so that XLA fuses them (slices, not gathers, for st
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -106,19 +108,30 @@ def softmin(values, tau):
 
 
 def lowest(x, axis=None, keepdims=False):
-    """``jnp.min(x, axis)``, with a gradient that stays finite under any compilation: shared
+    """``jnp.min(x, axis)``, with a derivative that stays finite under any compilation: shared
     equally among the elements within ``1e-9 (1 + |min|)`` of the minimum (ties of two soles level
-    get half each), none to infinite ones. ``jnp.min`` divides its gradient by the count of the
+    get half each), none to infinite ones. ``jnp.min`` divides its derivative by the count of the
     elements *equal* to the minimum, and a compiled program that computes the elements in one
     fused loop and the minimum in another may find none equal in the last bit (0 / 0: the
-    response's gradient came out NaN at XLA's optimisation level 0)."""
-    x = jnp.asarray(x)
-    m = jax.lax.stop_gradient(jnp.min(x, axis=axis, keepdims=True))
-    near = jax.lax.stop_gradient((x <= m + 1e-9 * (1.0 + jnp.abs(m))) & jnp.isfinite(x))
+    response's gradient came out NaN at XLA's optimisation level 0). A custom JVP, so a program
+    that only evaluates is ``jnp.min`` itself."""
+    return _lowest(jnp.asarray(x), axis if not isinstance(axis, list) else tuple(axis), bool(keepdims))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _lowest(x, axis, keepdims):
+    return jnp.min(x, axis=axis, keepdims=keepdims)
+
+
+@_lowest.defjvp
+def _lowest_jvp(axis, keepdims, primals, tangents):
+    (x,), (t,) = primals, tangents
+    m = jnp.min(x, axis=axis, keepdims=True)
+    near = (x <= m + 1e-9 * (1.0 + jnp.abs(m))) & jnp.isfinite(x)
     count = jnp.maximum(jnp.sum(near, axis=axis, keepdims=True), 1).astype(x.dtype)
-    share = jnp.sum(jnp.where(near, x, jnp.zeros_like(x)), axis=axis, keepdims=True) / count
-    out = m + (share - jax.lax.stop_gradient(share))
-    return out if keepdims else jnp.squeeze(out, axis=axis)
+    dt = jnp.sum(jnp.where(near, t, jnp.zeros_like(t)), axis=axis, keepdims=True) / count
+    squeeze = (lambda v: v) if keepdims else (lambda v: jnp.squeeze(v, axis=axis))
+    return squeeze(m), squeeze(dt)
 
 
 def highest(x, axis=None, keepdims=False):
