@@ -42,6 +42,7 @@ from ._src.respond import Response, load_response, respond  # noqa: E402
 from ._src.programs import keep_traced_programs  # noqa: E402
 from ._src.timeline import response_window_s  # noqa: E402
 from ._src.dynamics.transition import SimulatedResponse, simulate  # noqa: E402
+from ._src.dynamics.library import MotionLibrary  # noqa: E402
 from ._src.dynamics.physics import SimParams  # noqa: E402
 from ._src.dynamics.mjcf import to_mjcf  # noqa: E402
 
@@ -72,7 +73,7 @@ __all__ = [
     "plant_feet",
     # the response
     "Timeline", "Metrics", "Response", "load_response", "respond", "keep_traced_programs", "response_window_s",
-    "SimulatedResponse", "simulate", "SimParams", "to_mjcf",
+    "SimulatedResponse", "simulate", "MotionLibrary", "SimParams", "to_mjcf",
     # datasets and tuning
     "Sampler", "Dataset", "DatasetError", "generate", "load_dataset", "read_generate_config", "Objective",
     "TuneResult", "tune", "read_tune_config", "load_params", "save_params", "ArchiveError", "ConfigError",

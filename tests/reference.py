@@ -309,3 +309,89 @@ def assert_features_match(character, motion, threat, features, params, samples, 
     da = abs(float(features.azimuth_rad) - az)
     assert min(da, 2 * np.pi - da) <= 1e-9 or abs(el) > np.pi / 2 - 1e-6, f"azimuth {float(features.azimuth_rad)}, reference {az}"
     assert abs(float(features.elevation_rad) - el) <= 1e-9, f"elevation {float(features.elevation_rad)}, reference {el}"
+
+
+# --- a motion library's search (Zordan et al. 2005's return to motion capture) -----------------
+
+def _scipy(q):
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(q, np.float64)
+    return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], -1).reshape(-1, 4))
+
+
+def _unturned(root_q):
+    """The heading (twist about +Y, radians) of root rotations ``(..., 4)`` and the rotations with it removed."""
+    from scipy.spatial.transform import Rotation
+
+    h = 2.0 * np.arctan2(root_q[..., 2], root_q[..., 0])
+    unturn = Rotation.from_rotvec(np.stack([np.zeros_like(h), -h, np.zeros_like(h)], -1).reshape(-1, 3))
+    return h, unturn, unturn * _scipy(root_q)
+
+
+def library_frames(clips, frame_time_s):
+    """Every clip of ``clips`` (name to Motion) at ``frame_time_s``: ``[(root (n, 3), rotations (n, J, 4))]``
+    (the clip's own frames where its rate is the library's, else sampled by :func:`sample`)."""
+    out = []
+    for m in clips.values():
+        if abs(m.frame_time_s - frame_time_s) <= 1e-9 * frame_time_s:
+            out.append((np.asarray(m.root_positions, np.float64), np.asarray(m.rotations, np.float64)))
+        else:
+            n = int(np.floor(m.duration_s / frame_time_s + 1e-9)) + 1
+            root, rot, _ = sample(m, np.arange(n) * frame_time_s)
+            out.append((root, rot))
+    return out
+
+
+def library_costs(clips, frame_time_s, velocity_s, previous, current, dt, height_scale_m=0.1):
+    """The feature distance of every frame of every clip to the state that went from ``previous``
+    to ``current`` (each ``(root (3,), rotations (J, 4))``) in ``dt`` s, by brute force with scipy
+    rotations: squared angles of the joints and of the root with its heading removed, the root height
+    in units of ``height_scale_m``, and the velocities (the root's in its heading frame, each joint's
+    local angular one) as the pose differences they make over ``velocity_s``. Returns a list of
+    ``(n,)`` arrays, one per clip."""
+    def features(root, rot, prev_root, prev_rot, step):
+        J = rot.shape[-2]
+        h, unturn, free_root = _unturned(rot[..., 0, :])
+        rel = _scipy(prev_rot).inv() * _scipy(rot)
+        rates = rel.as_rotvec().reshape(rot.shape[:-1] + (3,)) / step
+        vel = unturn.apply(((root - prev_root) / step).reshape(-1, 3)).reshape(root.shape)
+        return free_root, _scipy(rot[..., 1:, :]), root[..., 1], vel, rates, J
+
+    q_free, q_joints, q_h, q_v, q_w, J = features(current[0][None], current[1][None], previous[0][None],
+                                                  previous[1][None], dt)
+    out = []
+    for root, rot in library_frames(clips, frame_time_s):
+        prev_rot = np.concatenate([rot[:1], rot[:-1]], 0)
+        prev_rot[0] = qmul(rot[0], qmul(rot[1] * np.array([1, -1, -1, -1]), rot[0]))  # 0 -> 1 taken as the step before 0
+        prev_root = np.concatenate([2 * root[:1] - root[1:2], root[:-1]], 0)
+        free, joints, hgt, vel, rates, _ = features(root, rot, prev_root, prev_rot, frame_time_s)
+        n = root.shape[0]
+        pose = (free.inv() * _concat(q_free, n)).magnitude() ** 2
+        pose = pose + np.sum(((joints.inv() * _concat(q_joints, n)).magnitude() ** 2).reshape(n, J - 1), 1)
+        cost = pose + ((hgt - q_h) / height_scale_m) ** 2
+        cost = cost + np.sum(((vel - q_v) * velocity_s / height_scale_m) ** 2, -1)
+        cost = cost + np.sum(((rates - q_w) * velocity_s) ** 2, (-1, -2))
+        out.append(cost)
+    return out
+
+
+def _concat(r, n):
+    """Scipy rotations ``r`` repeated ``n`` times, in order."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.concatenate([r] * n)
+
+
+def library_search(clips, frame_time_s, velocity_s, previous, current, dt, min_left_s=0.0):
+    """The brute-force argmin of :func:`library_costs` among the frames with at least ``min_left_s``
+    of their clip after them: ``(clip index, frame, cost, costs)``."""
+    costs = library_costs(clips, frame_time_s, velocity_s, previous, current, dt)
+    best = (None, None, np.inf)
+    for c, cost in enumerate(costs):
+        left = (len(cost) - 1 - np.arange(len(cost))) * frame_time_s
+        ok = left >= min_left_s - 1e-9
+        for f in np.flatnonzero(ok):
+            if cost[f] < best[2]:
+                best = (c, int(f), float(cost[f]))
+    return best + (costs,)

@@ -42,9 +42,12 @@ def test_demo_and_respond_end_to_end(demo_run):
             "--object-mass", "0.45", "--flight", "0.5", "--simulate", "--out", str(tmp_path / "b"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     impact = json.loads((tmp_path / "b" / "response_impact.json").read_text())
-    assert impact["hit"] and impact["start_s"] < impact["hit_time_s"] < impact["reentry_s"]
+    assert impact["hit"] and impact["start_s"] < impact["hit_time_s"] < impact["search_s"] < impact["reentry_s"]
     c2, sim = ax.load_bvh(tmp_path / "b" / "response_simulated.bvh")
     c3, kin = ax.load_bvh(tmp_path / "b" / "response.bvh")
+    # the clip is its own library: the frame found at the search plays on to the re-entry
+    played = round((impact["reentry_s"] - impact["search_s"]) / sim.frame_time_s)
+    assert impact["clip_frame"] - impact["match_frame"] == played
     assert sim.num_frames == kin.num_frames
     start = int(round(impact["start_s"] / sim.frame_time_s))
     np.testing.assert_allclose(np.asarray(ax.fk(c2, sim))[:start], np.asarray(ax.fk(c3, kin))[:start], atol=1e-5)

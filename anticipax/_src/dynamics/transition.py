@@ -1,13 +1,16 @@
-"""From the kinematic response to physics and back to the clip (Zordan et al. 2005, "Dynamic
-response for motion capture animation").
+"""From the kinematic response to physics and back to motion capture (Zordan, Majkowska, Chiu and
+Fast 2005, "Dynamic response for motion capture animation").
 
 :func:`simulate` starts the integrator ``lead_s`` before contact from the kinematic response's pose
-and velocity, with the threat as a ball on its path; the servos track the kinematic response (the
-defence, then its return). ``window_s`` after contact it picks the clip frame whose pose is closest
-to the simulated one (root height and tilt, and every joint's rotation, with the heading and the
-ground position aligned), and blends from simulation to the clip, moved to where the character lies
-and turned to its heading, over ``blend_s`` (the simulation runs on under it). Pure JAX: ``vmap`` it
-over responses, differentiate it.
+and velocity, with the threat as a ball on its path. A first simulation, whose servos track the
+kinematic response (the defence), runs through the impact to ``search_s`` after contact. Its state
+there (pose and velocity, heading and ground position factored out) is searched for in a
+:class:`~anticipax.MotionLibrary` (by default the clip alone) for the clip and frame to return to,
+among the frames that leave the clip playing past the blend. A second simulation continues from
+that state with servo targets that move from the simulated pose to the library clip, played on from
+the frame found, by ``window_s`` after contact; then the motion blends from the simulation (still
+running) to that clip, turned to the body's heading and moved to where it stands, over
+``blend_s``. Pure JAX: ``vmap`` it over responses, differentiate it.
 """
 
 from __future__ import annotations
@@ -25,9 +28,10 @@ from ..character import strip_metadata
 from ..kinematics import foot_contact_points
 from ..motion import Motion, Pose, sample
 from ..threat import threat_position, threat_velocity
+from .library import Match, MotionLibrary, heading, yaw_rotation
 from .model import Model, make_model
 from ..maths import lowest, smoothstep
-from .physics import Ball, SimParams, joint_index_tables, hinge_angles, initial_state, local_pose, local_rates, rollout
+from .physics import Ball, SimParams, joint_index_tables, hinge_angles, initial_state, local_pose, local_rates, step
 from ..rig import needs_roles
 
 __all__ = ["SimulatedResponse", "simulate", "pose_to_q", "pose_velocity"]
@@ -36,19 +40,25 @@ __all__ = ["SimulatedResponse", "simulate", "pose_to_q", "pose_velocity"]
 class SimulatedResponse(eqx.Module):
     """A response with its impact simulated.
 
-    ``motion``: the whole motion (clip, anticipation, impact and recovery, clip), the clip's frames
-    and rate; ``kinematic``: the kinematic :class:`~anticipax.Response` it started from; ``start_frame``,
-    ``reentry_frame`` (the frame where the blend to the clip begins), ``clip_frame`` (the clip frame
-    chosen to re-enter at); ``hit_time_s`` (``inf`` for a miss); ``impulse_ns (3,)`` the impulse the
+    ``motion``: the whole motion (clip, anticipation, impact and recovery, library clip), the
+    clip's frames and rate; ``kinematic``: the kinematic :class:`~anticipax.Response` it started
+    from; ``start_frame``, ``search_frame`` (where the first simulation hands over to the second,
+    searched for in the library), ``reentry_frame`` (where the blend to the library clip begins);
+    ``library_clip`` (the index of the clip returned to in the library's ``names``), ``match_frame``
+    (its frame found at the search) and ``clip_frame`` (its frame at re-entry), both at the
+    library's frame time; ``hit_time_s`` (``inf`` for a miss); ``impulse_ns (3,)`` the impulse the
     body gave the ball; ``ball_m (T, 3)`` the simulated ball per frame (the threat's path outside the
     simulation); ``simulated (T,)`` the frames the simulation drives (fully or in the blend);
-    ``match_error`` the re-entry pose distance (rad^2 summed over joints, plus m^2 of height).
+    ``match_error`` the search's feature distance (rad^2, :meth:`~anticipax.MotionLibrary.costs`).
     """
 
     motion: Motion
     kinematic: object
     start_frame: Int[Array, ""]
+    search_frame: Int[Array, ""]
     reentry_frame: Int[Array, ""]
+    library_clip: Int[Array, ""]
+    match_frame: Int[Array, ""]
     clip_frame: Int[Array, ""]
     hit_time_s: Float[Array, ""]
     impulse_ns: Float[Array, " 3"]
@@ -106,27 +116,18 @@ def pose_velocity(model: Model, pose0: Pose, pose1: Pose, dt):
     return qd
 
 
-def _heading(q):
-    """Angle about +Y of the root's local X axis on the ground."""
-    x = quat.rotate(q, jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0], q.dtype), q.shape[:-1] + (3,)))
-    return jnp.arctan2(-x[..., 2], x[..., 0])
-
-
-def _yaw(angle):
-    up = jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], angle.dtype), angle.shape + (3,))
-    return quat.from_axis_angle(up, angle)
-
-
 @needs_roles
 def simulate(character, clip: Motion, response, sim_params: SimParams | None = None, *, model: Model | None = None,
-             lead_s: float = 0.1, window_s: float = 0.6, blend_s: float = 0.4) -> SimulatedResponse:
+             library: MotionLibrary | None = None, lead_s: float = 0.1, search_s: float = 0.2, window_s: float = 0.6,
+             blend_s: float = 0.4) -> SimulatedResponse:
     """The ``response`` (a kinematic :class:`~anticipax.Response` of ``character`` to a threat while
-    playing ``clip``) with its impact simulated (see the module docstring). ``lead_s``, ``window_s``
-    and ``blend_s`` are static seconds: the simulation starts ``lead_s`` before contact and hands
-    over to the clip ``window_s`` after it, over ``blend_s``. ``model`` defaults to
-    :func:`~anticipax.dynamics.make_model` of the character (built from concrete numbers, before
-    the compiled program). Compiled on its own: the character, clip, response, parameters and
-    model are arguments.
+    playing ``clip``) with its impact simulated (see the module docstring). ``lead_s``,
+    ``search_s``, ``window_s`` and ``blend_s`` are static seconds: the simulation starts ``lead_s``
+    before contact; ``search_s`` after contact the library is searched for where to return; the
+    servos then track the clip chosen, and ``window_s`` after contact the motion blends to it over
+    ``blend_s``. ``model`` defaults to :func:`~anticipax.dynamics.make_model` of the character
+    (built from concrete numbers, before the compiled program). Compiled on its own: the
+    character, clip, response, parameters, model and library are arguments.
 
     Arguments:
         character: the character the response was made for.
@@ -134,29 +135,44 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
         response: the kinematic :class:`~anticipax.Response` (:func:`~anticipax.respond`).
         sim_params: the integrator's settings, :class:`~anticipax.dynamics.SimParams`.
         model: the articulated-body model (default: built from the character).
+        library: the :class:`~anticipax.MotionLibrary` of clips of the character to return to
+            (default: ``clip`` alone).
         lead_s: seconds simulated before contact.
-        window_s: seconds simulated after contact before the hand-over to the clip.
+        search_s: seconds of the first simulation after contact, before the library search.
+        window_s: seconds simulated after contact before the blend to the clip found.
         blend_s: seconds of the blend back to the clip.
 
     Returns:
         A :class:`~anticipax.dynamics.SimulatedResponse`: ``motion`` (the whole motion: clip,
-        anticipation, impact, recovery, blend, clip), ``kinematic`` (the response it started from),
-        the impact's time, impulse and the ball's path.
+        anticipation, impact, recovery, blend, library clip), ``kinematic`` (the response it started
+        from), the impact's time and impulse, the ball's path, and the library clip and frames
+        returned to.
     """
-    for name, v in (("lead_s", lead_s), ("window_s", window_s), ("blend_s", blend_s)):
+    for name, v in (("lead_s", lead_s), ("search_s", search_s), ("window_s", window_s), ("blend_s", blend_s)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"simulate: {name} must be a positive number of seconds; got {v!r}")
+    if search_s >= window_s:
+        raise ValueError(f"simulate: search_s ({search_s!r} s) must be shorter than window_s ({window_s!r} s): the "
+                         "library is searched before the blend to the clip it finds")
     stripped = strip_metadata(character)
+    if library is not None:
+        if not isinstance(library, MotionLibrary):
+            raise ValueError(f"simulate: library must be a MotionLibrary; got {type(library).__name__}")
+        if library.num_joints != stripped.skeleton.num_joints:
+            raise ValueError(f"simulate: the library's clips have {library.num_joints} joints; the character has "
+                             f"{stripped.skeleton.num_joints}")
     model = make_model(stripped) if model is None else model
     sim_params = SimParams() if sim_params is None else sim_params
-    return _simulate_program(stripped, clip, response, sim_params, model, lead_s=float(lead_s),
-                             window_s=float(window_s), blend_s=float(blend_s))
+    return _simulate_program(stripped, clip, response, sim_params, model, library, lead_s=float(lead_s),
+                             search_s=float(search_s), window_s=float(window_s), blend_s=float(blend_s))
 
 
-def _simulate_core(character, clip: Motion, response, sim_params: SimParams, model: Model, *, lead_s: float,
-                   window_s: float, blend_s: float) -> SimulatedResponse:
+def _simulate_core(character, clip: Motion, response, sim_params: SimParams, model: Model, library, *, lead_s: float,
+                   search_s: float, window_s: float, blend_s: float) -> SimulatedResponse:
     kin = response.motion
     dtype = jnp.result_type(kin.rotations)
+    if library is None:
+        library = MotionLibrary.from_clips(character, {"clip": clip})
     ft = kin.frame_time_s
     dt = sim_params.dt_s
     T = kin.num_frames
@@ -165,50 +181,87 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     t0 = start.astype(dtype) * ft
     n_frames = int(math.ceil((lead_s + window_s + blend_s) / ft)) + 2
     n_steps = int(math.ceil(n_frames * ft / dt))
-    # the servos' targets: the kinematic response, sampled at every step
+    # the hand-overs, in frames from the start: the library search, then the blend to its clip
+    e_rel = min(int(round((lead_s + window_s) / ft)), n_frames - 1)
+    s_rel = min(max(int(round((lead_s + search_s) / ft)), 1), e_rel)
+    n_first = min(max(int(round(s_rel * ft / dt)), 1), n_steps - 1)
+    step_of = lambda rel: jnp.clip(jnp.round(jnp.asarray(rel).astype(dtype) * ft / dt).astype(jnp.int32) - 1, 0,
+                                   n_steps - 1)
+    threat = response.threat
+    ball = Ball(jnp.asarray(threat.radius_m, dtype), jnp.asarray(threat.mass_kg, dtype), jnp.asarray(threat.gravity, dtype))
+
+    # one simulation in two parts, in one scan: until search_s after contact the servos track the
+    # kinematic response (the defence); at that step the library is searched for the pose and
+    # velocity simulated there (a cond on the step's number, which no batch carries, so it runs
+    # once), and from there they track the clip found, reached from the simulated pose by the
+    # hand-over to the blend
     t_steps = t0 + jnp.arange(n_steps, dtype=dtype) * dt
-    targets = sample(kin, t_steps)
-    nxt = sample(kin, t_steps + dt)
-    target_w = local_rates(targets.rotations, nxt.rotations, dt)
+    kin_q = sample(kin, t_steps).rotations
+    kin_w = local_rates(kin_q, sample(kin, t_steps + dt).rotations, dt)
     pose0 = sample(kin, t0)
     q0 = pose_to_q(model, pose0)
     qd0 = pose_velocity(model, pose0, sample(kin, t0 + ft), ft)
-    threat = response.threat
     state = initial_state(model, q0, qd0, threat_position(threat, t0), threat_velocity(threat, t0), t0)
-    ball = Ball(jnp.asarray(threat.radius_m, dtype), jnp.asarray(threat.mass_kg, dtype), jnp.asarray(threat.gravity, dtype))
+    t_s = t0 + s_rel * ft
+    welded_now, welded_before = sample(kin, t_s).rotations, sample(kin, t_s - ft).rotations
+    k_before = int(np.clip(round((s_rel - 1) * ft / dt), 1, n_first))  # the step that starts a frame before
 
-    final, traj = rollout(model, sim_params, state, targets.rotations, target_w, ball)
+    def search(q_now, q_before):
+        now = local_pose(model, q_now, welded_now)
+        found = library.match(local_pose(model, q_before, welded_before), now, ft,
+                              min_left_s=(e_rel - s_rel) * ft + blend_s)
+        return now.rotations, found
+
+    def tracked(t, plan):
+        now, found = plan
+        u = smoothstep((t - t_s) / ((e_rel - s_rel) * ft))
+        lib = library.sample(found.clip, found.frame.astype(dtype) * library.frame_time_s + (t - t_s)).rotations
+        return quat.slerp(jnp.broadcast_to(now, lib.shape), lib, jnp.broadcast_to(u[..., None], lib.shape[:-1]))
+
+    def body(carry, xs):
+        s, q_before, plan = carry
+        k, t, tq, tw = xs
+        q_before = jnp.where(k == k_before, s.q, q_before)
+        plan = jax.lax.cond(k == n_first, lambda: search(s.q, q_before), lambda: plan)
+        lib_q = tracked(t, plan)
+        second = k >= n_first
+        tq = jnp.where(second, lib_q, tq)
+        tw = jnp.where(second, local_rates(lib_q, tracked(t + dt, plan), dt), tw)
+        s2, _ = step(model, sim_params, s, tq, tw, ball)
+        return (s2, q_before, plan), s2
+
+    J = model.num_joints
+    unplanned = (quat.identity((J,), dtype), Match(jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32),
+                                                   jnp.asarray(jnp.inf, dtype), jnp.asarray(0.0, dtype)))
+    xs = (jnp.arange(n_steps, dtype=jnp.int32), t_steps, kin_q, kin_w)
+    (final, _, plan), traj = jax.lax.scan(body, (state, q0, unplanned), xs)
+    found = plan[1]
+    c = found.clip
+    tau_s = found.frame.astype(dtype) * library.frame_time_s  # the library's time at t_s
     qs, balls = traj.q, traj.ball_pos_m
-    # the simulated frames: the step nearest each frame time
-    frames = start + jnp.arange(n_frames, dtype=jnp.int32)
-    k = jnp.clip(jnp.round((frames.astype(dtype) * ft - t0) / dt).astype(jnp.int32) - 1, 0, n_steps - 1)
-    sim_q = qs[k]
-    welded = sample(kin, frames.astype(dtype) * ft).rotations
-    sim_pose = jax.vmap(lambda q, w: local_pose(model, q, w))(sim_q, welded)
-    sim_pose = Pose(jnp.where((frames == start)[:, None], pose0.root_position, sim_pose.root_position),
-                    jnp.where((frames == start)[:, None, None], pose0.rotations, sim_pose.rotations))
-    # re-entry: the clip frame nearest the simulated pose at the hand-over
-    e_rel = int(round((lead_s + window_s) / ft))
-    e_rel = min(e_rel, n_frames - 1)
+
+    # the simulated frames: the step nearest each frame time (welded joints as their targets)
+    rel = jnp.arange(n_frames, dtype=jnp.int32)
+    frames = start + rel
+    t_frames = frames.astype(dtype) * ft
+    welded = jnp.where((rel <= s_rel)[:, None, None], sample(kin, t_frames).rotations, tracked(t_frames, plan))
+    sim_pose = jax.vmap(lambda q, w: local_pose(model, q, w))(qs[step_of(rel)], welded)
+    sim_pose = Pose(jnp.where((rel == 0)[:, None], pose0.root_position, sim_pose.root_position),
+                    jnp.where((rel == 0)[:, None, None], pose0.rotations, sim_pose.rotations))
+    # re-entry: the library clip, turned by the heading difference and moved to the simulated root
+    # at the hand-over to the blend
     pe_root, pe_rot = sim_pose.root_position[e_rel], sim_pose.rotations[e_rel]
-    c_rot = jnp.asarray(clip.rotations, dtype)
-    c_root = jnp.asarray(clip.root_positions, dtype)
-    yaw = _heading(pe_rot[0]) - _heading(c_rot[:, 0])
-    aligned_root_rot = quat.multiply(_yaw(yaw), c_rot[:, 0])
-    err_root = jnp.sum(quat.to_rotvec(quat.multiply(quat.conjugate(aligned_root_rot), pe_rot[0][None])) ** 2, -1)
-    err_joints = jnp.sum(quat.to_rotvec(quat.multiply(quat.conjugate(c_rot[:, 1:]), pe_rot[None, 1:])) ** 2, (-1, -2))
-    err = err_root + err_joints + (c_root[:, 1] - pe_root[1]) ** 2 / 0.01  # 10 cm of height ~ 1 rad
-    cf = jnp.argmin(err).astype(jnp.int32)
-    # the clip from there, turned by the heading difference and moved to the simulated root
-    Tc = clip.num_frames
+    tau_e = tau_s + (e_rel - s_rel) * ft
+    entry = library.sample(c, tau_e)
+    yaw = heading(pe_rot[0]) - heading(entry.rotations[0])
     out_frames = jnp.arange(T, dtype=jnp.int32)
     reentry = start + e_rel
-    c_idx = jnp.clip(cf + (out_frames - reentry), 0, Tc - 1)
-    turn = _yaw(yaw[cf])
-    rel = c_root[c_idx] - c_root[cf][None]
-    rel = quat.rotate(jnp.broadcast_to(turn, (T, 4)), rel)
-    al_root = jnp.stack([pe_root[0] + rel[:, 0], c_root[c_idx][:, 1], pe_root[2] + rel[:, 2]], -1)
-    al_rot = c_rot[c_idx].at[:, 0].set(quat.multiply(jnp.broadcast_to(turn, (T, 4)), c_rot[c_idx][:, 0]))
+    played = library.sample(c, tau_e + (out_frames - reentry).astype(dtype) * ft)
+    turn = jnp.broadcast_to(yaw_rotation(yaw), (T, 4))
+    moved = quat.rotate(turn, played.root_position - entry.root_position[None])
+    al_root = jnp.stack([pe_root[0] + moved[:, 0], played.root_position[:, 1], pe_root[2] + moved[:, 2]], -1)
+    al_rot = played.rotations.at[:, 0].set(quat.multiply(turn, played.rotations[:, 0]))
+    cf = jnp.round(tau_e / library.frame_time_s).astype(jnp.int32)
     # the simulated poses on the output frames (clamped to the simulated span)
     rel_f = jnp.clip(out_frames - start, 0, n_frames - 1)
     s_root, s_rot = sim_pose.root_position[rel_f], sim_pose.rotations[rel_f]
@@ -236,8 +289,8 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     b_idx = jnp.clip(jnp.round((out_frames.astype(dtype) * ft - t0) / dt).astype(jnp.int32) - 1, 0, n_steps - 1)
     ball_m = jnp.where((in_sim & (out_frames > start))[:, None], balls[b_idx], ball_path)
     simulated = hit & (out_frames >= start) & (out_frames < reentry + int(math.ceil(blend_s / ft)))
-    return SimulatedResponse(motion, response, start, reentry, cf, final.hit_time_s, final.impulse_ns, ball_m,
-                             final.ball_vel_mps, simulated, err[cf])
+    return SimulatedResponse(motion, response, start, start + s_rel, reentry, c, found.frame, cf, final.hit_time_s,
+                             final.impulse_ns, ball_m, final.ball_vel_mps, simulated, found.cost)
 
 
 _simulate_program = eqx.filter_jit(_simulate_core)
