@@ -39,13 +39,16 @@ def test_demo_and_respond_end_to_end(demo_run):
     r = run("respond", "--threat", str(tmp_path / "threat.json"), "--out", str(tmp_path / "a"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     r = run("respond", "--direction", "front-left", "--target", "head", "--speed", "8", "--size", "0.11",
-            "--object-mass", "0.45", "--flight", "0.5", "--simulate", "--out", str(tmp_path / "b"), cwd=tmp_path)
+            "--object-mass", "0.45", "--flight", "0.5", "--simulate", "--library", "run,getup_faceup",
+            "--out", str(tmp_path / "b"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     impact = json.loads((tmp_path / "b" / "response_impact.json").read_text())
     assert impact["hit"] and impact["start_s"] < impact["hit_time_s"] < impact["search_s"] < impact["reentry_s"]
     c2, sim = ax.load_bvh(tmp_path / "b" / "response_simulated.bvh")
     c3, kin = ax.load_bvh(tmp_path / "b" / "response.bvh")
-    # the clip is its own library: the frame found at the search plays on to the re-entry
+    # the library: the clip, the run and the get-up (at the clip's rate); the frame found at the
+    # search plays on to the re-entry
+    assert impact["library_clip"] in ("clip", "run", "getup_faceup")
     played = round((impact["reentry_s"] - impact["search_s"]) / sim.frame_time_s)
     assert impact["clip_frame"] - impact["match_frame"] == played
     assert sim.num_frames == kin.num_frames
@@ -80,6 +83,11 @@ def test_respond_errors_are_one_line(tmp_path, cli):
         (("respond", "--appear=-1"), "appear_time -1.0 s is outside the clip"),
         (("respond", "--threat", str(tmp_path / "key.json"), "--speed", "3"), "not both"),
         (("respond", "--motion", str(tmp_path / "none.bvh")), "none.bvh: no such file"),
+        (("respond", "--library", "run"), "--library: the clips to return to after the impact need --simulate"),
+        (("respond", "--simulate", "--library", "run,stumble"), "--library: no humanoid3d clip named 'stumble'"),
+        (("respond", "--simulate", "--library", str(tmp_path / "none.bvh")), "none.bvh: no such file"),
+        (("respond", "--simulate", "--library", str(shared_path("cmu-iclone", "002_01.bvh"))),
+         "its skeleton (101 joints) is not the clip's (15 joints)"),
     ):
         rc, out, err = cli(*args, "--out", tmp_path / "o")
         assert rc == 2, (args, out, err)

@@ -21,6 +21,7 @@ from .dataset import generate, load_dataset
 from .dataset.layout import read_header
 from .io.generate_config import DEFAULT_CONFIG_DOC, read_generate_config
 from .dynamics.physics import SimParams
+from .dynamics.library import MotionLibrary, embedded_clip
 from .dynamics.transition import simulate
 from .io.archive import write_bytes, write_text
 from .io.bvh import load_bvh, save_bvh
@@ -207,11 +208,11 @@ def _table(rows) -> str:
 
 
 def _run_responses(character, motion, threats, startle, out_dir, stems, simulate: bool = False,
-                   params=None) -> list[dict]:
+                   params=None, library=None) -> list[dict]:
     import jax
 
     fn = _responder(character, motion, startle, params)
-    sim = (lambda r: _simulate(character, motion, r)) if simulate else None
+    sim = (lambda r: _simulate(character, motion, r, library)) if simulate else None
     watch = _cache_watch()
     rows = []
     for (name, th), stem in zip(threats, stems):
@@ -225,17 +226,46 @@ def _run_responses(character, motion, threats, startle, out_dir, stems, simulate
             t1 = time.perf_counter()
             s = jax.block_until_ready(sim(r))
             print(f"simulated the impact of {name} in {time.perf_counter() - t1:.1f} s", flush=True)
-            files += _write_simulated(out_dir, stem, character, s)
+            files += _write_simulated(out_dir, stem, character, s, library.names if library else ("clip",))
         rows.append((_row(name, r, f"{dt * 1e3:.0f} ms" if rows else f"{dt:.1f} s ({how})"), files))
     return rows
 
 
-def _simulate(character, motion, response):
+def _simulate(character, motion, response, library=None):
     # one response at a time: the dense solve compiles faster and runs faster unbatched
-    return simulate(character, motion, response, SimParams(solver="cholesky"))
+    return simulate(character, motion, response, SimParams(solver="cholesky"), library=library)
 
 
-def _write_simulated(out_dir, stem, character, s) -> list[str]:
+def _library(items: str, character, clip, motion_file, rig_json, mass) -> MotionLibrary:
+    """``--library``: the clip played first ("clip"), then each comma-separated item, an embedded
+    humanoid3d clip's name (with the embedded character) or a BVH file of the clip's skeleton."""
+    clips = {"clip": clip}
+    for item in (s.strip() for s in items.split(",")):
+        if not item:
+            raise ValueError(f"--library {items!r}: an empty name; give clip names or BVH files, comma-separated")
+        if item.lower().endswith(".bvh"):
+            if not os.path.exists(item):
+                raise FileNotFoundError(f"--library {item}: no such file")
+            other, m = load_bvh(item, rig=rig_json, body_mass_kg=mass)
+            if other.skeleton.names != character.skeleton.names:
+                raise ValueError(f"--library {item}: its skeleton ({other.skeleton.num_joints} joints) is not the "
+                                 f"clip's ({character.skeleton.num_joints} joints); a library holds clips of one skeleton")
+            name = os.path.basename(item)
+        elif motion_file is not None:
+            raise ValueError(f"--library {item}: with --motion, give BVH files of its skeleton (the embedded clips "
+                             "animate the humanoid3d character)")
+        else:
+            try:
+                m, name = embedded_clip(item), item
+            except ValueError as e:
+                raise ValueError(f"--library: {e}") from None
+        if name in clips:
+            raise ValueError(f"--library {item}: named twice")
+        clips[name] = m
+    return MotionLibrary.from_clips(character, clips, frame_time_s=clip.frame_time_s)
+
+
+def _write_simulated(out_dir, stem, character, s, names=("clip",)) -> list[str]:
     """``STEM_simulated.bvh`` (the whole motion with the impact simulated) and ``STEM_impact.json``."""
     import numpy as np
 
@@ -247,7 +277,8 @@ def _write_simulated(out_dir, stem, character, s) -> list[str]:
     doc = {"hit": hit, "hit_time_s": float(s.hit_time_s) if hit else None,
            "impulse_ns": [float(x) for x in s.impulse_ns], "ball_end_mps": [float(x) for x in s.ball_end_mps],
            "start_s": int(s.start_frame) * ft, "search_s": int(s.search_frame) * ft,
-           "reentry_s": int(s.reentry_frame) * ft, "match_frame": int(s.match_frame),
+           "reentry_s": int(s.reentry_frame) * ft, "library_clip": names[int(s.library_clip)],
+           "match_frame": int(s.match_frame),
            "clip_frame": int(s.clip_frame), "match_error": float(s.match_error)}
     write_text(js, json.dumps(doc, indent=2))
     return [bvh, js]
@@ -518,8 +549,13 @@ def cmd_respond(args) -> int:
     if not 0.0 <= appear < clip.duration_s:
         raise ValueError(f"{where}: appear_time {appear} s is outside the clip (0 to {clip.duration_s:.2f} s)")
     threat = threat_from_spec(spec, where, character, clip)
+    library = None
+    if args.library:
+        if not args.simulate:
+            raise ValueError("--library: the clips to return to after the impact need --simulate")
+        library = _library(args.library, character, clip, args.motion, args.rig, args.body_mass)
     done = _run_responses(character, clip, [("threat", threat)], not args.no_startle, args.out, ["response"],
-                          simulate=args.simulate, params=params)
+                          simulate=args.simulate, params=params, library=library)
     print(_table([r for r, _ in done]))
     print("wrote " + ", ".join(done[0][1]))
     return 0
@@ -645,6 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--params", help="JSON file of rule parameters (as anticipax tune writes them)")
     r.add_argument("--simulate", action="store_true",
                    help="also simulate the impact: response_simulated.bvh (the whole motion) and response_impact.json")
+    r.add_argument("--library", help="with --simulate: clips to return to after the impact, besides the clip itself, "
+                                     "comma-separated: embedded humanoid3d clips (walk,run,getup_faceup) or BVH files "
+                                     "of the clip's skeleton; the impact file names the one chosen")
     r.add_argument("--out", default="anticipax-out", help="output folder (default: anticipax-out)")
     r.add_argument("--force", action="store_true", help=_FORCE_HELP)
     r.set_defaults(func=cmd_respond)

@@ -97,6 +97,16 @@ class Motion(eqx.Module):
         )
 
 
+def on_frames(f):
+    """Fractional frame indices ``f`` with those within a few last bits of a whole frame set to it.
+    A sampler takes the frame below ``f`` and the fraction past it; XLA may compute ``f`` in more
+    than one fused loop, and copies a last bit apart on either side of a whole frame would take the
+    frame below from one and the fraction from the other: a frame skipped or repeated."""
+    whole = jnp.round(f)
+    tol = 16 * jnp.finfo(f.dtype).eps * jnp.maximum(1.0, jnp.abs(f))
+    return jnp.where(jnp.abs(f - whole) <= tol, whole, f)
+
+
 def sample(motion: Motion, t_s) -> Pose:
     """The clip's pose at time ``t_s`` (seconds, any float, traced or not): root position lerped,
     rotations slerped between the two nearest frames; times outside the clip hold its first or

@@ -29,9 +29,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .. import quaternion as quat
 from ..data import default_clips, load_default, pybullet_data_path
-from ..motion import Motion, Pose, cycle, sample
+from ..motion import Motion, Pose, cycle, on_frames, sample
 
-__all__ = ["MotionLibrary", "Match", "heading", "yaw_rotation", "HEIGHT_SCALE_M", "DEFAULT_VELOCITY_S"]
+__all__ = ["MotionLibrary", "Match", "embedded_clip", "heading", "yaw_rotation", "HEIGHT_SCALE_M", "DEFAULT_VELOCITY_S"]
 
 #: a root height difference of this many metres costs as much as one radian of rotation
 HEIGHT_SCALE_M = 0.1
@@ -64,6 +64,19 @@ def _features(rotations, root, previous_rotations, previous_root, dt):
     velocity = quat.rotate(unturn, (root - previous_root) / dt)
     rates = quat.to_rotvec(quat.multiply(quat.conjugate(previous_rotations), rotations)) / dt
     return free, root[..., 1], velocity, rates
+
+
+def embedded_clip(name: str, cycle_s: float = 4.0) -> Motion:
+    """The embedded humanoid3d clip ``name`` (:func:`~anticipax.default_clips`), repeated to
+    ``cycle_s`` seconds where its file marks it as looping (``"Loop": "wrap"``: the walk, the run),
+    so that every frame of a cycle has a continuation to return into."""
+    known = default_clips()
+    if name not in known:
+        raise ValueError(f"no humanoid3d clip named {name!r}; pybullet_data has {', '.join(known)}")
+    motion = load_default(name)[1]
+    with open(os.path.join(pybullet_data_path(), "data", "motions", f"humanoid3d_{name}.txt")) as f:
+        loops = json.load(f).get("Loop") == "wrap"
+    return cycle(motion, cycle_s) if loops and motion.duration_s < cycle_s else motion
 
 
 class Match(eqx.Module):
@@ -167,19 +180,10 @@ class MotionLibrary(eqx.Module):
         a run and the two get-ups, at 30 Hz. Clips the files mark as looping (``"Loop": "wrap"``:
         the walk, the run) are repeated to ``cycle_s`` seconds, so that every frame of a cycle has a
         continuation to return into."""
-        known = default_clips()
-        unknown = [n for n in names if n not in known]
-        if unknown:
-            raise ValueError(f"MotionLibrary.embedded: no humanoid3d clip named {', '.join(map(repr, unknown))}; "
-                             f"pybullet_data has {', '.join(known)}")
         if not names:
             raise ValueError("MotionLibrary.embedded: name at least one clip")
-        clips = {}
-        for n in names:
-            character, motion = load_default(n)
-            with open(os.path.join(pybullet_data_path(), "data", "motions", f"humanoid3d_{n}.txt")) as f:
-                loops = json.load(f).get("Loop") == "wrap"
-            clips[n] = cycle(motion, cycle_s) if loops and motion.duration_s < cycle_s else motion
+        clips = {n: embedded_clip(n, cycle_s) for n in names}
+        character = load_default(names[0])[0]
         return cls.from_clips(character, clips, frame_time_s=frame_time_s, velocity_s=velocity_s)
 
     @property
@@ -244,11 +248,7 @@ class MotionLibrary(eqx.Module):
         its ends)."""
         n = self.lengths[clip]
         f = jnp.clip(jnp.asarray(t_s, self.heights.dtype) / self.frame_time_s, 0.0, (n - 1).astype(self.heights.dtype))
-        # a time on a frame is that frame: XLA may compute f in more than one fused loop, and
-        # copies a last bit apart on either side of a whole frame would take i0 from one and i1
-        # from the other (a frame skipped)
-        whole = jnp.round(f)
-        f = jnp.where(jnp.abs(f - whole) <= 1e-9, whole, f)
+        f = on_frames(f)  # a time on a frame is that frame, in every fused loop that computes it
         i0 = jnp.clip(jnp.floor(f).astype(jnp.int32), 0, jnp.maximum(n - 2, 0))
         i1 = jnp.minimum(i0 + 1, n - 1)
         u = f - i0.astype(f.dtype)
