@@ -46,11 +46,8 @@ def test_demo_and_respond_end_to_end(demo_run):
     assert impact["hit"] and impact["start_s"] < impact["hit_time_s"] < impact["search_s"] < impact["reentry_s"]
     c2, sim = ax.load_bvh(tmp_path / "b" / "response_simulated.bvh")
     c3, kin = ax.load_bvh(tmp_path / "b" / "response.bvh")
-    # the library: the clip, the run and the get-up (at the clip's rate); the frame found at the
-    # search plays on to the re-entry
-    assert impact["library_clip"] in ("clip", "run", "getup_faceup")
-    played = round((impact["reentry_s"] - impact["search_s"]) / sim.frame_time_s)
-    assert impact["clip_frame"] - impact["match_frame"] == played
+    # the library: the clip, the run and the get-up
+    assert {impact["tracked_clip"], impact["library_clip"]} <= {"clip", "run", "getup_faceup"}
     assert sim.num_frames == kin.num_frames
     start = int(round(impact["start_s"] / sim.frame_time_s))
     np.testing.assert_allclose(np.asarray(ax.fk(c2, sim))[:start], np.asarray(ax.fk(c3, kin))[:start], atol=1e-5)

@@ -31,7 +31,8 @@ def struck(default_character):
     library = ax.MotionLibrary.from_clips(character, _library_clips(clip))
     threats = [ax.aimed_threat(character, clip, direction="front", target="chest", speed_mps=8.0, mass_kg=1.0),
                ax.aimed_threat(character, clip, direction="left", target="head", speed_mps=10.0, mass_kg=0.3),
-               ax.aimed_threat(character, clip, direction="front", target=3.0, speed_mps=8.0)]  # passes overhead
+               ax.aimed_threat(character, clip, direction="front", target=3.0, speed_mps=8.0),  # passes overhead
+               ax.aimed_threat(character, clip, direction="front", target="chest", speed_mps=12.0, mass_kg=8.0)]  # knocks down
     batch = jax.tree.map(lambda *x: jnp.stack(x), *threats)
     run = jax.jit(jax.vmap(lambda th, lib: ax.simulate(character, clip, ax.respond(character, clip, th), library=lib),
                            in_axes=(0, None)))
@@ -46,14 +47,14 @@ def _one(out, i):
 def test_hits_are_simulated_and_a_miss_is_left_alone(struck):
     out = struck[3]
     hit = np.isfinite(np.asarray(out.hit_time_s))
-    assert hit.tolist() == [True, True, False]
+    assert hit.tolist() == [True, True, False, True]
     miss = _one(out, 2)
     np.testing.assert_array_equal(np.asarray(miss.motion.rotations), np.asarray(miss.kinematic.motion.rotations))
     np.testing.assert_array_equal(np.asarray(miss.motion.root_positions), np.asarray(miss.kinematic.motion.root_positions))
     assert not bool(np.any(np.asarray(miss.simulated)))
 
 
-@pytest.mark.parametrize("i", [0, 1])
+@pytest.mark.parametrize("i", [0, 1, 3])
 def test_the_motion_is_the_clip_before_and_the_library_clip_after_the_simulation(struck, i):
     """Before the start frame the motion is the kinematic response exactly; after the blend every
     joint below the root is the library clip returned to, from its re-entry frame on (1e-12), and
@@ -75,27 +76,31 @@ def test_the_motion_is_the_clip_before_and_the_library_clip_after_the_simulation
                                np.linalg.norm(np.diff(croot[:, [0, 2]], axis=0), axis=1), atol=1e-9)
 
 
-def test_the_clip_and_frame_returned_to_are_the_brute_force_searchs(struck):
-    """The library clip and frame each hit returns to are those a brute-force numpy search (scipy
-    rotations, every frame of every clip, resampled independently) finds for the simulated state
-    at the search frame (the output's pose there and a frame before), among the frames that leave
-    their clip playing through the blend; its cost agrees to 1e-9. Where the reported frame is
-    not the reference's own argmin, the two costs tie within 1e-9."""
+def test_the_clips_and_frames_tracked_and_returned_to_are_the_brute_force_searchs(struck):
+    """Both library searches of each hit against a brute-force numpy search (scipy rotations,
+    every frame of every clip, resampled independently) on the simulated state the output shows:
+    at the search frame (its pose and the frame before), among the frames that leave their clip
+    playing through the blend, the clip and frame the second simulation tracks; at the re-entry
+    frame, among those that play through the blend, the clip and frame the motion returns to, its
+    cost to 1e-9. Where a reported frame is not the reference's own argmin, the two costs tie
+    within 1e-9."""
     _, clip, _, out, library = struck
     clips = _library_clips(clip)
-    for i in (0, 1):
+    ft = clip.frame_time_s
+    for i in (0, 1, 3):
         r = _one(out, i)
-        m, k = r.motion, int(r.search_frame)
-        assert int(r.start_frame) < k < int(r.reentry_frame)
-        cur = (np.asarray(m.root_positions[k]), np.asarray(m.rotations[k]))
-        prev = (np.asarray(m.root_positions[k - 1]), np.asarray(m.rotations[k - 1]))
-        ft = m.frame_time_s
-        left = (int(r.reentry_frame) - k) * ft + 0.4
-        c, f, cost, costs = reference.library_search(clips, library.frame_time_s, float(library.velocity_s), prev, cur,
-                                                     ft, min_left_s=left)
-        got_c, got_f = int(r.library_clip), int(r.match_frame)
-        np.testing.assert_allclose(float(r.match_error), cost, rtol=1e-9, atol=1e-9)
-        assert (got_c, got_f) == (c, f) or abs(costs[got_c][got_f] - cost) <= 1e-9, (i, (got_c, got_f), (c, f))
+        m, k, e = r.motion, int(r.search_frame), int(r.reentry_frame)
+        assert int(r.start_frame) < k < e
+        state = lambda f: ((np.asarray(m.root_positions[f - 1]), np.asarray(m.rotations[f - 1])),
+                           (np.asarray(m.root_positions[f]), np.asarray(m.rotations[f])))
+        for frame, left, got, cost in ((k, (e - k) * ft + 0.4, (r.tracked_clip, r.tracked_frame), None),
+                                       (e, 0.4, (r.library_clip, r.clip_frame), float(r.match_error))):
+            c, f, best, costs = reference.library_search(clips, library.frame_time_s, float(library.velocity_s),
+                                                         *state(frame), ft, min_left_s=left)
+            got = (int(got[0]), int(got[1]))
+            assert got == (c, f) or abs(costs[got[0]][got[1]] - best) <= 1e-9, (i, frame, got, (c, f))
+            if cost is not None:
+                np.testing.assert_allclose(cost, best, rtol=1e-9, atol=1e-9)
 
 
 def test_the_library_index_and_search_against_numpy(default_character):
@@ -165,6 +170,23 @@ def test_the_second_simulation_holds_the_pelvis_up(struck):
         span = np.flatnonzero(np.asarray(r.simulated))
         y = np.asarray(r.motion.root_positions[span, 1])
         assert y[0] - y.min() < 0.08, (i, y[0] - y.min())
+
+
+def test_a_body_knocked_down_returns_to_the_get_up(struck):
+    """An 8 kg ball at 12 m/s on the chest knocks the walker down: the pelvis falls below 30 cm in
+    the simulation. The first search (0.2 s after contact, the body still upright) tracks the
+    walk; the search at the hand-over finds the body lying and returns to the get-up, not to a
+    walk the blend would lift the body into; after the blend the motion is the get-up (the test
+    above); no sole point sinks more than 3 cm into the ground."""
+    character, _, _, out, library = struck
+    r = _one(out, 3)
+    span = np.flatnonzero(np.asarray(r.simulated))
+    y = np.asarray(r.motion.root_positions[:, 1])
+    assert y[span].min() < 0.3 and y[int(r.reentry_frame)] < 0.3, (y[span].min(), y[int(r.reentry_frame)])
+    assert library.names[int(r.tracked_clip)] == "walk"
+    assert library.names[int(r.library_clip)] == "getup_faceup"
+    pts = ax.foot_contact_points(character, ax.Pose(r.motion.root_positions[span], r.motion.rotations[span]))
+    assert float(jnp.min(pts[..., 1])) > -0.03
 
 
 def test_a_library_of_another_skeleton_or_a_bad_window_is_refused(struck):

@@ -277,8 +277,8 @@ def _write_simulated(out_dir, stem, character, s, names=("clip",)) -> list[str]:
     doc = {"hit": hit, "hit_time_s": float(s.hit_time_s) if hit else None,
            "impulse_ns": [float(x) for x in s.impulse_ns], "ball_end_mps": [float(x) for x in s.ball_end_mps],
            "start_s": int(s.start_frame) * ft, "search_s": int(s.search_frame) * ft,
-           "reentry_s": int(s.reentry_frame) * ft, "library_clip": names[int(s.library_clip)],
-           "match_frame": int(s.match_frame),
+           "reentry_s": int(s.reentry_frame) * ft, "tracked_clip": names[int(s.tracked_clip)],
+           "tracked_frame": int(s.tracked_frame), "library_clip": names[int(s.library_clip)],
            "clip_frame": int(s.clip_frame), "match_error": float(s.match_error)}
     write_text(js, json.dumps(doc, indent=2))
     return [bvh, js]

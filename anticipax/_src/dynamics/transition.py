@@ -8,9 +8,10 @@ there (pose and velocity, heading and ground position factored out) is searched 
 :class:`~anticipax.MotionLibrary` (by default the clip alone) for the clip and frame to return to,
 among the frames that leave the clip playing past the blend. A second simulation continues from
 that state with servo targets that move from the simulated pose to the library clip, played on from
-the frame found, by ``window_s`` after contact; then the motion blends from the simulation (still
-running) to that clip, turned to the body's heading and moved to where it stands, over
-``blend_s``. Pure JAX: ``vmap`` it over responses, differentiate it.
+the frame found, by ``window_s`` after contact. There the library is searched again (a body that
+fell is nearer a get-up than the walk it was tracking), and the motion blends from the simulation
+(still running, its servos tracking the clip found) to that clip, turned to the body's heading and
+moved to where it stands, over ``blend_s``. Pure JAX: ``vmap`` it over responses, differentiate it.
 """
 
 from __future__ import annotations
@@ -44,12 +45,14 @@ class SimulatedResponse(eqx.Module):
     clip's frames and rate; ``kinematic``: the kinematic :class:`~anticipax.Response` it started
     from; ``start_frame``, ``search_frame`` (where the first simulation hands over to the second,
     searched for in the library), ``reentry_frame`` (where the blend to the library clip begins);
-    ``library_clip`` (the index of the clip returned to in the library's ``names``), ``match_frame``
-    (its frame found at the search) and ``clip_frame`` (its frame at re-entry), both at the
-    library's frame time; ``hit_time_s`` (``inf`` for a miss); ``impulse_ns (3,)`` the impulse the
-    body gave the ball; ``ball_m (T, 3)`` the simulated ball per frame (the threat's path outside the
-    simulation); ``simulated (T,)`` the frames the simulation drives (fully or in the blend);
-    ``match_error`` the search's feature distance (rad^2, :meth:`~anticipax.MotionLibrary.costs`).
+    ``tracked_clip`` and ``tracked_frame`` (the library clip, by its index in the library's
+    ``names``, and its frame found at the search, which the second simulation tracks);
+    ``library_clip`` and ``clip_frame`` (the clip and frame found at re-entry, which the motion
+    blends to and plays on); frames of library clips are at the library's frame time;
+    ``hit_time_s`` (``inf`` for a miss); ``impulse_ns (3,)`` the impulse the body gave the ball;
+    ``ball_m (T, 3)`` the simulated ball per frame (the threat's path outside the simulation);
+    ``simulated (T,)`` the frames the simulation drives (fully or in the blend); ``match_error``
+    the re-entry search's feature distance (rad^2, :meth:`~anticipax.MotionLibrary.costs`).
     """
 
     motion: Motion
@@ -57,8 +60,9 @@ class SimulatedResponse(eqx.Module):
     start_frame: Int[Array, ""]
     search_frame: Int[Array, ""]
     reentry_frame: Int[Array, ""]
+    tracked_clip: Int[Array, ""]
+    tracked_frame: Int[Array, ""]
     library_clip: Int[Array, ""]
-    match_frame: Int[Array, ""]
     clip_frame: Int[Array, ""]
     hit_time_s: Float[Array, ""]
     impulse_ns: Float[Array, " 3"]
@@ -123,9 +127,9 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
     """The ``response`` (a kinematic :class:`~anticipax.Response` of ``character`` to a threat while
     playing ``clip``) with its impact simulated (see the module docstring). ``lead_s``,
     ``search_s``, ``window_s`` and ``blend_s`` are static seconds: the simulation starts ``lead_s``
-    before contact; ``search_s`` after contact the library is searched for where to return; the
-    servos then track the clip chosen, and ``window_s`` after contact the motion blends to it over
-    ``blend_s``. ``model`` defaults to :func:`~anticipax.dynamics.make_model` of the character
+    before contact; ``search_s`` after contact the library is searched for a clip to track; the
+    servos then track it, and ``window_s`` after contact the library is searched again for where to
+    return, and the motion blends to that clip over ``blend_s``. ``model`` defaults to :func:`~anticipax.dynamics.make_model` of the character
     (built from concrete numbers, before the compiled program). Compiled on its own: the
     character, clip, response, parameters, model and library are arguments.
 
@@ -182,19 +186,20 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     n_frames = int(math.ceil((lead_s + window_s + blend_s) / ft)) + 2
     n_steps = int(math.ceil(n_frames * ft / dt))
     # the hand-overs, in frames from the start: the library search, then the blend to its clip
-    e_rel = min(int(round((lead_s + window_s) / ft)), n_frames - 1)
-    s_rel = min(max(int(round((lead_s + search_s) / ft)), 1), e_rel)
+    e_rel = min(max(int(round((lead_s + window_s) / ft)), 2), n_frames - 1)
+    s_rel = min(max(int(round((lead_s + search_s) / ft)), 1), e_rel - 1)
     n_first = min(max(int(round(s_rel * ft / dt)), 1), n_steps - 1)
     step_of = lambda rel: jnp.clip(jnp.round(jnp.asarray(rel).astype(dtype) * ft / dt).astype(jnp.int32) - 1, 0,
                                    n_steps - 1)
     threat = response.threat
     ball = Ball(jnp.asarray(threat.radius_m, dtype), jnp.asarray(threat.mass_kg, dtype), jnp.asarray(threat.gravity, dtype))
 
-    # one simulation in two parts, in one scan: until search_s after contact the servos track the
-    # kinematic response (the defence); at that step the library is searched for the pose and
-    # velocity simulated there (a cond on the step's number, which no batch carries, so it runs
-    # once), and from there they track the clip found, reached from the simulated pose by the
-    # hand-over to the blend
+    # one simulation in three parts, in one scan: until search_s after contact the servos track
+    # the kinematic response (the defence); there the library is searched for the pose and
+    # velocity simulated (a cond on the step's number, which no batch carries, so it runs once) and
+    # the servos track the clip found, reached from the simulated pose by the hand-over; at the
+    # hand-over the library is searched again (a body that fell is nearer a get-up than the walk
+    # it was tracking) and the servos track that clip through the blend to it
     t_steps = t0 + jnp.arange(n_steps, dtype=dtype) * dt
     kin_q = sample(kin, t_steps).rotations
     kin_w = local_rates(kin_q, sample(kin, t_steps + dt).rotations, dt)
@@ -202,66 +207,75 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     q0 = pose_to_q(model, pose0)
     qd0 = pose_velocity(model, pose0, sample(kin, t0 + ft), ft)
     state = initial_state(model, q0, qd0, threat_position(threat, t0), threat_velocity(threat, t0), t0)
-    t_s = t0 + s_rel * ft
-    welded_now, welded_before = sample(kin, t_s).rotations, sample(kin, t_s - ft).rotations
-    k_before = int(np.clip(round((s_rel - 1) * ft / dt), 1, n_first))  # the step that starts a frame before
-
-    def search(q_now, q_before):
-        now = local_pose(model, q_now, welded_now)
-        found = library.match(local_pose(model, q_before, welded_before), now, ft,
-                              min_left_s=(e_rel - s_rel) * ft + blend_s)
-        return now.rotations, found
+    t_s, t_e = t0 + s_rel * ft, t0 + e_rel * ft
+    n_entry = min(max(int(round(e_rel * ft / dt)), n_first + 1), n_steps - 1)
+    # the steps that start a frame before each search
+    before_s = int(np.clip(round((s_rel - 1) * ft / dt), 1, n_first))
+    before_e = int(np.clip(round((e_rel - 1) * ft / dt), 1, n_entry))
 
     def tracked(t, plan):
-        now, found = plan
-        u = smoothstep((t - t_s) / ((e_rel - s_rel) * ft))
-        lib = library.sample(found.clip, found.frame.astype(dtype) * library.frame_time_s + (t - t_s)).rotations
-        return quat.slerp(jnp.broadcast_to(now, lib.shape), lib, jnp.broadcast_to(u[..., None], lib.shape[:-1]))
+        """Targets at times ``t``: the plan's clip from its frame on, reached from the pose it
+        started at over its ramp."""
+        start_rot, found, t_from, ramp_s = plan
+        u = smoothstep((t - t_from) / ramp_s)
+        lib = library.sample(found.clip, found.frame.astype(dtype) * library.frame_time_s + (t - t_from)).rotations
+        return quat.slerp(jnp.broadcast_to(start_rot, lib.shape), lib, jnp.broadcast_to(u[..., None], lib.shape[:-1]))
+
+    def search(q_now, q_before, welded_now, welded_before, t, min_left_s, ramp_s):
+        now = local_pose(model, q_now, welded_now)
+        found = library.match(local_pose(model, q_before, welded_before), now, ft, min_left_s=min_left_s)
+        return now.rotations, found, t, jnp.asarray(ramp_s, dtype)
 
     def body(carry, xs):
-        s, q_before, plan = carry
+        s, q_s, q_e, plan_s, plan_e = carry
         k, t, tq, tw = xs
-        q_before = jnp.where(k == k_before, s.q, q_before)
-        plan = jax.lax.cond(k == n_first, lambda: search(s.q, q_before), lambda: plan)
+        q_s = jnp.where(k == before_s, s.q, q_s)
+        q_e = jnp.where(k == before_e, s.q, q_e)
+        plan_s = jax.lax.cond(
+            k == n_first, lambda: search(s.q, q_s, sample(kin, t_s).rotations, sample(kin, t_s - ft).rotations, t_s,
+                                         (e_rel - s_rel) * ft + blend_s, (e_rel - s_rel) * ft), lambda: plan_s)
+        plan_e = jax.lax.cond(
+            k == n_entry, lambda: search(s.q, q_e, tracked(t_e, plan_s), tracked(t_e - ft, plan_s), t_e, blend_s,
+                                         blend_s), lambda: plan_e)
+        plan = jax.tree.map(lambda a, b: jnp.where(k >= n_entry, b, a), plan_s, plan_e)
         lib_q = tracked(t, plan)
-        second = k >= n_first
-        tq = jnp.where(second, lib_q, tq)
-        tw = jnp.where(second, local_rates(lib_q, tracked(t + dt, plan), dt), tw)
+        tracking = k >= n_first
+        tq = jnp.where(tracking, lib_q, tq)
+        tw = jnp.where(tracking, local_rates(lib_q, tracked(t + dt, plan), dt), tw)
         s2, _ = step(model, sim_params, s, tq, tw, ball)
-        return (s2, q_before, plan), s2
+        return (s2, q_s, q_e, plan_s, plan_e), s2
 
     J = model.num_joints
     unplanned = (quat.identity((J,), dtype), Match(jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32),
-                                                   jnp.asarray(jnp.inf, dtype), jnp.asarray(0.0, dtype)))
+                                                   jnp.asarray(jnp.inf, dtype), jnp.asarray(0.0, dtype)),
+                 jnp.asarray(0.0, dtype), jnp.asarray(1.0, dtype))
     xs = (jnp.arange(n_steps, dtype=jnp.int32), t_steps, kin_q, kin_w)
-    (final, _, plan), traj = jax.lax.scan(body, (state, q0, unplanned), xs)
-    found = plan[1]
+    (final, _, _, plan_s, plan_e), traj = jax.lax.scan(body, (state, q0, q0, unplanned, unplanned), xs)
+    tracked_first, found = plan_s[1], plan_e[1]
     c = found.clip
-    tau_s = found.frame.astype(dtype) * library.frame_time_s  # the library's time at t_s
     qs, balls = traj.q, traj.ball_pos_m
 
     # the simulated frames: the step nearest each frame time (welded joints as their targets)
     rel = jnp.arange(n_frames, dtype=jnp.int32)
     frames = start + rel
     t_frames = frames.astype(dtype) * ft
-    welded = jnp.where((rel <= s_rel)[:, None, None], sample(kin, t_frames).rotations, tracked(t_frames, plan))
+    welded = jnp.where((rel <= s_rel)[:, None, None], sample(kin, t_frames).rotations,
+                       jnp.where((rel <= e_rel)[:, None, None], tracked(t_frames, plan_s), tracked(t_frames, plan_e)))
     sim_pose = jax.vmap(lambda q, w: local_pose(model, q, w))(qs[step_of(rel)], welded)
     sim_pose = Pose(jnp.where((rel == 0)[:, None], pose0.root_position, sim_pose.root_position),
                     jnp.where((rel == 0)[:, None, None], pose0.rotations, sim_pose.rotations))
-    # re-entry: the library clip, turned by the heading difference and moved to the simulated root
-    # at the hand-over to the blend
-    pe_root, pe_rot = sim_pose.root_position[e_rel], sim_pose.rotations[e_rel]
-    tau_e = tau_s + (e_rel - s_rel) * ft
+    # re-entry: the clip found at the hand-over, turned by the heading difference and moved to the
+    # simulated root there
+    pe_root = sim_pose.root_position[e_rel]
+    tau_e = found.frame.astype(dtype) * library.frame_time_s
     entry = library.sample(c, tau_e)
-    yaw = heading(pe_rot[0]) - heading(entry.rotations[0])
     out_frames = jnp.arange(T, dtype=jnp.int32)
     reentry = start + e_rel
     played = library.sample(c, tau_e + (out_frames - reentry).astype(dtype) * ft)
-    turn = jnp.broadcast_to(yaw_rotation(yaw), (T, 4))
+    turn = jnp.broadcast_to(yaw_rotation(found.yaw_rad), (T, 4))
     moved = quat.rotate(turn, played.root_position - entry.root_position[None])
     al_root = jnp.stack([pe_root[0] + moved[:, 0], played.root_position[:, 1], pe_root[2] + moved[:, 2]], -1)
     al_rot = played.rotations.at[:, 0].set(quat.multiply(turn, played.rotations[:, 0]))
-    cf = jnp.round(tau_e / library.frame_time_s).astype(jnp.int32)
     # the simulated poses on the output frames (clamped to the simulated span)
     rel_f = jnp.clip(out_frames - start, 0, n_frames - 1)
     s_root, s_rot = sim_pose.root_position[rel_f], sim_pose.rotations[rel_f]
@@ -289,8 +303,9 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     b_idx = jnp.clip(jnp.round((out_frames.astype(dtype) * ft - t0) / dt).astype(jnp.int32) - 1, 0, n_steps - 1)
     ball_m = jnp.where((in_sim & (out_frames > start))[:, None], balls[b_idx], ball_path)
     simulated = hit & (out_frames >= start) & (out_frames < reentry + int(math.ceil(blend_s / ft)))
-    return SimulatedResponse(motion, response, start, start + s_rel, reentry, c, found.frame, cf, final.hit_time_s,
-                             final.impulse_ns, ball_m, final.ball_vel_mps, simulated, found.cost)
+    return SimulatedResponse(motion, response, start, start + s_rel, reentry, tracked_first.clip, tracked_first.frame,
+                             c, found.frame, final.hit_time_s, final.impulse_ns, ball_m, final.ball_vel_mps, simulated,
+                             found.cost)
 
 
 _simulate_program = eqx.filter_jit(_simulate_core)
