@@ -237,11 +237,13 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
         plan_e = jax.lax.cond(
             k == n_entry, lambda: search(s.q, q_e, tracked(t_e, plan_s), tracked(t_e - ft, plan_s), t_e, blend_s,
                                          blend_s), lambda: plan_e)
-        plan = jax.tree.map(lambda a, b: jnp.where(k >= n_entry, b, a), plan_s, plan_e)
-        lib_q = tracked(t, plan)
-        tracking = k >= n_first
-        tq = jnp.where(tracking, lib_q, tq)
-        tw = jnp.where(tracking, local_rates(lib_q, tracked(t + dt, plan), dt), tw)
+        def library_targets():
+            plan = jax.tree.map(lambda a, b: jnp.where(k >= n_entry, b, a), plan_s, plan_e)
+            lib_q = tracked(t, plan)
+            return lib_q, local_rates(lib_q, tracked(t + dt, plan), dt)
+
+        # (a cond on the step's number again: the first simulation's steps skip the library)
+        tq, tw = jax.lax.cond(k >= n_first, library_targets, lambda: (tq, tw))
         s2, _ = step(model, sim_params, s, tq, tw, ball)
         return (s2, q_s, q_e, plan_s, plan_e), s2
 
