@@ -22,14 +22,13 @@ import os
 from collections.abc import Mapping
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
-import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from .. import quaternion as quat
 from ..data import default_clips, load_default, pybullet_data_path
 from ..motion import Motion, Pose, cycle, on_frames, sample
+from .physics import local_rates
 
 __all__ = ["MotionLibrary", "Match", "embedded_clip", "heading", "yaw_rotation", "HEIGHT_SCALE_M", "DEFAULT_VELOCITY_S"]
 
@@ -49,9 +48,8 @@ def heading(q):
 def yaw_rotation(angle):
     """Rotations ``(..., 4)`` by ``angle (...)`` radians about +Y."""
     angle = jnp.asarray(angle)
-    half = 0.5 * angle
-    z = jnp.zeros_like(half)
-    return jnp.stack([jnp.cos(half), z, jnp.sin(half), z], -1)
+    up = jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], angle.dtype), angle.shape + (3,))
+    return quat.from_axis_angle(up, angle)
 
 
 def _features(rotations, root, previous_rotations, previous_root, dt):
@@ -62,7 +60,7 @@ def _features(rotations, root, previous_rotations, previous_root, dt):
     unturn = yaw_rotation(-h)
     free = rotations.at[..., 0, :].set(quat.multiply(unturn, rotations[..., 0, :]))
     velocity = quat.rotate(unturn, (root - previous_root) / dt)
-    rates = quat.to_rotvec(quat.multiply(quat.conjugate(previous_rotations), rotations)) / dt
+    rates = local_rates(previous_rotations, rotations, dt)
     return free, root[..., 1], velocity, rates
 
 

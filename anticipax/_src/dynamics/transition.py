@@ -29,7 +29,7 @@ from ..character import strip_metadata
 from ..kinematics import foot_contact_points
 from ..motion import Motion, Pose, sample
 from ..threat import threat_position, threat_velocity
-from .library import Match, MotionLibrary, heading, yaw_rotation
+from .library import Match, MotionLibrary, yaw_rotation
 from .model import Model, make_model
 from ..maths import lowest, smoothstep
 from .physics import Ball, SimParams, joint_index_tables, hinge_angles, initial_state, local_pose, local_rates, step
@@ -129,9 +129,10 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
     ``search_s``, ``window_s`` and ``blend_s`` are static seconds: the simulation starts ``lead_s``
     before contact; ``search_s`` after contact the library is searched for a clip to track; the
     servos then track it, and ``window_s`` after contact the library is searched again for where to
-    return, and the motion blends to that clip over ``blend_s``. ``model`` defaults to :func:`~anticipax.dynamics.make_model` of the character
-    (built from concrete numbers, before the compiled program). Compiled on its own: the
-    character, clip, response, parameters, model and library are arguments.
+    return, and the motion blends to that clip over ``blend_s``. ``model`` defaults to
+    :func:`~anticipax.dynamics.make_model` of the character (built from concrete numbers, before
+    the compiled program). Compiled on its own: the character, clip, response, parameters, model
+    and library are arguments.
 
     Arguments:
         character: the character the response was made for.
