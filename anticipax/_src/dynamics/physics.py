@@ -37,7 +37,7 @@ from .model import Model
 
 __all__ = ["SimParams", "SimState", "Ball", "Forces", "step", "rollout", "initial_state", "mass_matrix", "bias_forces",
            "joint_frames", "tree_solve", "hinge_angles", "lowest_points", "SOLVERS", "local_pose", "spatial_inertias", "momentum", "energy", "integrate_positions", "no_ball",
-           "local_rates",
+           "local_rates", "ground_points", "ground_points_at",
            "DEFAULT_DT_S"]
 
 #: The integrator's default time step (s): 600 Hz, 20 steps per 30 Hz clip frame.
@@ -481,6 +481,30 @@ def _contact_centres(model: Model, qw, pw):
     return pw[pj] + quat.rotate(qw[pj], jnp.asarray(model.point_local_m, pw.dtype))
 
 
+def ground_points(model: Model, q, welded_rotations=None):
+    """The contact spheres' lowest points ``(P, 3)`` at ``q`` (a height below 0: in the ground).
+
+    Arguments:
+        model: the articulated-body :class:`Model` (:func:`make_model`).
+        q: generalized coordinates ``(nq,)``.
+        welded_rotations: local rotations of welded joints ``(J, 4)``, or None.
+
+    Returns:
+        Points ``(P, 3)``, metres.
+    """
+    return ground_points_at(model, *joint_frames(model, q, welded_rotations))
+
+
+def ground_points_at(model: Model, qw, pw):
+    """The contact spheres' lowest points ``(..., P, 3)`` at the joints' world rotations ``qw (..., J,
+    4)`` and positions ``pw (..., J, 3)`` (of a pose: :func:`~anticipax.fk_transforms`)."""
+    pj = np.asarray(model.point_joint, int)
+    at = pw[..., pj, :]
+    local = jnp.broadcast_to(jnp.asarray(model.point_local_m, pw.dtype), at.shape)
+    down = jnp.asarray(model.point_radius_m, pw.dtype)[:, None] * jnp.array([[0.0, 1.0, 0.0]], pw.dtype)
+    return at + quat.rotate(qw[..., pj, :], local) - jnp.broadcast_to(down, at.shape)
+
+
 def lowest_points(model: Model, q):
     """Heights ``(P,)`` of the contact spheres' lowest points at ``q`` (below 0: in the ground).
 
@@ -491,8 +515,7 @@ def lowest_points(model: Model, q):
     Returns:
         Heights ``(P,)``, metres.
     """
-    qw, pw = joint_frames(model, q)
-    return _contact_centres(model, qw, pw)[:, 1] - jnp.asarray(model.point_radius_m, q.dtype)
+    return ground_points(model, q)[:, 1]
 
 
 def _ground(model: Model, p: SimParams, k: _Kin, anchor):

@@ -22,20 +22,26 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from .. import quaternion as quat
 from ..character import strip_metadata
-from ..kinematics import foot_contact_points
+from ..kinematics import fk_transforms, foot_contact_points
 from ..motion import Motion, Pose, sample
 from ..threat import threat_position, threat_velocity
 from .library import Match, MotionLibrary, yaw_rotation
 from .model import Model, make_model
 from ..maths import lowest, smoothstep
-from .physics import Ball, SimParams, joint_index_tables, hinge_angles, initial_state, local_pose, local_rates, step
+from .physics import (Ball, SimParams, ground_points, ground_points_at, hinge_angles, initial_state, joint_index_tables,
+                      local_pose, local_rates, step)
 from ..rig import needs_roles
 
 __all__ = ["SimulatedResponse", "simulate", "pose_to_q", "pose_velocity"]
+
+
+#: :func:`simulate`'s default timings (s): the lead before contact, the first simulation after it,
+#: the hand-over to the library clip, and the blend to it.
+LEAD_S, SEARCH_S, WINDOW_S, BLEND_S = 0.1, 0.2, 0.6, 0.4
 
 
 class SimulatedResponse(eqx.Module):
@@ -53,6 +59,15 @@ class SimulatedResponse(eqx.Module):
     ``ball_m (T, 3)`` the simulated ball per frame (the threat's path outside the simulation);
     ``simulated (T,)`` the frames the simulation drives (fully or in the blend); ``match_error``
     the re-entry search's feature distance (rad^2, :meth:`~anticipax.MotionLibrary.costs`).
+
+    The simulated body on the ground, up to the re-entry (from there the motion blends to the
+    library clip; 0 for a miss): ``penetration_m``, the deepest any contact point went into the
+    ground over the steps; per simulated frame (the first is the kinematic pose the simulation
+    starts from), the feet's contact points in the
+    ground (where the ground pushes them): ``foot_skate_cm``, the
+    largest horizontal move of one between two frames it touches in, and ``steps``, how often a
+    foot came down (none of its points touching, then one); ``fell``: the head went below half its
+    height at the simulation's start.
     """
 
     motion: Motion
@@ -70,6 +85,10 @@ class SimulatedResponse(eqx.Module):
     ball_end_mps: Float[Array, " 3"]
     simulated: Array
     match_error: Float[Array, ""]
+    penetration_m: Float[Array, ""]
+    foot_skate_cm: Float[Array, ""]
+    steps: Int[Array, ""]
+    fell: Bool[Array, ""]
 
 
 def pose_to_q(model: Model, pose: Pose):
@@ -122,8 +141,8 @@ def pose_velocity(model: Model, pose0: Pose, pose1: Pose, dt):
 
 @needs_roles
 def simulate(character, clip: Motion, response, sim_params: SimParams | None = None, *, model: Model | None = None,
-             library: MotionLibrary | None = None, lead_s: float = 0.1, search_s: float = 0.2, window_s: float = 0.6,
-             blend_s: float = 0.4) -> SimulatedResponse:
+             library: MotionLibrary | None = None, lead_s: float = LEAD_S, search_s: float = SEARCH_S,
+             window_s: float = WINDOW_S, blend_s: float = BLEND_S) -> SimulatedResponse:
     """The ``response`` (a kinematic :class:`~anticipax.Response` of ``character`` to a threat while
     playing ``clip``) with its impact simulated (see the module docstring). ``lead_s``,
     ``search_s``, ``window_s`` and ``blend_s`` are static seconds: the simulation starts ``lead_s``
@@ -172,7 +191,7 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
                              search_s=float(search_s), window_s=float(window_s), blend_s=float(blend_s))
 
 
-def _simulate_core(character, clip: Motion, response, sim_params: SimParams, model: Model, library, *, lead_s: float,
+def simulate_core(character, clip: Motion, response, sim_params: SimParams, model: Model, library, *, lead_s: float,
                    search_s: float, window_s: float, blend_s: float) -> SimulatedResponse:
     kin = response.motion
     dtype = jnp.result_type(kin.rotations)
@@ -228,7 +247,7 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
         return now.rotations, found, t, jnp.asarray(ramp_s, dtype)
 
     def body(carry, xs):
-        s, q_s, q_e, plan_s, plan_e = carry
+        s, q_s, q_e, plan_s, plan_e, pen = carry
         k, t, tq, tw = xs
         q_s = jnp.where(k == before_s, s.q, q_s)
         q_e = jnp.where(k == before_e, s.q, q_e)
@@ -246,14 +265,16 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
         # (a cond on the step's number again: the first simulation's steps skip the library)
         tq, tw = jax.lax.cond(k >= n_first, library_targets, lambda: (tq, tw))
         s2, _ = step(model, sim_params, s, tq, tw, ball)
-        return (s2, q_s, q_e, plan_s, plan_e), s2
+        pen = jnp.where(k <= n_entry, jnp.maximum(pen, -jnp.min(ground_points(model, s2.q, tq)[:, 1])), pen)
+        return (s2, q_s, q_e, plan_s, plan_e, pen), s2
 
     J = model.num_joints
     unplanned = (quat.identity((J,), dtype), Match(jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32),
                                                    jnp.asarray(jnp.inf, dtype), jnp.asarray(0.0, dtype)),
                  jnp.asarray(0.0, dtype), jnp.asarray(1.0, dtype))
     xs = (jnp.arange(n_steps, dtype=jnp.int32), t_steps, kin_q, kin_w)
-    (final, _, _, plan_s, plan_e), traj = jax.lax.scan(body, (state, q0, q0, unplanned, unplanned), xs)
+    carry0 = (state, q0, q0, unplanned, unplanned, jnp.asarray(0.0, dtype))
+    (final, _, _, plan_s, plan_e, penetration), traj = jax.lax.scan(body, carry0, xs)
     tracked_first, found = plan_s[1], plan_e[1]
     c = found.clip
     qs, balls = traj.q, traj.ball_pos_m
@@ -306,9 +327,41 @@ def _simulate_core(character, clip: Motion, response, sim_params: SimParams, mod
     b_idx = jnp.clip(jnp.round((out_frames.astype(dtype) * ft - t0) / dt).astype(jnp.int32) - 1, 0, n_steps - 1)
     ball_m = jnp.where((in_sim & (out_frames > start))[:, None], balls[b_idx], ball_path)
     simulated = hit & (out_frames >= start) & (out_frames < reentry + int(math.ceil(blend_s / ft)))
+    skate, steps, fell = _on_the_ground(character, model, jax.tree.map(lambda x: x[:e_rel + 1], sim_pose))
+    zero = lambda x: jnp.where(hit, x, jnp.zeros_like(x))
     return SimulatedResponse(motion, response, start, start + s_rel, reentry, tracked_first.clip, tracked_first.frame,
                              c, found.frame, final.hit_time_s, final.impulse_ns, ball_m, final.ball_vel_mps, simulated,
-                             found.cost)
+                             found.cost, zero(jnp.maximum(penetration, 0.0)), zero(skate), zero(steps), hit & fell)
 
 
-_simulate_program = eqx.filter_jit(_simulate_core)
+def _foot_points(character, model: Model) -> np.ndarray:
+    """Which foot ``(P,)`` (0, 1; -1 none) carries each of the model's contact points: the points
+    on a foot or a joint below it (toes)."""
+    parents, feet = character.skeleton.parents, tuple(character.rig.feet)
+
+    def foot_of(j):
+        while j >= 0 and j not in feet:
+            j = parents[j]
+        return feet.index(j) if j >= 0 else -1
+
+    return np.asarray([foot_of(j) for j in model.point_joint], np.int32)
+
+
+def _on_the_ground(character, model: Model, frames: Pose):
+    """The simulated frames' foot skate (cm), touch-downs and fall (see :class:`SimulatedResponse`)."""
+    side = _foot_points(character, model)
+    qw, pw = fk_transforms(model, frames)
+    pts = ground_points_at(model, qw, pw)  # (F, P, 3)
+    on_foot = jnp.asarray(side >= 0)
+    touch = (pts[..., 1] <= 0.0) & on_foot[None]  # in contact: the ground pushes
+    both = touch[1:] & touch[:-1]
+    move = quat.safe_norm(pts[1:, :, ::2] - pts[:-1, :, ::2], axis=-1)
+    skate = 100.0 * jnp.max(jnp.where(both, move, 0.0))
+    feet = jnp.asarray(side[None, :] == np.arange(2)[:, None])  # (2, P)
+    down = jnp.any(touch[:, None, :] & feet[None], axis=-1)  # (F, 2)
+    steps = jnp.sum((down[1:] & ~down[:-1]).astype(jnp.int32))
+    head = pw[:, character.rig.head, 1]
+    return skate, steps, jnp.min(head) < 0.5 * head[0]
+
+
+_simulate_program = eqx.filter_jit(simulate_core)
