@@ -48,6 +48,8 @@ def test_demo_and_respond_end_to_end(demo_run):
     c3, kin = ax.load_bvh(tmp_path / "b" / "response.bvh")
     # the library: the clip, the run and the get-up
     assert {impact["tracked_clip"], impact["library_clip"]} <= {"clip", "run", "getup_faceup"}
+    assert impact["penetration_m"] >= 0.0 and impact["foot_skate_cm"] >= 0.0 and impact["steps"] >= 0
+    assert impact["fell"] is False  # a 0.45 kg ball at 8 m/s leaves the walker standing
     assert sim.num_frames == kin.num_frames
     start = int(round(impact["start_s"] / sim.frame_time_s))
     np.testing.assert_allclose(np.asarray(ax.fk(c2, sim))[:start], np.asarray(ax.fk(c3, kin))[:start], atol=1e-5)

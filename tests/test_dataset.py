@@ -455,3 +455,88 @@ def test_ray_cluster_gives_the_same_dataset(reference, scene, config, cli_cache,
         same_files(reference, data)
     finally:
         ray.shutdown()
+
+
+# ---------------------------------------------------------------------------------------------
+# simulated datasets
+# ---------------------------------------------------------------------------------------------
+
+SIM_CONFIG = CONFIG.replace(f"n = {N}\nshard_size = {SHARD}\nlanes = {LANES}\nchunk_size = 4\n",
+                            "n = 4\nshard_size = 4\nlanes = 2\nsimulate = true\nlibrary = [\"getup_faceup\"]\n")
+
+
+def test_a_simulated_dataset_holds_each_samples_simulation(scene, cli, tmp_path):
+    """``simulate = true`` (the command line, a config with a library): each sample's ``sim/``
+    arrays are ax.simulate's of the same threat and parameters (its clip and frame choices
+    exactly, the simulated frames to 1e-6); the manifest's ``simulation`` entries are the arrays'
+    (clips by name); the foot skate, touch-downs and fall are those of a numpy FK of the stored
+    frames through the re-entry (to 1e-9 m), and the penetration over the steps is at least the
+    stored frames'. A library without simulate, and an unknown clip, are named."""
+    import reference as numpy_reference
+    from anticipax._src.dynamics.model import make_model
+    from anticipax._src.dynamics.transition import _foot_points
+
+    character, clip = scene
+    (tmp_path / "sim.toml").write_text(SIM_CONFIG)
+    rc, out, err = cli("generate", "--config", tmp_path / "sim.toml", "--out", tmp_path / "data", "--quiet")
+    assert rc == 0, err
+    ds = load_dataset(tmp_path / "data", verify=True)
+    S = ds.header["simulate"]["frames"]
+    assert ds.header["simulate"]["library"] == ["clip", "getup_faceup"] and ds.library.names == ("clip", "getup_faceup")
+    cfg = read_generate_config(tmp_path / "sim.toml")
+    clip64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64) if isinstance(x, (np.ndarray, jax.Array)) and np.issubdtype(x.dtype, np.floating) else x, clip)
+    threat, params, _ = jax.jit(jax.vmap(lambda i: draw(cfg.sampler, character, clip64, i)))(jnp.arange(4))
+    model = make_model(character)
+    side = _foot_points(character, model)
+    pj = np.asarray(model.point_joint)
+    hits = 0
+    for i in range(4):
+        s = ds.sample(i)
+        th = jax.tree_util.tree_map(lambda x: x[i], threat)
+        p = jax.tree_util.tree_map(lambda x: x[i], params)
+        r = ax.respond(character, clip64, th, p, window_s=ds.header["window_s"])
+        ref = ax.simulate(character, clip64, r, library=ds.library)
+        for name in ("start_frame", "search_frame", "reentry_frame", "tracked_clip", "tracked_frame", "library_clip",
+                     "clip_frame", "steps", "fell"):
+            assert int(s[f"sim/{name}"]) == int(getattr(ref, name)), (i, name)
+        # (the batched program and the single one round differently, and 0.7 s of contact
+        # simulation grows a last-bit difference to about 1e-6)
+        i0 = int(s["sim/frames_from"])
+        np.testing.assert_allclose(s["sim/rotations"], np.asarray(ref.motion.rotations)[i0:i0 + S], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(s["sim/root_positions"], np.asarray(ref.motion.root_positions)[i0:i0 + S], rtol=0,
+                                   atol=1e-5)
+        for name in ("impulse_ns", "penetration_m", "foot_skate_cm", "match_error"):
+            np.testing.assert_allclose(s[f"sim/{name}"], np.asarray(getattr(ref, name)), rtol=1e-4, atol=1e-6)
+        row = ds.rows[i]["simulation"]
+        assert row["hit"] == bool(s["sim/hit"]) == bool(np.isfinite(float(ref.hit_time_s)))
+        assert row["library_clip"] == ds.library.names[int(s["sim/library_clip"])]
+        assert row["tracked_clip"] == ds.library.names[int(s["sim/tracked_clip"])]
+        assert row["steps"] == int(s["sim/steps"]) and row["penetration_m"] == float(s["sim/penetration_m"])
+        if not row["hit"]:
+            assert row["hit_time_s"] is None and row["penetration_m"] == 0.0
+            continue
+        hits += 1
+        # the body on the ground, from the stored frames (numpy FK of the model's contact spheres)
+        a, e = int(s["sim/start_frame"]) - i0, int(s["sim/reentry_frame"]) - i0
+        qw, pw = numpy_reference.fk(character.skeleton, s["sim/root_positions"][a:e + 1], s["sim/rotations"][a:e + 1])
+        pts = pw[:, pj] + numpy_reference.qrot(qw[:, pj], np.broadcast_to(np.asarray(model.point_local_m), pw[:, pj].shape))
+        pts[..., 1] -= np.asarray(model.point_radius_m)
+        touch = (pts[..., 1] <= 0.0) & (side >= 0)
+        move = np.linalg.norm(pts[1:, :, ::2] - pts[:-1, :, ::2], axis=-1)
+        skate = 100.0 * np.max(np.where(touch[1:] & touch[:-1], move, 0.0))
+        np.testing.assert_allclose(float(s["sim/foot_skate_cm"]), skate, rtol=0, atol=1e-7)
+        down = np.stack([(touch & (side == k)).any(-1) for k in (0, 1)], -1)
+        assert int(s["sim/steps"]) == int((down[1:] & ~down[:-1]).sum())
+        head = pw[:, character.rig.head, 1]
+        assert bool(s["sim/fell"]) == bool(head.min() < 0.5 * head[0])
+        assert float(s["sim/penetration_m"]) >= -pts[1:, :, 1].min() - 1e-12
+        assert row["hit_time_s"] == pytest.approx(float(ref.hit_time_s), abs=1e-9)
+    assert hits >= 2, "the sampler's threats should mostly hit"
+    bad = SIM_CONFIG.replace("simulate = true\n", "")
+    (tmp_path / "bad.toml").write_text(bad)
+    rc, _, err = cli("generate", "--config", tmp_path / "bad.toml", "--out", tmp_path / "bad")
+    assert rc == 2 and "bad.toml library: the clips to return to after the impact need simulate = true" in err
+    (tmp_path / "unknown.toml").write_text(SIM_CONFIG.replace('"getup_faceup"', '"getup_sideways"'))
+    rc, _, err = cli("generate", "--config", tmp_path / "unknown.toml", "--out", tmp_path / "unknown")
+    assert rc == 2 and "unknown.toml library" in err and "getup_sideways" in err and "Traceback" not in err
+

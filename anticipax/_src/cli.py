@@ -21,10 +21,11 @@ from .dataset import generate, load_dataset
 from .dataset.layout import read_header
 from .io.generate_config import DEFAULT_CONFIG_DOC, read_generate_config
 from .dynamics.physics import SimParams
-from .dynamics.library import MotionLibrary, embedded_clip
+from .dynamics.library import MotionLibrary
 from .dynamics.transition import simulate
 from .io.archive import write_bytes, write_text
 from .io.bvh import load_bvh, save_bvh
+from .io.clips import load_library
 from .io.params import load_params
 from .kinematics import com, com_ground, fk, signed_distance_to_support, support_polygon
 from .metrics import summary
@@ -239,30 +240,9 @@ def _simulate(character, motion, response, library=None):
 def _library(items: str, character, clip, motion_file, rig_json, mass) -> MotionLibrary:
     """``--library``: the clip played first ("clip"), then each comma-separated item, an embedded
     humanoid3d clip's name (with the embedded character) or a BVH file of the clip's skeleton."""
-    clips = {"clip": clip}
-    for item in (s.strip() for s in items.split(",")):
-        if not item:
-            raise ValueError(f"--library {items!r}: an empty name; give clip names or BVH files, comma-separated")
-        if item.lower().endswith(".bvh"):
-            if not os.path.exists(item):
-                raise FileNotFoundError(f"--library {item}: no such file")
-            other, m = load_bvh(item, rig=rig_json, body_mass_kg=mass)
-            if other.skeleton.names != character.skeleton.names:
-                raise ValueError(f"--library {item}: its skeleton ({other.skeleton.num_joints} joints) is not the "
-                                 f"clip's ({character.skeleton.num_joints} joints); a library holds clips of one skeleton")
-            name = os.path.basename(item)
-        elif motion_file is not None:
-            raise ValueError(f"--library {item}: with --motion, give BVH files of its skeleton (the embedded clips "
-                             "animate the humanoid3d character)")
-        else:
-            try:
-                m, name = embedded_clip(item), item
-            except ValueError as e:
-                raise ValueError(f"--library: {e}") from None
-        if name in clips:
-            raise ValueError(f"--library {item}: named twice")
-        clips[name] = m
-    return MotionLibrary.from_clips(character, clips, frame_time_s=clip.frame_time_s)
+    return load_library([s.strip() for s in items.split(",")], character, clip, "--library",
+                        embedded=motion_file is None, rig=rig_json, body_mass_kg=mass,
+                        own="with --motion")
 
 
 def _write_simulated(out_dir, stem, character, s, names=("clip",)) -> list[str]:
@@ -279,7 +259,9 @@ def _write_simulated(out_dir, stem, character, s, names=("clip",)) -> list[str]:
            "start_s": int(s.start_frame) * ft, "search_s": int(s.search_frame) * ft,
            "reentry_s": int(s.reentry_frame) * ft, "tracked_clip": names[int(s.tracked_clip)],
            "tracked_frame": int(s.tracked_frame), "library_clip": names[int(s.library_clip)],
-           "clip_frame": int(s.clip_frame), "match_error": float(s.match_error)}
+           "clip_frame": int(s.clip_frame), "match_error": float(s.match_error),
+           "penetration_m": float(s.penetration_m), "foot_skate_cm": float(s.foot_skate_cm), "steps": int(s.steps),
+           "fell": bool(s.fell)}
     write_text(js, json.dumps(doc, indent=2))
     return [bvh, js]
 
@@ -576,10 +558,12 @@ def cmd_generate(args) -> int:
     if args.config is None:  # once the arguments are known to be good
         print(f"anticipax generate: no --config: using {DEFAULT_CONFIG_DOC}", file=sys.stderr)
     character, motion = cfg.load_clip()
+    library = cfg.load_library(character, motion)
     report = generate(character, motion, cfg.sampler, n, args.out, shard_size=cfg.shard_size,
                       chunk_size=chunk_size, lanes=cfg.lanes, startle=cfg.startle,
                       window_s=cfg.window_s, shards=args.shards, backend=args.backend, ray_address=args.ray_address,
-                      repair=args.repair, progress=not args.quiet, fsync=args.fsync)
+                      repair=args.repair, progress=not args.quiet, fsync=args.fsync, simulate=cfg.simulate,
+                      library=library)
     if args.quiet:
         print(report.summary())
     return 0

@@ -265,7 +265,7 @@ def played_clip(clip: Motion, end_s, delay_s, shift_m) -> Motion:
     return _after(clip, later, resumed_clip(clip, delay_s, shift_m))
 
 
-def _assemble(clip: Motion, response: Response) -> Response:
+def assemble(clip: Motion, response: Response) -> Response:
     """The response whose ``motion`` is the whole clip: the clip before the response window, the
     window (the program's output, in ``response.motion``), and after it the clip resumed
     (:func:`resumed_clip`: ``resume_delay_s`` behind, moved by the response's ground shift; the
@@ -658,4 +658,4 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     static = dict(startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps), com_tol_m=float(com_tol_m),
                   derivative=derivative)
     response = programs.run("respond", respond_window, args, static, _respond_program)
-    return _assemble(motion, response)
+    return assemble(motion, response)

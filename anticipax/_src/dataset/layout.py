@@ -63,29 +63,35 @@ class Plan:
         return range(k * self.shard_size, min(self.n, (k + 1) * self.shard_size))
 
 
-def context_bytes(character, clip) -> bytes:
-    return npz_bytes(encode_tree(character, kind="dataset-context", extras={"clip": clip}))
+def context_bytes(character, clip, library=None) -> bytes:
+    return npz_bytes(encode_tree(character, kind="dataset-context", extras={"clip": clip, "library": library}))
 
 
 def decode_context(context: bytes):
-    """``(character, clip)`` read back from the context archive's bytes. Every run builds its
+    """``(character, clip, library)`` read back from the context archive's bytes (``library``: the
+    :class:`~anticipax.MotionLibrary` of a simulated dataset, else None). Every run builds its
     program from these, not from the objects it was given: the same bytes trace to the same
     program (and the same compilation-cache key) in this process, a CLI run and a Ray worker."""
-    return load_tree(io.BytesIO(context), "dataset-context"), load_tree(io.BytesIO(context), "dataset-context", "clip")
+    read = lambda extra=None: load_tree(io.BytesIO(context), "dataset-context", extra)
+    return read(), read("clip"), read("library")
 
 
 def _versions() -> dict:
     return {"anticipax": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__}
 
 
-def header_doc(plan: Plan, sampler, startle, window_s, W, dtype, context_sha, character, clip, arrays) -> dict:
-    return {"format": FORMAT, "n": plan.n, "shard_size": plan.shard_size, "lanes": plan.lanes,
+def header_doc(plan: Plan, sampler, startle, window_s, W, dtype, context_sha, character, clip, arrays,
+               simulate: dict | None = None) -> dict:
+    doc = {"format": FORMAT, "n": plan.n, "shard_size": plan.shard_size, "lanes": plan.lanes,
             "num_shards": plan.num_shards, "dtype": dtype, "startle": startle, "window_s": window_s,
             "window_frames": W, "sampler": sampler.to_dict(), "context_sha256": context_sha,
             "character": {"joints": character.num_joints, "mass_kg": float(np.sum(character.body.masses_kg)),
                           "stature_m": float(character.body.stature_m)},
             "clip": {"frames": clip.num_frames, "fps": float(clip.fps)},
             "versions": _versions(), "arrays": arrays}
+    if simulate is not None:  # a simulated dataset (the key is absent from the others' headers)
+        doc["simulate"] = simulate
+    return doc
 
 
 def dump_json(doc) -> bytes:
@@ -265,8 +271,15 @@ def _column(v) -> list:
     return (v if v.dtype == bool or np.issubdtype(v.dtype, np.integer) else v.astype(np.float64)).tolist()
 
 
-def _manifest_rows(data, k, ranged) -> list[str]:
-    """One JSON line per sample of a shard's arrays ``data`` (converted column by column)."""
+#: A simulated dataset's scalars in its manifest's ``simulation`` entries (besides ``hit``,
+#: ``hit_time_s`` and the clips by name).
+_SIM_MANIFEST = ("tracked_frame", "clip_frame", "impulse_ns", "match_error", "penetration_m", "foot_skate_cm", "steps",
+                 "fell")
+
+
+def _manifest_rows(data, k, ranged, library=None) -> list[str]:
+    """One JSON line per sample of a shard's arrays ``data`` (converted column by column);
+    ``library``: a simulated dataset's library clip names."""
     cols = {}
     for name in data:
         group, _, field = name.partition("/")
@@ -278,6 +291,13 @@ def _manifest_rows(data, k, ranged) -> list[str]:
     solver = {"converged_frames": _column(converged.sum(-1)), "max_steps": _column(steps.max(-1)),
               "max_com_error_m": _column(err.max(-1))}
     frames = converged.shape[-1]
+    if library is not None:
+        hit = _column(data["sim/hit"])
+        names = lambda key: [library[int(c)] for c in np.asarray(data[key])]
+        sim = {f: _column(data[f"sim/{f}"]) for f in _SIM_MANIFEST}
+        sim.update({"hit": hit, "hit_time_s": [t if h else None for t, h in zip(_column(data["sim/hit_time_s"]), hit)],
+                    "tracked_clip": names("sim/tracked_clip"), "library_clip": names("sim/library_clip")})
+        cols["simulation"] = sim
     rows = []
     for i, index in enumerate(_column(data["index"])):
         row = {"index": index, "shard": k}
@@ -292,6 +312,7 @@ def write_manifest(out_dir, plan, fsync) -> None:
     with open(os.path.join(out_dir, HEADER)) as f:
         header = json.load(f)
     ranged = sorted(header["sampler"]["params"])
+    library = header["simulate"]["library"] if header.get("simulate") else None
     lines = []
     for k in range(plan.num_shards):
         lines.append(json.dumps({"shard": k, "file": shard_name(k), "sha256": recorded_checksum(out_dir, k),
@@ -299,6 +320,7 @@ def write_manifest(out_dir, plan, fsync) -> None:
     for k in range(plan.num_shards):
         with open_npz(os.path.join(out_dir, shard_name(k))) as z:
             keep = [n for n in z.files if n.split("/")[0] in ("index", "threat", "drawn", "metrics", "timeline",
-                                                               "params", "solver")]
-            lines += _manifest_rows({n: z[n] for n in keep}, k, ranged)
+                                                               "params", "solver")
+                    or (n.startswith("sim/") and n.count("/") == 1 and n not in ("sim/root_positions", "sim/rotations"))]
+            lines += _manifest_rows({n: z[n] for n in keep}, k, ranged, library)
     write_bytes(os.path.join(out_dir, MANIFEST), ("\n".join(lines) + "\n").encode(), fsync=fsync)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import math
 
 import equinox as eqx
 import jax
@@ -12,7 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..character import strip_metadata
-from ..respond import RESPONSE_SOLVER, pad_clip, respond_window, window_frames
+from ..dynamics.model import make_model
+from ..dynamics.physics import SimParams
+from ..dynamics.transition import BLEND_S, LEAD_S, SEARCH_S, WINDOW_S, simulate_core
+from ..respond import RESPONSE_SOLVER, assemble, pad_clip, respond_window, window_frames
 from ..sampler import Sampler, draw
 
 
@@ -28,9 +32,37 @@ def _fields(prefix, obj, names=None) -> dict:
     return {f"{prefix}/{n}": getattr(obj, n) for n in names}
 
 
-def record(character, clip, n_frames, sampler: Sampler, startle: bool, W: int, index) -> dict:
+#: What a simulated dataset keeps of :class:`~anticipax.dynamics.SimulatedResponse`, besides the
+#: simulated frames: ``sim/<name>``.
+SIM_FIELDS = ("start_frame", "search_frame", "reentry_frame", "tracked_clip", "tracked_frame", "library_clip",
+              "clip_frame", "hit_time_s", "impulse_ns", "ball_end_mps", "match_error", "penetration_m",
+              "foot_skate_cm", "steps", "fell")
+
+
+def sim_frames(frame_time_s: float) -> int:
+    """Frames a simulated dataset keeps of each simulated motion, from its ``sim/start_frame``:
+    the simulation's whole span at :func:`~anticipax.simulate`'s default timings."""
+    return int(math.ceil((LEAD_S + WINDOW_S + BLEND_S) / frame_time_s)) + 2
+
+
+def _simulated(character, clip, r, model, library) -> dict:
+    """A record's ``sim/`` arrays: the response (its window put into the padded clip) simulated."""
+    s = simulate_core(character, clip, assemble(clip, r), SimParams(), model, library, lead_s=LEAD_S,
+                      search_s=SEARCH_S, window_s=WINDOW_S, blend_s=BLEND_S)
+    S = min(sim_frames(clip.frame_time_s), clip.num_frames)
+    i0 = jnp.clip(s.start_frame, 0, clip.num_frames - S)
+    take = lambda x: jax.lax.dynamic_slice_in_dim(x, i0, S, axis=0)
+    out = {f"sim/{n}": getattr(s, n) for n in SIM_FIELDS}
+    out.update({"sim/hit": jnp.isfinite(s.hit_time_s), "sim/frames_from": i0,
+                "sim/root_positions": take(s.motion.root_positions), "sim/rotations": take(s.motion.rotations),
+                "sim/simulated": take(s.simulated)})
+    return out
+
+
+def record(character, clip, n_frames, sampler: Sampler, startle: bool, W: int, index, sim=None) -> dict:
     """Everything a shard keeps of sample ``index`` (traced); ``clip`` padded past its
-    ``n_frames`` frames (:func:`~anticipax.respond.pad_clip`), ``W`` the response window's frames."""
+    ``n_frames`` frames (:func:`~anticipax.respond.pad_clip`), ``W`` the response window's frames;
+    ``sim``: ``(model, library)`` to simulate the impact with (:func:`_simulated`), or None."""
     threat, params, drawn = draw(sampler, character, clip, index)
     r = respond_window(character, clip, n_frames, threat, params, startle=startle, W=W, solver=RESPONSE_SOLVER,
                       max_steps=12)
@@ -44,14 +76,19 @@ def record(character, clip, n_frames, sampler: Sampler, startle: bool, W: int, i
                                ("features", r.anticipation.features, _FEATURES),
                                ("solver", r.outcomes, ("converged", "steps", "com_error_m"))):
         out.update(_fields(prefix, obj, names))
+    if sim is not None:
+        out.update(_simulated(character, clip, r, *sim))
     return out
 
 
-def program_data(character, clip):
+def program_data(character, clip, library=None):
     """The generation program's arguments: the character (metadata stripped) and the clip padded
-    to its length bucket, with its real length, in the default float type."""
+    to its length bucket, with its real length, and for a simulated dataset the articulated-body
+    model and the library (``(model, library)``, else None), in the default float type."""
     dtype = jnp.result_type(float)
-    data = (strip_metadata(character), pad_clip(clip), np.asarray(clip.num_frames, np.int32))
+    stripped = strip_metadata(character)
+    sim = None if library is None else (make_model(stripped), library)
+    data = (stripped, pad_clip(clip), np.asarray(clip.num_frames, np.int32), sim)
     cast = lambda x: np.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else np.asarray(x)
     return jax.tree_util.tree_map(cast, data)
 
@@ -68,8 +105,8 @@ class Program:
         self.lanes, self._specs = lanes, specs
 
         def run(arrays, index):
-            ch, cl, n = eqx.combine(arrays, static)
-            return jax.vmap(lambda i: record(ch, cl, n, sampler, startle, W, i))(index)
+            ch, cl, n, sim = eqx.combine(arrays, static)
+            return jax.vmap(lambda i: record(ch, cl, n, sampler, startle, W, i, sim))(index)
 
         self._fn = jax.jit(run)
         self._lowered: dict = {}
@@ -107,10 +144,11 @@ class Program:
 _PROGRAMS: dict = {}
 
 
-def build_program(character, clip, sampler, startle, window_s, lanes):
+def build_program(character, clip, library, sampler, startle, window_s, lanes):
     """``(program, arrays)``: the program for this rig (its topology, the clip's length bucket and
-    frame rate), sampler and settings, built once per process, and the arrays it runs on."""
-    data = program_data(character, clip)
+    frame rate), sampler and settings (``library``: simulate the impacts, returning to its clips;
+    None: do not), built once per process, and the arrays it runs on."""
+    data = program_data(character, clip, library)
     arrays, static = eqx.partition(data, eqx.is_array)
     W = window_frames(clip, None, window_s)  # of the clip itself, not its padding
     shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(arrays))

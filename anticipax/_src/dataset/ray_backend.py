@@ -20,11 +20,11 @@ def _ray_task(context: bytes, spec, k, x64, cache_dir):
     jax.config.update("jax_enable_x64", x64)
     if cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
-    character, clip = decode_context(context)
+    character, clip, library = decode_context(context)
     sampler, startle, window_s, plan, chunk_size = spec
     devices = jax.local_devices()
     t0 = time.perf_counter()
-    program, arrays = build_program(character, clip, sampler, startle, window_s, plan.lanes)
+    program, arrays = build_program(character, clip, library, sampler, startle, window_s, plan.lanes)
     compiled = program.bind(arrays, devices)
     compile_s = time.perf_counter() - t0
     blob = npz_bytes(compute_shard(compiled, devices, plan, k, chunk_size, None))

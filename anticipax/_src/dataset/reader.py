@@ -44,6 +44,11 @@ class Dataset:
         """The clip the responses were made on (in the dataset's dtype)."""
         return self._load_context()[1]
 
+    @property
+    def library(self):
+        """The :class:`~anticipax.MotionLibrary` a simulated dataset returned to (None for others)."""
+        return self._load_context()[2]
+
     def _load_context(self):
         if self._context is None:
             with open(os.path.join(self.path, CONTEXT), "rb") as f:
@@ -161,7 +166,9 @@ def _columns(rows) -> dict:
         if isinstance(v, dict):
             for f, x in v.items():
                 if not isinstance(x, list):
-                    cols[f"{g}/{f}"] = np.asarray([r[g][f] for r in rows])
+                    vals = [r[g][f] for r in rows]  # null (a miss's hit time): NaN
+                    cols[f"{g}/{f}"] = np.asarray([np.nan if v is None else v for v in vals]) \
+                        if any(v is None for v in vals) else np.asarray(vals)
         elif g != "shard":
             cols[g] = np.asarray([r[g] for r in rows])
     return cols

@@ -19,7 +19,8 @@ from ..respond import window_frames
 from ..sampler import Sampler
 from .layout import (Plan, context_bytes, decode_context, header_doc, is_finished, parse_shards, prepare,
                      read_header, write_manifest, write_shard)
-from .program import DEFAULT_LANES, build_program, cast_floats, compute_shard
+from ..dynamics.library import MotionLibrary
+from .program import DEFAULT_LANES, build_program, cast_floats, compute_shard, sim_frames
 from .ray_backend import run_ray
 from ..rig import needs_roles
 
@@ -65,7 +66,7 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
              chunk_size: int | None = None, lanes: int = DEFAULT_LANES, startle: bool = True,
              window_s: float | None = None, devices=None, shards=None, backend: str = "local",
              ray_address: str | None = None, repair: bool = False, progress: bool = True,
-             fsync: bool = False) -> Report:
+             fsync: bool = False, simulate: bool = False, library: MotionLibrary | None = None) -> Report:
     """Generate (or resume) the dataset of ``n`` responses of
     ``character`` playing ``motion`` to threats drawn from ``sampler``, in ``out_dir`` (see the
     module docstring for the folder and the guarantees).
@@ -80,6 +81,12 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     one; the same bytes). ``startle`` and ``window_s`` go to :func:`~anticipax.respond.respond`
     (``window_s`` defaults to :meth:`Sampler.window_s`, what the sampled threats need). ``fsync``: flush every
     file to the disk before renaming it (survives power loss, not only a killed process).
+    ``simulate``: take each impact physically (:func:`~anticipax.simulate` at its default timings
+    and :class:`~anticipax.dynamics.SimParams`), returning to a clip of ``library`` (a
+    :class:`~anticipax.MotionLibrary` of the character; default the clip alone); the shards gain
+    the ``sim/`` arrays (the simulated frames from ``sim/frames_from``, the clips and frames
+    returned to, the impulse, penetration, foot skate, steps and falls) and the manifest a
+    ``simulation`` entry per sample.
     Returns a :class:`Report`; prints progress (tqdm) and the summary with ``progress``.
 
     Arguments:
@@ -100,6 +107,8 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
         repair: set corrupt shards aside and redo them.
         progress: show a progress bar and the summary.
         fsync: flush every file to the disk before renaming it.
+        simulate: simulate each impact.
+        library: with ``simulate``, the clips to return to (default the clip alone).
 
     Returns:
         A :class:`Report` of what the call did.
@@ -128,22 +137,33 @@ def generate(character, motion, sampler: Sampler, n: int, out_dir, *, shard_size
     if sampler.appear_s[1] >= motion.duration_s:
         raise ValueError(f"generate: the sampler's latest appearance ({sampler.appear_s[1]} s) is not inside the "
                          f"clip ({motion.duration_s:.2f} s)")
+    if library is not None and not simulate:
+        raise ValueError("generate: a library (the clips to return to after the impact) needs simulate=True")
+    if library is not None and not isinstance(library, MotionLibrary):
+        raise TypeError(f"generate: library must be an anticipax MotionLibrary; got {type(library).__name__}")
+    if library is not None and library.num_joints != character.skeleton.num_joints:
+        raise ValueError(f"generate: the library's clips have {library.num_joints} joints; the character has "
+                         f"{character.skeleton.num_joints}")
     dtype = jnp.result_type(float)
     clip = cast_floats(motion, dtype)
+    if simulate:
+        library = cast_floats(MotionLibrary.from_clips(character, {"clip": clip}) if library is None else library, dtype)
     window_s = float(sampler.window_s() if window_s is None else window_s)
     W = window_frames(clip, None, window_s)
 
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     read_header(out_dir)  # a folder holding something else is refused before the program is traced
-    context = context_bytes(character, clip)
+    context = context_bytes(character, clip, library)
     context_sha = hashlib.sha256(context).hexdigest()
     t0 = time.perf_counter()
     program, program_args = build_program(*decode_context(context), sampler, startle, window_s, lanes)
     out_info = program.lowered(devices[0]).out_info
     compile_s = time.perf_counter() - t0  # tracing counts as compiling
     arrays = {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in sorted(out_info.items())}
-    header = header_doc(plan, sampler, startle, window_s, W, str(np.dtype(dtype)), context_sha, character, clip, arrays)
+    sim = None if library is None else {"library": list(library.names), "frames": sim_frames(clip.frame_time_s)}
+    header = header_doc(plan, sampler, startle, window_s, W, str(np.dtype(dtype)), context_sha, character, clip, arrays,
+                        sim)
     notes, finished = prepare(out_dir, header, context, plan, repair, todo_range, fsync)
     kept = [k for k in todo_range if k in finished]
     todo = [k for k in todo_range if k not in kept]

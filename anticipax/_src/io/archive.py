@@ -47,6 +47,7 @@ CLASSES = {
     "Support": "support", "BalanceResult": "balance", "SupportPolygon": "kinematics",
     "Character": "character", "JointLimits": "limits", "Skeleton": "skeleton", "Rig": "rig",
     "Body": "body", "Shapes": "body", "SimulatedResponse": "dynamics.transition",
+    "MotionLibrary": "dynamics.library",
 }
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 
 from ..data import load_default
+from ..dynamics.library import MotionLibrary, embedded_clip
 from ..motion import cycle
 from .bvh import load_bvh, read_rig_mapping
 from .config import ConfigError, Table
@@ -52,3 +53,36 @@ def load_clip(clip: dict, path: str, need_s: float):
     if c.get("duration_s") and c.get("bvh"):
         motion = cycle(motion, c["duration_s"])
     return character, motion
+
+
+def load_library(items, character, clip, where: str, *, embedded: bool, rig=None, body_mass_kg: float = 70.0,
+                 own: str = "with a BVH clip", base: str | None = None) -> MotionLibrary:
+    """The :class:`~anticipax.MotionLibrary` of ``clip`` (named "clip") and ``items``: embedded
+    humanoid3d clip names (where ``embedded``: the clip is the embedded character's) or BVH files
+    of the clip's skeleton (relative to ``base``), at the clip's frame time. Errors start with
+    ``where`` (the option or the configuration key) and name the item."""
+    clips = {"clip": clip}
+    for item in items:
+        if not item:
+            raise ValueError(f"{where} {','.join(items)!r}: an empty name; give clip names or BVH files")
+        if item.lower().endswith(".bvh"):
+            path = item if base is None or os.path.isabs(item) else os.path.join(base, item)
+            if not os.path.exists(path):
+                raise FileNotFoundError(f"{where} {item}: no such file")
+            other, m = load_bvh(path, rig=rig, body_mass_kg=body_mass_kg)
+            if other.skeleton.names != character.skeleton.names:
+                raise ValueError(f"{where} {item}: its skeleton ({other.skeleton.num_joints} joints) is not the "
+                                 f"clip's ({character.skeleton.num_joints} joints); a library holds clips of one skeleton")
+            name = os.path.basename(item)
+        elif not embedded:
+            raise ValueError(f"{where} {item}: {own}, give BVH files of its skeleton (the embedded clips "
+                             "animate the humanoid3d character)")
+        else:
+            try:
+                m, name = embedded_clip(item), item
+            except ValueError as e:
+                raise ValueError(f"{where}: {e}") from None
+        if name in clips:
+            raise ValueError(f"{where} {item}: named twice")
+        clips[name] = m
+    return MotionLibrary.from_clips(character, clips, frame_time_s=clip.frame_time_s)

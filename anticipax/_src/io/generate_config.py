@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from .clips import load_clip, read_clip_table
+from .clips import load_clip, load_library, read_clip_table
 from .config import ConfigError, Table, read_config
 from ..sampler import Sampler
 from ..dataset.program import DEFAULT_LANES
@@ -16,7 +16,8 @@ class GenerateConfig:
     """A generation configuration file: the sampler, the clip (``[clip]``: ``name`` of an
     embedded humanoid3d clip or ``bvh`` path relative to the file, with ``rig``, ``body_mass_kg``,
     ``duration_s``) and the run (``n``, ``shard_size``, ``chunk_size``, ``lanes``, ``startle``,
-    ``window_s``)."""
+    ``window_s``, ``simulate``, and with it ``library``: the clips to return to after the impact,
+    embedded clip names or BVH files relative to the file)."""
 
     path: str
     sampler: Sampler
@@ -27,11 +28,26 @@ class GenerateConfig:
     lanes: int
     startle: bool
     window_s: float | None
+    simulate: bool = False
+    library: tuple[str, ...] = ()
 
     def load_clip(self):
         """``(character, clip)``: the embedded clip repeated to cover the latest appearance and
         the window (or to ``duration_s``), or the BVH file."""
         return load_clip(self.clip, self.path, self.sampler.appear_s[1] + (self.window_s or self.sampler.window_s()) + 0.5)
+
+    def load_library(self, character, clip):
+        """The :class:`~anticipax.MotionLibrary` of a simulated run (the clip and ``library``), or
+        None without ``simulate``."""
+        if not self.simulate:
+            return None
+        try:
+            return load_library(list(self.library), character, clip, f"{self.path} library",
+                                embedded=not self.clip.get("bvh"), rig=self.clip.get("rig"),
+                                body_mass_kg=self.clip["body_mass_kg"], own="with [clip] bvh",
+                                base=os.path.dirname(os.path.abspath(self.path)))
+        except (ValueError, FileNotFoundError) as e:
+            raise ConfigError(str(e)) from None
 
 
 #: Where the embedded default configuration is documented (``anticipax generate`` without --config).
@@ -66,8 +82,12 @@ def read_generate_config(path=None, *, seed: int | None = None) -> GenerateConfi
     chunk = top.number("chunk_size", None, minimum=1, integer=True) if top.has("chunk_size") else None
     startle = top.boolean("startle", True)
     window_s = top.number("window_s", None, above=0.0) if top.has("window_s") else None
+    simulate = top.boolean("simulate", False)
+    library = top.strings("library", []) if top.has("library") else []
+    if library and not simulate:
+        raise ConfigError(f"{path} library: the clips to return to after the impact need simulate = true")
     clip = read_clip_table(top, path)
     top.finish()
     if shard_size % lanes:
         raise ConfigError(f"{path} shard_size: expected a multiple of lanes ({lanes}); got {shard_size}")
-    return GenerateConfig(path, sampler, clip, n, shard_size, chunk, lanes, startle, window_s)
+    return GenerateConfig(path, sampler, clip, n, shard_size, chunk, lanes, startle, window_s, simulate, tuple(library))
