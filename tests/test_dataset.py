@@ -470,8 +470,8 @@ def test_a_simulated_dataset_holds_each_samples_simulation(scene, cli, tmp_path)
     arrays are ax.simulate's of the same threat and parameters (its clip and frame choices
     exactly, the simulated frames to 1e-6); the manifest's ``simulation`` entries are the arrays'
     (clips by name); the foot skate, touch-downs and fall are those of a numpy FK of the stored
-    frames through the re-entry (to 1e-9 m), and the penetration over the steps is at least the
-    stored frames'. A library without simulate, and an unknown clip, are named."""
+    frames through the re-entry (to 1e-9 m) on the clip's floor (its lowest foot contact point),
+    and the penetration over the steps is at least the stored frames'. A library without simulate, and an unknown clip, are named."""
     import reference as numpy_reference
     from anticipax._src.dynamics.model import make_model
     from anticipax._src.dynamics.transition import _foot_points
@@ -489,6 +489,14 @@ def test_a_simulated_dataset_holds_each_samples_simulation(scene, cli, tmp_path)
     model = make_model(character)
     side = _foot_points(character, model)
     pj = np.asarray(model.point_joint)
+
+    def spheres(root, rotations):  # the contact spheres' lowest points (F, P, 3), the joints (F, J, 3)
+        qw, pw = numpy_reference.fk(character.skeleton, root, rotations)
+        pts = pw[:, pj] + numpy_reference.qrot(qw[:, pj], np.broadcast_to(np.asarray(model.point_local_m), pw[:, pj].shape))
+        pts[..., 1] -= np.asarray(model.point_radius_m)
+        return pts, pw
+
+    floor = spheres(np.asarray(clip64.root_positions), np.asarray(clip64.rotations))[0][..., 1][:, side >= 0].min()
     hits = 0
     for i in range(4):
         s = ds.sample(i)
@@ -516,12 +524,11 @@ def test_a_simulated_dataset_holds_each_samples_simulation(scene, cli, tmp_path)
             assert row["hit_time_s"] is None and row["penetration_m"] == 0.0
             continue
         hits += 1
-        # the body on the ground, from the stored frames (numpy FK of the model's contact spheres)
+        # the body on the ground, from the stored frames (numpy FK of the model's contact spheres),
+        # the ground at the clip's floor
         a, e = int(s["sim/start_frame"]) - i0, int(s["sim/reentry_frame"]) - i0
-        qw, pw = numpy_reference.fk(character.skeleton, s["sim/root_positions"][a:e + 1], s["sim/rotations"][a:e + 1])
-        pts = pw[:, pj] + numpy_reference.qrot(qw[:, pj], np.broadcast_to(np.asarray(model.point_local_m), pw[:, pj].shape))
-        pts[..., 1] -= np.asarray(model.point_radius_m)
-        touch = (pts[..., 1] <= 0.0) & (side >= 0)
+        pts, pw = spheres(s["sim/root_positions"][a:e + 1], s["sim/rotations"][a:e + 1])
+        touch = (pts[..., 1] <= floor) & (side >= 0)
         move = np.linalg.norm(pts[1:, :, ::2] - pts[:-1, :, ::2], axis=-1)
         skate = 100.0 * np.max(np.where(touch[1:] & touch[:-1], move, 0.0))
         np.testing.assert_allclose(float(s["sim/foot_skate_cm"]), skate, rtol=0, atol=1e-7)
@@ -529,7 +536,7 @@ def test_a_simulated_dataset_holds_each_samples_simulation(scene, cli, tmp_path)
         assert int(s["sim/steps"]) == int((down[1:] & ~down[:-1]).sum())
         head = pw[:, character.rig.head, 1]
         assert bool(s["sim/fell"]) == bool(head.min() < 0.5 * head[0])
-        assert float(s["sim/penetration_m"]) >= -pts[1:, :, 1].min() - 1e-12
+        assert float(s["sim/penetration_m"]) >= floor - pts[1:, :, 1].min() - 1e-12
         assert row["hit_time_s"] == pytest.approx(float(ref.hit_time_s), abs=1e-9)
     assert hits >= 2, "the sampler's threats should mostly hit"
     bad = SIM_CONFIG.replace("simulate = true\n", "")

@@ -60,7 +60,7 @@ class SimulatedResponse(eqx.Module):
     ``simulated (T,)`` the frames the simulation drives (fully or in the blend); ``match_error``
     the re-entry search's feature distance (rad^2, :meth:`~anticipax.MotionLibrary.costs`).
 
-    The simulated body on the ground, up to the re-entry (from there the motion blends to the
+    The simulated body on the ground (at the clip's floor, :func:`clip_floor`), up to the re-entry (from there the motion blends to the
     library clip; 0 for a miss): ``penetration_m``, the deepest any contact point went into the
     ground over the steps; per simulated frame (the first is the kinematic pose the simulation
     starts from), the feet's contact points in the
@@ -224,9 +224,12 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
     kin_q = sample(kin, t_steps).rotations
     kin_w = local_rates(kin_q, sample(kin, t_steps + dt).rotations, dt)
     pose0 = sample(kin, t0)
-    q0 = pose_to_q(model, pose0)
+    # the ground is the clip's floor (a clip's soles may sit centimetres above y = 0, or dip below
+    # it): the simulation runs in a world moved down by it, and its poses and ball come back up
+    up = jnp.array([0.0, 1.0, 0.0], dtype) * clip_floor(character, model, clip)
+    q0 = pose_to_q(model, Pose(pose0.root_position - up, pose0.rotations))
     qd0 = pose_velocity(model, pose0, sample(kin, t0 + ft), ft)
-    state = initial_state(model, q0, qd0, threat_position(threat, t0), threat_velocity(threat, t0), t0)
+    state = initial_state(model, q0, qd0, threat_position(threat, t0) - up, threat_velocity(threat, t0), t0)
     t_s, t_e = t0 + s_rel * ft, t0 + e_rel * ft
     n_entry = min(max(int(round(e_rel * ft / dt)), n_first + 1), n_steps - 1)
     # the steps that start a frame before each search
@@ -242,8 +245,10 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
         return quat.slerp(jnp.broadcast_to(start_rot, lib.shape), lib, jnp.broadcast_to(u[..., None], lib.shape[:-1]))
 
     def search(q_now, q_before, welded_now, welded_before, t, min_left_s, ramp_s):
-        now = local_pose(model, q_now, welded_now)
-        found = library.match(local_pose(model, q_before, welded_before), now, ft, min_left_s=min_left_s)
+        # (in the world: the library's clips stand on their own floors, as the clip does)
+        world = lambda q, w: (lambda p: Pose(p.root_position + up, p.rotations))(local_pose(model, q, w))
+        now = world(q_now, welded_now)
+        found = library.match(world(q_before, welded_before), now, ft, min_left_s=min_left_s)
         return now.rotations, found, t, jnp.asarray(ramp_s, dtype)
 
     def body(carry, xs):
@@ -277,7 +282,7 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
     (final, _, _, plan_s, plan_e, penetration), traj = jax.lax.scan(body, carry0, xs)
     tracked_first, found = plan_s[1], plan_e[1]
     c = found.clip
-    qs, balls = traj.q, traj.ball_pos_m
+    qs, balls = traj.q, traj.ball_pos_m + up[None]
 
     # the simulated frames: the step nearest each frame time (welded joints as their targets)
     rel = jnp.arange(n_frames, dtype=jnp.int32)
@@ -286,7 +291,7 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
     welded = jnp.where((rel <= s_rel)[:, None, None], sample(kin, t_frames).rotations,
                        jnp.where((rel <= e_rel)[:, None, None], tracked(t_frames, plan_s), tracked(t_frames, plan_e)))
     sim_pose = jax.vmap(lambda q, w: local_pose(model, q, w))(qs[step_of(rel)], welded)
-    sim_pose = Pose(jnp.where((rel == 0)[:, None], pose0.root_position, sim_pose.root_position),
+    sim_pose = Pose(jnp.where((rel == 0)[:, None], pose0.root_position, sim_pose.root_position + up[None]),
                     jnp.where((rel == 0)[:, None, None], pose0.rotations, sim_pose.rotations))
     # re-entry: the clip found at the hand-over, turned by the heading difference and moved to the
     # simulated root there
@@ -327,7 +332,7 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
     b_idx = jnp.clip(jnp.round((out_frames.astype(dtype) * ft - t0) / dt).astype(jnp.int32) - 1, 0, n_steps - 1)
     ball_m = jnp.where((in_sim & (out_frames > start))[:, None], balls[b_idx], ball_path)
     simulated = hit & (out_frames >= start) & (out_frames < reentry + int(math.ceil(blend_s / ft)))
-    skate, steps, fell = _on_the_ground(character, model, jax.tree.map(lambda x: x[:e_rel + 1], sim_pose))
+    skate, steps, fell = _on_the_ground(character, model, jax.tree.map(lambda x: x[:e_rel + 1], sim_pose), up[1])
     zero = lambda x: jnp.where(hit, x, jnp.zeros_like(x))
     return SimulatedResponse(motion, response, start, start + s_rel, reentry, tracked_first.clip, tracked_first.frame,
                              c, found.frame, final.hit_time_s, final.impulse_ns, ball_m, final.ball_vel_mps, simulated,
@@ -347,13 +352,22 @@ def _foot_points(character, model: Model) -> np.ndarray:
     return np.asarray([foot_of(j) for j in model.point_joint], np.int32)
 
 
-def _on_the_ground(character, model: Model, frames: Pose):
-    """The simulated frames' foot skate (cm), touch-downs and fall (see :class:`SimulatedResponse`)."""
+def clip_floor(character, model: Model, clip: Motion):
+    """The height of the ground under ``clip``: the lowest of the model's foot contact points (its
+    spheres' lowest points, on a foot or below it) over the clip's frames."""
+    qw, pw = fk_transforms(character, clip)
+    side = _foot_points(character, model)
+    return jnp.min(ground_points_at(model, qw, pw)[..., np.flatnonzero(side >= 0), 1])
+
+
+def _on_the_ground(character, model: Model, frames: Pose, floor):
+    """The simulated frames' foot skate (cm), touch-downs and fall (see :class:`SimulatedResponse`),
+    on the ground at ``floor``."""
     side = _foot_points(character, model)
     qw, pw = fk_transforms(model, frames)
     pts = ground_points_at(model, qw, pw)  # (F, P, 3)
     on_foot = jnp.asarray(side >= 0)
-    touch = (pts[..., 1] <= 0.0) & on_foot[None]  # in contact: the ground pushes
+    touch = (pts[..., 1] <= floor) & on_foot[None]  # in contact: the ground pushes
     both = touch[1:] & touch[:-1]
     move = quat.safe_norm(pts[1:, :, ::2] - pts[:-1, :, ::2], axis=-1)
     skate = 100.0 * jnp.max(jnp.where(both, move, 0.0))
