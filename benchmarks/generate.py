@@ -3,6 +3,7 @@ checksums, manifest), against computing the same responses without writing and a
 per-response loop, in the same process.
 
     python benchmarks/generate.py [--n 16384] [--lanes 64] [--shard-size 1024] [--x64] [--loop 32]
+                                  [--simulated 512]
 
 The clip is humanoid3d's walk repeated to cover the sampler's appearances and the response window;
 threats from the default :class:`anticipax.Sampler` (the whole band of directions, 3-20 m/s, a
@@ -16,8 +17,11 @@ quarter thrown). Rows:
   threat, called in a Python loop, each result saved with ``numpy.savez`` (timed on ``--loop``
   responses, compile apart).
 
-Targets on a 2-core CPU: >= 400 responses/s kinematic; writing under 5 % of the run. Responses with
-``simulate=True`` (post-impact dynamics) are not built yet (issue 6), so that row is absent.
+- ``generate, simulated``: ``anticipax.generate(..., simulate=True)`` of ``--simulated`` samples
+  (each hit simulated and returned to the clip, :func:`anticipax.simulate` at its defaults), its
+  rate against the kinematic run's (``vs loop`` column: the kinematic per-response loop's).
+
+Targets on a 2-core CPU: >= 400 responses/s kinematic; writing under 5 % of the run.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ def main():
     ap.add_argument("--shard-size", type=int, default=1024, help="samples per shard (default 1024)")
     ap.add_argument("--loop", type=int, default=32, help="responses timed in the per-response loop")
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    ap.add_argument("--simulated", type=int, default=512, help="samples of the simulated run (0: none)")
     args = ap.parse_args()
     import jax
 
@@ -106,6 +111,18 @@ def main():
                      "vs loop": "1x"})
         for r in rows[:2]:
             r["vs loop"] = f"{args.n / float(r['run s']) * loop:,.1f}x"
+        if args.simulated:
+            n_s = -(-args.simulated // args.lanes) * args.lanes
+            out_s = os.path.join(folder, "simulated")
+            rep_s = ax.generate(character, motion, sampler, n_s, out_s, shard_size=n_s, lanes=args.lanes,
+                                progress=False, simulate=True)
+            run_s = rep_s.seconds - rep_s.compile_s
+            size = sum(os.path.getsize(os.path.join(out_s, f)) for f in os.listdir(out_s))
+            rows.append({"what": "generate, simulated", "compile s": f"{rep_s.compile_s:.1f}", "run s": f"{run_s:.2f}",
+                         "responses/s": f"{n_s / run_s:,.1f}", "writing s": f"{rep_s.writing_s:.2f}",
+                         "waited s": f"{rep_s.write_s:.2f}", "written MB": f"{size / 1e6:,.0f}",
+                         "vs loop": f"{n_s / run_s * loop:,.2f}x"})
+            sim = ax.load_dataset(out_s)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     print(table(rows, list(rows[0])))
@@ -117,6 +134,12 @@ def main():
           f"background thread, {rep.write_s:.2f} s waited for); end to end {1.0 - compute / run:+.1%} slower than "
           f"computing alone (one run each: within the machine's noise of a few %); {args.n / run:,.0f} responses/s "
           f"end to end (target >= 400 kinematic)")
+    if args.simulated:
+        c = sim.columns
+        print(f"simulated: {n_s / run_s:,.1f} responses/s, {run / args.n / (run_s / n_s):.3f}x the kinematic rate; "
+              f"hits {c['simulation/hit'].mean():.0%}; of the hits, fell {c['simulation/fell'][c['simulation/hit']].mean():.1%}, "
+              f"median penetration {100 * np.median(c['simulation/penetration_m'][c['simulation/hit']]):.1f} cm, "
+              f"median foot skate {np.median(c['simulation/foot_skate_cm'][c['simulation/hit']]):.1f} cm a frame")
 
 
 if __name__ == "__main__":
