@@ -258,3 +258,23 @@ def test_the_body_takes_the_balls_momentum(struck):
         e, ft = int(r.reentry_frame), r.motion.frame_time_s
         b = np.asarray(r.ball_m)
         np.testing.assert_allclose((b[e + 3] - b[e]) / (3 * ft), np.asarray(r.ball_end_mps), atol=0.02)
+
+
+def test_a_simulated_response_is_drawn_with_its_motion_and_its_ball(struck):
+    """``viz.make_scene`` of a SimulatedResponse draws the simulated motion (its joints are the
+    numpy FK of it, 1e-9 m) and the simulated ball where it flies (its recorded path, which after
+    the hit leaves the threat's line), with the kinematic response's timeline."""
+    from anticipax import viz
+
+    character, clip, threats, out, _ = struck
+    r = _one(out, 0)
+    scene = viz.make_scene(character, r, clip, label="simulated")
+    _, pw = reference.fk(character.skeleton, np.asarray(r.motion.root_positions), np.asarray(r.motion.rotations))
+    np.testing.assert_allclose(scene.joints, pw, rtol=0, atol=1e-9)
+    flying = ~np.isnan(scene.ball[:, 0])
+    np.testing.assert_allclose(scene.ball[flying], np.asarray(r.ball_m)[flying], rtol=0, atol=1e-12)
+    hit = int(np.ceil(float(r.hit_time_s) / r.motion.frame_time_s)) + 3
+    assert flying[hit], "the ball is drawn after the hit"
+    line = reference.threat_position(threats[0], np.asarray([hit * r.motion.frame_time_s]))[0]
+    assert np.linalg.norm(scene.ball[hit] - line) > 0.05  # bounced off, not through the body
+    assert scene.hit and scene.phases == viz.make_scene(character, r.kinematic, clip).phases

@@ -17,6 +17,7 @@ from ..kinematics import (com_ground, end_site_positions, fk_transforms, foot_co
                           signed_distance_to_support, support_from_soles)
 from ..metrics import sole_contacts, summary
 from ..quaternion import angle_between
+from ..dynamics.transition import SimulatedResponse
 from ..respond import played_clip
 from ..rig import helper_joints
 from ..body import body_capsules, capsule_segments
@@ -166,10 +167,10 @@ def _sides(character) -> np.ndarray:
     return np.asarray([next((s for s in range(2) if e[0][0] in chains[s]), -1) for e in ends])
 
 
-def _ball(threat, times, tl, joints, floor) -> tuple[np.ndarray, np.ndarray]:
-    """The object while it flies: from its appearance until it is as far from the body as it
-    started, or goes below the ground, or the clip ends."""
-    ball = np.array(threat_position(threat, times), float)
+def _ball(threat, times, tl, joints, floor, path=None) -> tuple[np.ndarray, np.ndarray]:
+    """The object while it flies (on the threat's path, or on ``path``): from its appearance until
+    it is as far from the body as it started, or goes below the ground, or the clip ends."""
+    ball = np.array(threat_position(threat, times) if path is None else path, float)
     appear = float(tl.appear_s)
     centre = joints.mean(axis=1)
     dist = np.linalg.norm(ball - centre, axis=-1)
@@ -199,27 +200,31 @@ def played(clip, end_s, delay_s, shift_m):
 
 def make_scene(character, response, clip=None, label: str = "") -> Scene:
     """The scene of one (unbatched) response; ``clip``, the motion it was made from, adds the
-    per-joint offsets and the clip's own bodies (drawn as a ghost).
+    per-joint offsets and the clip's own bodies (drawn as a ghost). A
+    :class:`~anticipax.dynamics.SimulatedResponse` is drawn with its simulated motion and ball.
 
     Arguments:
         character: the character.
-        response: one :class:`~anticipax.Response`.
+        response: one :class:`~anticipax.Response` or :class:`~anticipax.dynamics.SimulatedResponse`.
         clip: the clip it was made on (adds the per-joint offsets and the ghost), or None.
         label: the scene's title.
 
     Returns:
         The :class:`Scene`: what is drawn, frame by frame.
     """
+    motion, ball = response.motion, None
+    if isinstance(response, SimulatedResponse):  # the kinematic response's timeline, the simulated ball
+        response, ball = response.kinematic, response.ball_m
     if np.ndim(response.window_start) != 0:
         raise ValueError("make_scene: one response at a time (this one is batched)")
     if clip is not None:  # compared frame by frame with the clip as the response plays it
         clip = played(clip, response.timeline.end_s, response.resume_delay_s, response.root_shift_m)
-    return motion_scene(character, response.motion, response.threat, response.timeline, response.window_start,
-                        response.planted, response.metrics, clip=clip, label=label)
+    return motion_scene(character, motion, response.threat, response.timeline, response.window_start,
+                        response.planted, response.metrics, clip=clip, label=label, ball_m=ball)
 
 
 def motion_scene(character, motion, threat, timeline, window_start, planted, metrics, clip=None,
-                 label: str = "") -> Scene:
+                 label: str = "", ball_m=None) -> Scene:
     """The scene of a whole output motion and what the response kept of it: the pieces of a
     :class:`~anticipax.Response` that a picture needs (a dataset sample has these and no more).
 
@@ -233,6 +238,7 @@ def motion_scene(character, motion, threat, timeline, window_start, planted, met
         metrics: the response's :class:`~anticipax.metrics.Metrics`.
         clip: the clip it was made on (adds the per-joint offsets and the ghost), or None.
         label: the scene's title.
+        ball_m: the object's path ``(T, 3)`` (a simulated one), or None: the threat's.
 
     Returns:
         The :class:`Scene`.
@@ -270,7 +276,7 @@ def motion_scene(character, motion, threat, timeline, window_start, planted, met
                              f"{tuple(m.rotations.shape)}: not the clip it was made from")
         offsets = np.degrees(np.asarray(angle_between(m.rotations, clip.rotations), float))
         ghost = np.asarray(capsule_segments(character, *fk_transforms(character, clip)), float)
-    ball, after = _ball(threat, times, tl, joints, floor)
+    ball, after = _ball(threat, times, tl, joints, floor, ball_m)
     parents = np.asarray(character.skeleton.parents)
     end_parents = np.asarray(character.skeleton.end_site_parents, int)
     bone_drawn, end_drawn = drawn_bones(character)
