@@ -277,6 +277,9 @@ _SIM_MANIFEST = ("tracked_frame", "clip_frame", "impulse_ns", "match_error", "pe
                  "fell")
 
 
+_SIM_COLUMNS = {f"sim/{f}" for f in (*_SIM_MANIFEST, "hit", "hit_time_s", "tracked_clip", "library_clip")}
+
+
 def _manifest_rows(data, k, ranged, library=None) -> list[str]:
     """One JSON line per sample of a shard's arrays ``data`` (converted column by column);
     ``library``: a simulated dataset's library clip names."""
@@ -320,7 +323,6 @@ def write_manifest(out_dir, plan, fsync) -> None:
     for k in range(plan.num_shards):
         with open_npz(os.path.join(out_dir, shard_name(k))) as z:
             keep = [n for n in z.files if n.split("/")[0] in ("index", "threat", "drawn", "metrics", "timeline",
-                                                               "params", "solver")
-                    or (n.startswith("sim/") and n.count("/") == 1 and n not in ("sim/root_positions", "sim/rotations"))]
+                                                               "params", "solver") or n in _SIM_COLUMNS]
             lines += _manifest_rows({n: z[n] for n in keep}, k, ranged, library)
     write_bytes(os.path.join(out_dir, MANIFEST), ("\n".join(lines) + "\n").encode(), fsync=fsync)

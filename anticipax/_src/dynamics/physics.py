@@ -120,12 +120,15 @@ class SimState(eqx.Module):
 
 class Forces(eqx.Module):
     """What one step applied: PD torques ``tau_pd (nv,)``, ground normal forces ``ground_n (P,)``,
-    the force on the ball ``ball_force_n (3,)``, the stiffness scale ``gain_scale``."""
+    the force on the ball ``ball_force_n (3,)``, the stiffness scale ``gain_scale``; and
+    ``ground_depth_m (P,)``, how deep each contact point was in the ground at the step's start
+    (negative above it; zeros without contact)."""
 
     tau_pd: Float[Array, " V"]
     ground_n: Float[Array, " P"]
     ball_force_n: Float[Array, " 3"]
     gain_scale: Float[Array, ""]
+    ground_depth_m: Float[Array, " P"]
 
 
 # --- coordinates --------------------------------------------------------------------------------
@@ -476,9 +479,10 @@ def _on_bodies(model: Model, joints, x, f, dtype):
 
 
 def _contact_centres(model: Model, qw, pw):
-    """World centres ``(P, 3)`` of the ground-contact spheres at joint frames ``qw, pw``."""
+    """World centres ``(..., P, 3)`` of the ground-contact spheres at joint frames ``qw, pw``."""
     pj = np.asarray(model.point_joint, int)
-    return pw[pj] + quat.rotate(qw[pj], jnp.asarray(model.point_local_m, pw.dtype))
+    at = pw[..., pj, :]
+    return at + quat.rotate(qw[..., pj, :], jnp.broadcast_to(jnp.asarray(model.point_local_m, pw.dtype), at.shape))
 
 
 def ground_points(model: Model, q, welded_rotations=None):
@@ -498,11 +502,9 @@ def ground_points(model: Model, q, welded_rotations=None):
 def ground_points_at(model: Model, qw, pw):
     """The contact spheres' lowest points ``(..., P, 3)`` at the joints' world rotations ``qw (..., J,
     4)`` and positions ``pw (..., J, 3)`` (of a pose: :func:`~anticipax.fk_transforms`)."""
-    pj = np.asarray(model.point_joint, int)
-    at = pw[..., pj, :]
-    local = jnp.broadcast_to(jnp.asarray(model.point_local_m, pw.dtype), at.shape)
+    centres = _contact_centres(model, qw, pw)
     down = jnp.asarray(model.point_radius_m, pw.dtype)[:, None] * jnp.array([[0.0, 1.0, 0.0]], pw.dtype)
-    return at + quat.rotate(qw[..., pj, :], local) - jnp.broadcast_to(down, at.shape)
+    return centres - jnp.broadcast_to(down, centres.shape)
 
 
 def lowest_points(model: Model, q):
@@ -524,8 +526,7 @@ def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     takes implicitly."""
     pj = np.asarray(model.point_joint, int)
     dtype = k.pw.dtype
-    r = jnp.asarray(model.point_radius_m, dtype)
-    x = _contact_centres(model, k.qw, k.pw) - r[:, None] * jnp.array([[0.0, 1.0, 0.0]], dtype)
+    x = ground_points_at(model, k.qw, k.pw)
     v = _point_velocity(k.V[pj], x)
     depth = -x[:, 1]
     spring = p.ground_stiffness_npm * depth
@@ -759,7 +760,8 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
     t_new = state.t_s + dt
     hit_time = jnp.where(hit & jnp.isinf(state.hit_time_s), state.t_s, state.hit_time_s)
     new = SimState(q_new, qd_new, anchor, bpos_new, bvel_new, t_new, hit_time, state.impulse_ns + dt * on_ball)
-    return new, Forces(tau_pd, g_n, on_ball, scale)
+    depth = -g_x[:, 1] if contact else jnp.zeros(len(model.point_joint), dtype)
+    return new, Forces(tau_pd, g_n, on_ball, scale, depth)
 
 
 def rollout(model: Model, params: SimParams, state: SimState, target_q, target_w=None, ball: Ball | None = None,

@@ -32,7 +32,7 @@ from ..threat import threat_position, threat_velocity
 from .library import Match, MotionLibrary, yaw_rotation
 from .model import Model, make_model
 from ..maths import lowest, smoothstep
-from .physics import (Ball, SimParams, ground_points, ground_points_at, hinge_angles, initial_state, joint_index_tables,
+from .physics import (Ball, SimParams, ground_points_at, hinge_angles, initial_state, joint_index_tables,
                       local_pose, local_rates, step)
 from ..rig import needs_roles
 
@@ -245,8 +245,10 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
         return quat.slerp(jnp.broadcast_to(start_rot, lib.shape), lib, jnp.broadcast_to(u[..., None], lib.shape[:-1]))
 
     def search(q_now, q_before, welded_now, welded_before, t, min_left_s, ramp_s):
-        # (in the world: the library's clips stand on their own floors, as the clip does)
-        world = lambda q, w: (lambda p: Pose(p.root_position + up, p.rotations))(local_pose(model, q, w))
+        def world(q, welded):  # (the library's clips stand on their own floors, as the clip does)
+            p = local_pose(model, q, welded)
+            return Pose(p.root_position + up, p.rotations)
+
         now = world(q_now, welded_now)
         found = library.match(world(q_before, welded_before), now, ft, min_left_s=min_left_s)
         return now.rotations, found, t, jnp.asarray(ramp_s, dtype)
@@ -269,8 +271,8 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
 
         # (a cond on the step's number again: the first simulation's steps skip the library)
         tq, tw = jax.lax.cond(k >= n_first, library_targets, lambda: (tq, tw))
-        s2, _ = step(model, sim_params, s, tq, tw, ball)
-        pen = jnp.where(k <= n_entry, jnp.maximum(pen, -jnp.min(ground_points(model, s2.q, tq)[:, 1])), pen)
+        s2, forces = step(model, sim_params, s, tq, tw, ball)
+        pen = jnp.where(k <= n_entry, jnp.maximum(pen, jnp.max(forces.ground_depth_m)), pen)
         return (s2, q_s, q_e, plan_s, plan_e, pen), s2
 
     J = model.num_joints
@@ -342,14 +344,10 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
 def _foot_points(character, model: Model) -> np.ndarray:
     """Which foot ``(P,)`` (0, 1; -1 none) carries each of the model's contact points: the points
     on a foot or a joint below it (toes)."""
-    parents, feet = character.skeleton.parents, tuple(character.rig.feet)
-
-    def foot_of(j):
-        while j >= 0 and j not in feet:
-            j = parents[j]
-        return feet.index(j) if j >= 0 else -1
-
-    return np.asarray([foot_of(j) for j in model.point_joint], np.int32)
+    side = np.full(character.num_joints, -1, np.int32)
+    for k, foot in enumerate(character.rig.feet):
+        side[[foot, *character.skeleton.descendants(foot)]] = k
+    return side[np.asarray(model.point_joint, int)]
 
 
 def clip_floor(character, model: Model, clip: Motion):
