@@ -18,7 +18,7 @@ from ._src.rig import Rig, RigError, RigWarning, detect_rig, rig_from_structure 
 from ._src.body import Body  # noqa: E402
 from ._src.character import Character, make_character  # noqa: E402
 from ._src.limits import JointLimits  # noqa: E402
-from ._src.motion import Motion, Pose, cycle, halt, sample  # noqa: E402
+from ._src.motion import Motion, Pose, cycle, fold_to_root, halt, placement_chain, sample  # noqa: E402
 from ._src.data import default_clips, load_default  # noqa: E402
 from ._src.io.bvh import BVHError, load_bvh, save_bvh  # noqa: E402
 from ._src.io.deepmimic import (DeepMimicError, load_deepmimic_character, load_deepmimic_motion,  # noqa: E402
@@ -62,7 +62,7 @@ from . import dynamics, io, quaternion, viz  # noqa: E402
 __all__ = [
     # characters and clips
     "Skeleton", "make_skeleton", "Rig", "RigError", "RigWarning", "detect_rig", "rig_from_structure", "Body", "Character", "JointLimits",
-    "make_character", "Motion", "Pose", "cycle", "halt", "sample", "default_clips", "load_default", "BVHError",
+    "make_character", "Motion", "Pose", "cycle", "fold_to_root", "halt", "placement_chain", "sample", "default_clips", "load_default", "BVHError",
     "load_bvh", "save_bvh", "DeepMimicError", "load_deepmimic_character", "load_deepmimic_motion",
     "load_humanoid_urdf", "SupportPolygon", "com", "com_ground", "end_site_positions", "fk", "fk_transforms",
     "foot_contact_points", "segment_coms", "signed_distance_to_support", "support_polygon",

@@ -411,12 +411,14 @@ def test_an_archive_from_before_shapes_loads_and_still_simulates(humanoid, tmp_p
 
 
 def test_a_cmu_character_models_and_exports(cmu_walk):
-    """The 101-joint CMU/iClone rig: its fingers, toes and helper bones are welded (72 degrees of
-    freedom), it gets skeleton-sized shapes, and its mass matrix at a pose of the clip equals
-    MuJoCo's on the export to 1e-9 relative (its massless moving bodies carry a nanogram there)."""
+    """The 101-joint CMU/iClone rig: its fingers, toes and helper bones are welded, and its hips to
+    the massless ground-level root they hang from (69 degrees of freedom: 72 less the hips' 3); it
+    gets skeleton-sized shapes, and its mass matrix at a pose of the clip equals MuJoCo's on the
+    export to 1e-9 relative (its massless moving bodies carry a nanogram there)."""
     character, motion = cmu_walk
     model = dyn.make_model(character)
-    assert model.nv == 72 and model.total_mass_kg == pytest.approx(70.0)
+    assert model.nv == 69 and model.joint_types[character.rig.pelvis] == "fixed"
+    assert model.total_mass_kg == pytest.approx(70.0)
     assert model.shapes.source == dyn.SHAPE_SOURCE_SKELETON
     mm, md = _mj(dyn.to_mjcf(character, limits=False, ground=False))
     q = np.asarray(dyn.pose_to_q(model, ax.sample(motion, 0.5)))

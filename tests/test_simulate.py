@@ -11,6 +11,7 @@ import pytest
 
 import anticipax as ax
 import reference
+from conftest import shared_path
 
 #: the library's clips besides the walk the character plays
 OTHERS = ("run", "getup_faceup")
@@ -278,3 +279,43 @@ def test_a_simulated_response_is_drawn_with_its_motion_and_its_ball(struck):
     line = reference.threat_position(threats[0], np.asarray([hit * r.motion.frame_time_s]))[0]
     assert np.linalg.norm(scene.ball[hit] - line) > 0.05  # bounced off, not through the body
     assert scene.hit and scene.phases == viz.make_scene(character, r.kinematic, clip).phases
+
+
+def test_a_rig_whose_hips_carry_the_travel_is_struck_where_it_walks():
+    """A Bandai Namco walk: a fixed ground-level root, and the hips' position channels carry the
+    walk (5 m of it). The model has the skeleton's offsets only, so the simulation takes the clip
+    with the placement on the root (``fold_to_root``): the pelvis and every joint below it where
+    the clip has them (numpy FK of both, 1e-6 m: the file's position channels below the hips differ
+    from its offsets by its rounding, 1.6e-7 m); the model welds the hips to the massless root.
+    The simulated body starts where the kinematic response is (every joint below the pelvis, 1e-6
+    m), the ball hits it within 0.1 s of the kinematic contact and is sent back the way it came. The
+    pelvis moves no more in a frame than the walk does, and 2 cm (the blend moves the pelvis, not
+    the root, which sits 0.93 m below it). The library's index holds the pelvis's height (numpy
+    FK, 1e-6 m), not the fixed root's."""
+    character, clip = ax.load_bvh(shared_path("bandai", "dataset-2_walk_normal_001.bvh"))
+    pelvis = character.rig.pelvis
+    below = [pelvis, *character.skeleton.descendants(pelvis)]
+    folded = ax.fold_to_root(character, clip)
+    assert folded.translations is None
+    np.testing.assert_allclose(reference.motion_fk(character, folded)[1][:, below],
+                               reference.motion_fk(character, clip)[1][:, below], rtol=0, atol=1e-6)
+    assert np.ptp(np.asarray(clip.root_positions)) == 0 and np.ptp(np.asarray(folded.root_positions)[:, 2]) > 5.0
+    assert ax.dynamics.make_model(character).joint_types[pelvis] == "fixed"
+    library = ax.MotionLibrary.from_clips(character, {"walk": clip})  # its index: the pelvis's height, on any rig
+    np.testing.assert_allclose(np.asarray(library.heights[0]), reference.motion_fk(character, clip)[1][:, pelvis, 1],
+                               rtol=0, atol=1e-6)
+
+    threat = ax.aimed_threat(character, clip, direction="left", target="chest", speed_mps=12.0, radius_m=0.25,
+                             mass_kg=1.5, appear_time_s=0.8)
+    response = ax.respond(character, clip, threat)
+    r = ax.simulate(character, clip, response)
+    s = int(r.start_frame)
+    frames = np.arange(s + 1)
+    np.testing.assert_allclose(reference.motion_fk(character, r.motion, frames)[1][:, below],
+                               reference.motion_fk(character, response.motion, frames)[1][:, below], rtol=0, atol=1e-6)
+    assert abs(float(r.hit_time_s) - float(response.timeline.contact_s)) < 0.1, (float(r.hit_time_s),
+                                                                                float(response.timeline.contact_s))
+    assert float(np.dot(np.asarray(r.impulse_ns), np.asarray(threat.velocity_mps))) < 0
+    # through the hand-overs and the blend the pelvis moves no more in a frame than the walk does, and 2 cm
+    step = lambda m: np.linalg.norm(np.diff(reference.motion_fk(character, m)[1][:, pelvis], axis=0), axis=1)
+    assert step(r.motion).max() <= step(clip).max() + 0.02, (step(r.motion).max(), step(clip).max())

@@ -229,3 +229,59 @@ def halt(character, motion: Motion, t_s, over_s) -> Motion:
     held = jnp.cumsum(jnp.broadcast_to(0.5 * (stop[1:] + stop[:-1])[:, None], step.shape) * step, axis=0)
     new_root = root - jnp.concatenate([jnp.zeros((1, 3), dtype), held], axis=0)
     return Motion(new_root, motion.rotations, motion.frame_time_s, motion.translations, motion.euler_reference_deg)
+
+
+def placement_chain(character) -> tuple[int, ...]:
+    """The joints between the root and the pelvis, the pelvis included (``()`` where the pelvis is
+    the root or the rig has no roles): the helper joints a ground-level root places the body
+    through (Bandai Namco and Unity exports move the hips by position channels below a fixed root;
+    the CMU/iClone rig hangs its hips below ``RL_BoneRoot``).
+
+    Arguments:
+        character: the character (its rig's pelvis and its skeleton's parents).
+
+    Returns:
+        The joints' indices, from the root's child down to the pelvis.
+    """
+    pelvis = getattr(getattr(character, "rig", None), "pelvis", -1)
+    parents = character.skeleton.parents
+    chain = []
+    j = pelvis
+    while j > 0:
+        chain.append(j)
+        j = parents[j]
+    return tuple(reversed(chain))
+
+
+def fold_to_root(character, motion: Motion) -> Motion:
+    """The clip with the body's placement carried by the root, for a model that has only the
+    skeleton's offsets: each frame's root takes the pelvis's world rotation and the position that
+    puts the pelvis where the clip has it, the joints between them (:func:`placement_chain`) turn
+    by nothing, and every joint below sits at its skeleton offset (``translations`` None). The
+    pelvis and everything below it are where the clip has them, wherever in the tree the clip
+    carries the travel; a clip whose position channels move joints below the pelvis (stretching
+    bones) keeps only their offsets. A clip whose pelvis is its root and that has no position
+    channels below it comes back as it is. Pure JAX.
+
+    Arguments:
+        character: the character (its rig's pelvis; its skeleton's offsets).
+        motion: the clip.
+
+    Returns:
+        A :class:`Motion` of the same frames, with no translations and no Euler reference.
+    """
+    chain = placement_chain(character)
+    if not chain and motion.translations is None:
+        return motion
+    root, rot = jnp.asarray(motion.root_positions), jnp.asarray(motion.rotations)
+    if not chain:
+        return Motion(root, rot, motion.frame_time_s, None, None)
+    qw, pw = fk_transforms(character, motion)
+    pelvis = chain[-1]
+    # with the chain unturned, the pelvis sits at the root plus the chain's offsets, turned by the root
+    along = jnp.sum(jnp.asarray(character.skeleton.offsets_m, rot.dtype)[np.asarray(chain)], axis=0)
+    q_root = qw[..., pelvis, :].astype(rot.dtype)
+    new_root = pw[..., pelvis, :].astype(root.dtype) - quat.rotate(q_root, jnp.broadcast_to(along, root.shape))
+    idx = list(chain)
+    new_rot = rot.at[..., 0, :].set(q_root).at[..., idx, :].set(quat.identity((*rot.shape[:-2], len(idx)), rot.dtype))
+    return Motion(new_root, new_rot, motion.frame_time_s, None, None)

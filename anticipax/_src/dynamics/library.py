@@ -4,8 +4,10 @@ continue the simulated motion).
 
 :class:`MotionLibrary` holds clips of one character, resampled to one frame time and stacked
 (shorter clips padded with their last frame), and a feature index of every frame built once: the
-root's height, the root's rotation with its heading factored out, every joint's local rotation,
-the root's velocity in its heading frame and every joint's local angular velocity.
+pelvis's height, the root's rotation with its heading factored out, every joint's local rotation,
+the pelvis's velocity in its heading frame and every joint's local angular velocity. The clips are
+held with the body's placement on the root (:func:`~anticipax.fold_to_root`), so that the root
+turns with the pelvis on every rig.
 :meth:`MotionLibrary.match` finds the frame nearest a simulated state: a sum of squared rotation
 angles (radians), height differences in units of :data:`HEIGHT_SCALE_M` and velocity differences
 as the pose differences they make over ``velocity_s`` seconds. Heading and ground position play no
@@ -23,11 +25,12 @@ from collections.abc import Mapping
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .. import quaternion as quat
 from ..data import default_clips, load_default, pybullet_data_path
-from ..motion import Motion, Pose, cycle, on_frames, sample
+from ..motion import Motion, Pose, cycle, fold_to_root, on_frames, placement_chain, sample
 from .physics import local_rates
 
 __all__ = ["MotionLibrary", "Match", "embedded_clip", "heading", "yaw_rotation", "HEIGHT_SCALE_M", "DEFAULT_VELOCITY_S"]
@@ -52,16 +55,35 @@ def yaw_rotation(angle):
     return quat.from_axis_angle(up, angle)
 
 
-def _features(rotations, root, previous_rotations, previous_root, dt):
-    """Heading-free rotations ``(..., J, 4)`` (the root's heading removed), root heights ``(...)``,
-    root velocities in the heading frame ``(..., 3)`` and local angular velocities ``(..., J, 3)``
-    of poses reached from the previous ones in ``dt`` seconds."""
+def pelvis_from_root(root_rotations, root, pelvis_offset):
+    """Where the pelvis is ``(..., 3)``, for roots at ``root (..., 3)`` turned by ``root_rotations
+    (..., 4)``, in a clip with the placement on the root (:func:`~anticipax.fold_to_root`): the root
+    plus ``pelvis_offset`` turned by it (None: the pelvis is the root)."""
+    if pelvis_offset is None:
+        return root
+    return root + quat.rotate(root_rotations, jnp.broadcast_to(pelvis_offset, root.shape))
+
+
+def root_from_pelvis(root_rotations, pelvis, pelvis_offset):
+    """The inverse of :func:`pelvis_from_root`: where the roots are for the pelvis at ``pelvis``."""
+    if pelvis_offset is None:
+        return pelvis
+    return pelvis - quat.rotate(root_rotations, jnp.broadcast_to(pelvis_offset, pelvis.shape))
+
+
+def _features(rotations, root, previous_rotations, previous_root, dt, pelvis_offset=None):
+    """Heading-free rotations ``(..., J, 4)`` (the root's heading removed), pelvis heights ``(...)``,
+    pelvis velocities in the heading frame ``(..., 3)`` and local angular velocities ``(..., J, 3)``
+    of poses reached from the previous ones in ``dt`` seconds (the pelvis sits ``pelvis_offset``
+    from the root, in its frame)."""
     h = heading(rotations[..., 0, :])
     unturn = yaw_rotation(-h)
     free = rotations.at[..., 0, :].set(quat.multiply(unturn, rotations[..., 0, :]))
-    velocity = quat.rotate(unturn, (root - previous_root) / dt)
+    at = pelvis_from_root(rotations[..., 0, :], root, pelvis_offset)
+    before = pelvis_from_root(previous_rotations[..., 0, :], previous_root, pelvis_offset)
+    velocity = quat.rotate(unturn, (at - before) / dt)
     rates = local_rates(previous_rotations, rotations, dt)
-    return free, root[..., 1], velocity, rates
+    return free, at[..., 1], velocity, rates
 
 
 def embedded_clip(name: str, cycle_s: float = 4.0) -> Motion:
@@ -93,12 +115,18 @@ class MotionLibrary(eqx.Module):
     """Clips of one character to return to after an impact, with a feature index of their frames.
 
     Build it with :meth:`from_clips` (any clips of the character: its BVH files, the embedded
-    DeepMimic clips) or :meth:`embedded` (the humanoid3d clips shipped with pybullet). Arrays:
+    DeepMimic clips) or :meth:`embedded` (the humanoid3d clips shipped with pybullet). The clips
+    are held as the simulation's model takes them, with the body's placement on the root
+    (:func:`~anticipax.fold_to_root`: the same world poses, with no position channels
+    below the root). Arrays:
     ``rotations (C, T, J, 4)`` and ``root_positions (C, T, 3)`` at ``frame_time_s`` (a clip shorter
     than the longest holds its last frame); ``lengths (C,)`` frames per clip; the index:
-    ``free_rotations (C, T, J, 4)`` (the root's heading removed), ``heights (C, T)``,
-    ``root_velocities (C, T, 3)`` (m/s, heading frame) and ``rates (C, T, J, 3)`` (rad/s, each
-    joint's frame); ``velocity_s`` weighs velocities against poses (:data:`DEFAULT_VELOCITY_S`).
+    ``free_rotations (C, T, J, 4)`` (the root's heading removed), ``heights (C, T)`` (the
+    pelvis's), ``root_velocities (C, T, 3)`` (the pelvis's, m/s, heading frame) and
+    ``rates (C, T, J, 3)`` (rad/s, each joint's frame); ``velocity_s`` weighs velocities against
+    poses (:data:`DEFAULT_VELOCITY_S`); ``pelvis_offset_m (3,)``, where the pelvis sits in the
+    root's frame for a pelvis below the root (:func:`~anticipax.placement_chain`; None where the
+    pelvis is the root).
     ``names`` and ``frame_time_s`` are static.
     """
 
@@ -112,6 +140,7 @@ class MotionLibrary(eqx.Module):
     velocity_s: Float[Array, ""]
     names: tuple[str, ...] = eqx.field(static=True)
     frame_time_s: float = eqx.field(static=True)
+    pelvis_offset_m: Float[Array, "3"] | None = None
 
     @classmethod
     def from_clips(cls, character, clips: Mapping[str, Motion], *, frame_time_s: float | None = None,
@@ -153,6 +182,7 @@ class MotionLibrary(eqx.Module):
         T = max(lengths)
         rot, root = [], []
         for clip, n in zip(clips.values(), lengths):
+            clip = fold_to_root(character, clip)  # (the model's form: the placement on the root)
             if n == clip.num_frames and abs(clip.frame_time_s - ft) <= 1e-9 * ft:
                 r, p = jnp.asarray(clip.rotations, dtype), jnp.asarray(clip.root_positions, dtype)
             else:
@@ -166,9 +196,11 @@ class MotionLibrary(eqx.Module):
         prev = jnp.concatenate([rot[:, :1], rot[:, :-1]], 1)
         prev_root = jnp.concatenate([2 * root[:, :1] - root[:, 1:2], root[:, :-1]], 1)
         prev = prev.at[:, 0].set(quat.multiply(rot[:, 0], quat.multiply(quat.conjugate(rot[:, 1]), rot[:, 0])))
-        free, heights, velocities, rates = _features(rot, root, prev, prev_root, ft)
+        chain = placement_chain(character)
+        offset = jnp.sum(jnp.asarray(character.skeleton.offsets_m, dtype)[np.asarray(chain)], axis=0) if chain else None
+        free, heights, velocities, rates = _features(rot, root, prev, prev_root, ft, offset)
         return cls(rot, root, jnp.asarray(lengths, jnp.int32), free, heights, velocities, rates,
-                   jnp.asarray(velocity_s, dtype), tuple(clips), ft)
+                   jnp.asarray(velocity_s, dtype), tuple(clips), ft, offset)
 
     @classmethod
     def embedded(cls, names=("walk", "run", "getup_faceup", "getup_facedown"), *, frame_time_s: float = 1.0 / 30.0,
@@ -203,7 +235,7 @@ class MotionLibrary(eqx.Module):
         ``current`` in ``dt`` seconds (rad^2; padded frames included: mask them with
         :meth:`frames_left`)."""
         free, height, velocity, rates = _features(current.rotations, current.root_position, previous.rotations,
-                                                  previous.root_position, dt)
+                                                  previous.root_position, dt, self.pelvis_offset_m)
         lead = (None, None)  # the query against every clip and frame
         rot = quat.to_rotvec(quat.multiply(quat.conjugate(self.free_rotations), jnp.broadcast_to(free, self.free_rotations.shape)))
         pose = jnp.sum(rot * rot, (-1, -2))

@@ -6,7 +6,10 @@ Coordinates follow MuJoCo's, so a state can be handed to MuJoCo as it is (see
 velocity the world linear velocity then the angular velocity in its own frame; a ball joint's ``q``
 is its local quaternion and its velocity the angular velocity in the child's frame; a hinge's is its
 angle. Joints whose whole subtree is massless (fingers, toe tips, helper bones) are welded to their
-parent, since they carry no inertia to move.
+parent, since they carry no inertia to move; so are the joints that hang the pelvis below a
+massless root (:func:`~anticipax.placement_chain`), so that the root's free joint moves the
+pelvis's body. Motions are given to the model with the placement on the root
+(:func:`~anticipax.fold_to_root`).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..body import Shapes, body_capsules, make_shapes
+from ..motion import placement_chain
 from ..quaternion import quat_to_matrix_np
 from ..skeleton import Skeleton
 
@@ -253,11 +257,15 @@ def make_model(character, *, shapes: Shapes | None = None, armature_kgm2: float 
         desc_mass[j] += m[j]
         if skel.parents[j] >= 0:
             desc_mass[skel.parents[j]] += desc_mass[j]
+    # a massless root above the pelvis (a ground-level helper) is welded to the pelvis: the free
+    # joint then moves the pelvis's body, and no joint turns a massless body against the rest
+    chain = placement_chain(character)
+    placing = set(chain) if chain and desc_mass[0] - desc_mass[chain[-1]] <= 1e-12 * desc_mass[0] else set()
     types = []
     for j, t in enumerate(skel.joint_types):
         if j == 0:
             t = "fixed" if fixed_base else "free"
-        elif desc_mass[j] <= 0 or rigid:
+        elif desc_mass[j] <= 0 or rigid or j in placing:
             t = "fixed"
         types.append(t)
     q_start, v_start, dof_joint = [], [], []

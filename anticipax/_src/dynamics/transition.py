@@ -27,9 +27,9 @@ from jaxtyping import Array, Bool, Float, Int
 from .. import quaternion as quat
 from ..character import strip_metadata
 from ..kinematics import fk_transforms, foot_contact_points
-from ..motion import Motion, Pose, sample
+from ..motion import Motion, Pose, fold_to_root, sample
 from ..threat import threat_position, threat_velocity
-from .library import Match, MotionLibrary, yaw_rotation
+from .library import Match, MotionLibrary, pelvis_from_root, root_from_pelvis, yaw_rotation
 from .model import Model, make_model
 from ..maths import lowest, smoothstep
 from .physics import (Ball, SimParams, ground_points_at, hinge_angles, initial_state, joint_index_tables,
@@ -48,7 +48,9 @@ class SimulatedResponse(eqx.Module):
     """A response with its impact simulated.
 
     ``motion``: the whole motion (clip, anticipation, impact and recovery, library clip), the
-    clip's frames and rate; ``kinematic``: the kinematic :class:`~anticipax.Response` it started
+    clip's frames and rate, with the body's placement on the root and no position channels below
+    it (:func:`~anticipax.fold_to_root`: the world poses of the clip's own form, for a rig
+    whose hips hang below a ground-level root); ``kinematic``: the kinematic :class:`~anticipax.Response` it started
     from; ``start_frame``, ``search_frame`` (where the first simulation hands over to the second,
     searched for in the library), ``reentry_frame`` (where the blend to the library clip begins);
     ``tracked_clip`` and ``tracked_frame`` (the library clip, by its index in the library's
@@ -193,7 +195,8 @@ def simulate(character, clip: Motion, response, sim_params: SimParams | None = N
 
 def simulate_core(character, clip: Motion, response, sim_params: SimParams, model: Model, library, *, lead_s: float,
                    search_s: float, window_s: float, blend_s: float) -> SimulatedResponse:
-    kin = response.motion
+    # the model has the skeleton's offsets only: the response as it takes it, placed by the root
+    kin = fold_to_root(character, response.motion)
     dtype = jnp.result_type(kin.rotations)
     if library is None:
         library = MotionLibrary.from_clips(character, {"clip": clip})
@@ -296,24 +299,29 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
     sim_pose = Pose(jnp.where((rel == 0)[:, None], pose0.root_position, sim_pose.root_position + up[None]),
                     jnp.where((rel == 0)[:, None, None], pose0.rotations, sim_pose.rotations))
     # re-entry: the clip found at the hand-over, turned by the heading difference and moved to the
-    # simulated root there
-    pe_root = sim_pose.root_position[e_rel]
+    # simulated pelvis there (the pelvis, not the root: on a rig whose root sits below the hips
+    # the two differ, and the body turns and travels about its pelvis)
+    pelvis_at = lambda rot, root: pelvis_from_root(rot[..., 0, :], root, library.pelvis_offset_m)
+    pe = pelvis_at(sim_pose.rotations[e_rel], sim_pose.root_position[e_rel])
     tau_e = found.frame.astype(dtype) * library.frame_time_s
     entry = library.sample(c, tau_e)
     out_frames = jnp.arange(T, dtype=jnp.int32)
     reentry = start + e_rel
     played = library.sample(c, tau_e + (out_frames - reentry).astype(dtype) * ft)
+    played_p = pelvis_at(played.rotations, played.root_position)
     turn = jnp.broadcast_to(yaw_rotation(found.yaw_rad), (T, 4))
-    moved = quat.rotate(turn, played.root_position - entry.root_position[None])
-    al_root = jnp.stack([pe_root[0] + moved[:, 0], played.root_position[:, 1], pe_root[2] + moved[:, 2]], -1)
+    moved = quat.rotate(turn, played_p - pelvis_at(entry.rotations, entry.root_position)[None])
+    al_pelvis = jnp.stack([pe[0] + moved[:, 0], played_p[:, 1], pe[2] + moved[:, 2]], -1)
     al_rot = played.rotations.at[:, 0].set(quat.multiply(turn, played.rotations[:, 0]))
+    al_root = root_from_pelvis(al_rot[:, 0], al_pelvis, library.pelvis_offset_m)
     # the simulated poses on the output frames (clamped to the simulated span)
     rel_f = jnp.clip(out_frames - start, 0, n_frames - 1)
     s_root, s_rot = sim_pose.root_position[rel_f], sim_pose.rotations[rel_f]
     u = smoothstep((out_frames - reentry).astype(dtype) * ft / blend_s)
     in_sim = (out_frames >= start) & (out_frames < start + n_frames)
-    blend_root = s_root + u[:, None] * (al_root - s_root)
     blend_rot = quat.slerp(s_rot, al_rot, jnp.broadcast_to(u[:, None], s_rot.shape[:-1]))
+    s_pelvis = pelvis_at(s_rot, s_root)
+    blend_root = root_from_pelvis(blend_rot[:, 0], s_pelvis + u[:, None] * (al_pelvis - s_pelvis), library.pelvis_offset_m)
     # the blend keeps the soles where the two poses have them: its lowest sole point is lifted or
     # lowered to the blend of theirs (a crouched body blending up to a standing clip would
     # otherwise push its feet through the ground)
@@ -329,7 +337,7 @@ def simulate_core(character, clip: Motion, response, sim_params: SimParams, mode
     hit = jnp.isfinite(final.hit_time_s) & jnp.asarray(response.timeline.active)
     root = jnp.where(hit, root, kin_root)
     rot = jnp.where(hit, rot, kin_rot)
-    motion = Motion(root, rot, ft, kin.translations, None)
+    motion = Motion(root, rot, ft, None, None)
     ball_path = threat_position(threat, out_frames.astype(dtype) * ft)
     b_idx = jnp.clip(jnp.round((out_frames.astype(dtype) * ft - t0) / dt).astype(jnp.int32) - 1, 0, n_steps - 1)
     ball_m = jnp.where((in_sim & (out_frames > start))[:, None], balls[b_idx], ball_path)
