@@ -95,10 +95,13 @@ class SimulatedResponse(eqx.Module):
 
 def pose_to_q(model: Model, pose: Pose):
     """Generalized coordinates ``(nq,)`` of a pose (hinges take their rotation's angle about the axis).
+    The model has the skeleton's offsets only: a pose's ``translations`` play no part, so a clip
+    whose position channels below the root move (hips carrying the travel below a ground-level
+    root) is given as :func:`~anticipax.fold_to_root` makes it, as :func:`simulate` does.
 
     Arguments:
         model: the articulated-body :class:`Model` (:func:`make_model`).
-        pose: a :class:`~anticipax.Pose`.
+        pose: a :class:`~anticipax.Pose` (its root carrying the body's placement).
 
     Returns:
         Generalized coordinates ``(nq,)``.
