@@ -304,7 +304,9 @@ def test_a_ragdoll_falls_and_lies_on_the_ground(humanoid):
 def test_no_nan_in_1000_random_impacts(humanoid):
     """1000 balls (0.05-0.15 m, 0.1-3 kg, 3-25 m/s, from every direction, at heights from the
     shins to above the head) hit the standing character; 0.3 s of each: every state is finite and
-    nothing goes more than 3 cm into the ground."""
+    no contact sphere goes more than 1.5 cm into the ground at any step (1.31 cm measured, with
+    the ground's spring and damper implicit; 1.42 cm with the spring explicit; the issue's target
+    is 1 cm)."""
     _, _, model = humanoid
     q0 = _rest_q(model)
     q0[1] = -_lowest(model, q0)
@@ -327,13 +329,13 @@ def test_no_nan_in_1000_random_impacts(humanoid):
     def one(p, v, r, m):
         st = _with_ball(s0, p, v)
         fin, traj = dyn.rollout(model, dyn.SimParams(), st, tq, tw, dyn.Ball(r, m, 0.0))
-        low = jax.vmap(lambda q: _lowest_jax(model, q))(traj.q[::20])
+        low = jax.vmap(lambda q: _lowest_jax(model, q))(traj.q)
         ok = jnp.all(jnp.isfinite(traj.q)) & jnp.all(jnp.isfinite(traj.qd)) & jnp.all(jnp.isfinite(traj.ball_pos_m))
         return ok, jnp.min(low), jnp.isfinite(fin.hit_time_s)
 
     ok, low, hit = jax.jit(jax.vmap(one))(start, direction * speed[:, None], radius, mass)
     assert bool(jnp.all(ok))
-    assert float(jnp.min(low)) > -0.03
+    assert float(jnp.min(low)) > -0.015, float(jnp.min(low))
     assert float(jnp.mean(hit)) > 0.9  # they do hit
 
 

@@ -63,10 +63,13 @@ class SimParams(eqx.Module):
     joint-limit spring, as a multiple of the servo stiffness (0: no limits).
 
     Ground: a spring (``ground_stiffness_npm``, N/m per contact point) and damper
-    (``ground_damping_nspm``, taken implicitly in the step while the contact pushes) along the normal, and a tangential spring (the same stiffness) and damper
-    (``friction_damping_nspm``) to an anchor that slides when the force passes ``friction`` times
-    the normal force (static and kinetic Coulomb friction). Ball: a spring ``ball_stiffness_npm`` with the damping that gives the coefficient of
-    restitution ``restitution`` for the ball's mass, and Coulomb friction ``ball_friction``.
+    (``ground_damping_nspm``) along the normal, both taken implicitly in the step while the contact
+    pushes, and a tangential spring (the same stiffness) and damper (``friction_damping_nspm``) to
+    an anchor that slides when the force passes ``friction`` times the normal force (static and
+    kinetic Coulomb friction; implicit while it sticks). Ball: a spring ``ball_stiffness_npm`` with
+    the damping that gives the coefficient of restitution ``restitution`` for the ball's mass, and
+    Coulomb friction ``ball_friction``; on the ground, the ground's spring with that damping,
+    implicit.
     """
 
     stiffness_per_s2: Float[Array, ""] = eqx.field(default=900.0, converter=jnp.asarray)
@@ -529,13 +532,17 @@ def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     x = ground_points_at(model, k.qw, k.pw)
     v = _point_velocity(k.V[pj], x)
     depth = -x[:, 1]
-    spring = p.ground_stiffness_npm * depth
-    # pressing: the spring beats the damper's pull, so the contact pushes (and its damping is implicit)
+    # the spring and the damper are both implicit (linearly implicit Euler): the spring pushes
+    # from the depth the step ends at, k (depth - dt v_y), and both act on the step's velocity
+    # through the extra inertias below, so a stiff ground does not ring at the step's rate
+    spring = p.ground_stiffness_npm * (depth - p.dt_s * v[:, 1])
+    # pressing: the spring beats the damper's pull, so the contact pushes
     active = (depth > 0) & (spring - p.ground_damping_nspm * v[:, 1] > 0)
     fn = jnp.where(active, spring - p.ground_damping_nspm * v[:, 1], 0.0)
     touching = depth > 0
     flat = jnp.array([[1.0, 0.0, 1.0]], dtype)
-    trial = -(p.ground_stiffness_npm * (x - anchor) + p.friction_damping_nspm * v) * flat
+    # the friction spring to the anchor, implicit as the normal one while the contact sticks
+    trial = -(p.ground_stiffness_npm * (x - anchor + p.dt_s * v) + p.friction_damping_nspm * v) * flat
     mag = quat.safe_norm(trial)
     cap = p.friction * fn
     slipping = mag > cap
@@ -546,13 +553,20 @@ def _ground(model: Model, p: SimParams, k: _Kin, anchor):
     new_anchor = jnp.where(touching[:, None], jnp.where(slipping[:, None], x + ft / p.ground_stiffness_npm, anchor), x)
     new_anchor = new_anchor * flat
     force = ft + fn[:, None] * jnp.array([[0.0, 1.0, 0.0]], dtype)
-    # the normal damping, implicit: a point's vertical velocity is v_y = (A[b] S) . w with the
-    # spatial vector w = [x cross e_y; e_y], so dt sum_p c J_y^T J_y is the CRBA of the extra body
-    # "inertias" dt sum_{p on b} c w w^T
-    e_y = jnp.broadcast_to(jnp.array([[0.0, 1.0, 0.0]], dtype), x.shape)
-    w = jnp.concatenate([jnp.cross(x, e_y), e_y], -1)
-    c = jnp.where(active, p.ground_damping_nspm, 0.0)
-    W = (_by_body(model, pj, dtype) @ (c[:, None] * (w[:, :, None] * w[:, None, :]).reshape(-1, 36))).reshape(-1, 6, 6)
+    # the normal spring and damping, implicit: a point's vertical velocity is v_y = (A[b] S) . w
+    # with the spatial vector w = [x cross e_y; e_y], so dt sum_p (c + dt k) J_y^T J_y is the CRBA
+    # of the extra body "inertias" dt sum_{p on b} (c + dt k) w w^T
+    # (and likewise along x and z for the friction springs of the contacts that stick)
+    def extra(axis, c):
+        e = jnp.broadcast_to(jnp.eye(3, dtype=dtype)[axis][None], x.shape)
+        w = jnp.concatenate([jnp.cross(x, e), e], -1)
+        return c[:, None] * (w[:, :, None] * w[:, None, :]).reshape(-1, 36)
+
+    stiff = p.dt_s * p.ground_stiffness_npm
+    c_n = jnp.where(active, p.ground_damping_nspm + stiff, 0.0)
+    c_t = jnp.where(touching & ~slipping, p.friction_damping_nspm + stiff, 0.0)
+    per_point = extra(1, c_n) + extra(0, c_t) + extra(2, c_t)
+    W = (_by_body(model, pj, dtype) @ per_point).reshape(-1, 6, 6)
     return force, x, fn, new_anchor, p.dt_s * W
 
 
@@ -599,11 +613,24 @@ def _ball_contact(model: Model, p: SimParams, k: _Kin, ball: Ball, bpos, bvel):
     ft_mag = jnp.minimum(p.ball_friction * fn, 0.5 * ball.mass_kg / p.dt_s * vt_n)
     ft = -ft_mag[:, None] * vt / jnp.maximum(vt_n, 1e-9)[:, None]
     f_ball = fn[:, None] * n + ft  # on the ball, from each shape
-    # the ball and the ground: a normal spring-damper
-    g_depth = ball.radius_m - bpos[1]
-    g_f = jnp.where(g_depth > 0, jnp.maximum(p.ground_stiffness_npm * g_depth - c * bvel[1], 0.0), 0.0)
-    f_ground = jnp.array([0.0, 1.0, 0.0], dtype) * g_f
-    return f_ball, x, f_ground, jnp.any(touching)
+    return f_ball, x, c, jnp.any(touching)
+
+
+def _ball_velocity(p: SimParams, ball: Ball, bpos, bvel, on_ball, damping):
+    """The ball's velocity after the step: the body's forces ``on_ball`` and gravity, and the
+    ground as a normal spring-damper (stiffness ``ground_stiffness_npm``, ``damping``; None: no
+    ground), implicit like the body's ground contacts (a light ball on a stiff ground would ring)."""
+    dtype = bpos.dtype
+    dt, m, k = p.dt_s, ball.mass_kg, p.ground_stiffness_npm
+    g = jnp.array([0.0, -1.0, 0.0], dtype) * p.gravity_mps2 * ball.gravity
+    free = bvel + dt * (on_ball / m + g)
+    if damping is None:
+        return free
+    depth = ball.radius_m - bpos[1]
+    # m v' = m v_free + dt (k (depth - dt v') - c v'): solved for v'
+    vy = (m * free[1] + dt * k * depth) / (m + dt * damping + dt * dt * k)
+    pushes = (depth > 0) & (k * (depth - dt * vy) - damping * vy > 0)
+    return free.at[1].set(jnp.where(pushes, vy, free[1]))
 
 
 # --- control -------------------------------------------------------------------------------------
@@ -737,13 +764,13 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
     bvel = state.ball_vel_mps
     if contact:
         g_force, g_x, g_n, anchor, W = _ground(model, params, k, state.anchor_m)
-        f_ball, b_x, f_bg, hit = _ball_contact(model, params, k, ball, state.ball_pos_m, bvel)
+        f_ball, b_x, ball_damping, hit = _ball_contact(model, params, k, ball, state.ball_pos_m, bvel)
         f_ext = (_on_bodies(model, model.point_joint, g_x, g_force, dtype)
                  - _on_bodies(model, model.shapes.joint, b_x, f_ball, dtype))
         on_ball = jnp.sum(f_ball, 0)
     else:
         anchor, g_n, f_ext, W = state.anchor_m, jnp.zeros(len(model.point_joint), dtype), None, None
-        on_ball, f_bg, hit = jnp.zeros(3, dtype), jnp.zeros(3, dtype), jnp.asarray(False)
+        on_ball, hit, ball_damping = jnp.zeros(3, dtype), jnp.asarray(False), None
     M = _mass_matrix(model, k, W)
     C = _bias(model, k, qd, params.gravity_mps2, f_ext)
     f = tau_pd + tau_lim - C - damping * qd
@@ -754,8 +781,7 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
         qdd = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(Md, lower=True), f)
     qd_new = qd + dt * qdd
     q_new = integrate_positions(model, q, qd_new, dt)
-    g_ball = jnp.array([0.0, -1.0, 0.0], dtype) * params.gravity_mps2 * ball.gravity
-    bvel_new = bvel + dt * ((on_ball + f_bg) / ball.mass_kg + g_ball)
+    bvel_new = _ball_velocity(params, ball, state.ball_pos_m, bvel, on_ball, ball_damping)
     bpos_new = state.ball_pos_m + dt * bvel_new
     t_new = state.t_s + dt
     hit_time = jnp.where(hit & jnp.isinf(state.hit_time_s), state.t_s, state.hit_time_s)
