@@ -383,15 +383,16 @@ def _concat(r, n):
     return Rotation.concatenate([r] * n)
 
 
-def library_search(clips, frame_time_s, velocity_s, previous, current, dt, min_left_s=0.0):
+def library_search(clips, frame_time_s, velocity_s, previous, current, dt, min_left_s=0.0, tie=1e-6):
     """The brute-force argmin of :func:`library_costs` among the frames with at least ``min_left_s``
-    of their clip after them: ``(clip index, frame, cost, costs)``."""
+    of their clip after them, the first (clip, then frame) of those within ``tie`` (relative) of
+    the least cost (the documented tie rule: a cycled clip's copies of a frame differ by rounding):
+    ``(clip index, frame, cost, costs)``."""
     costs = library_costs(clips, frame_time_s, velocity_s, previous, current, dt)
-    best = (None, None, np.inf)
+    allowed = []
     for c, cost in enumerate(costs):
         left = (len(cost) - 1 - np.arange(len(cost))) * frame_time_s
-        ok = left >= min_left_s - 1e-9
-        for f in np.flatnonzero(ok):
-            if cost[f] < best[2]:
-                best = (c, int(f), float(cost[f]))
-    return best + (costs,)
+        allowed += [(c, int(f), float(cost[f])) for f in np.flatnonzero(left >= min_left_s - 1e-9)]
+    least = min(x[2] for x in allowed)
+    first = next(x for x in allowed if x[2] <= least + tie * (1.0 + least))
+    return first + (costs,)

@@ -304,9 +304,8 @@ def test_a_ragdoll_falls_and_lies_on_the_ground(humanoid):
 def test_no_nan_in_1000_random_impacts(humanoid):
     """1000 balls (0.05-0.15 m, 0.1-3 kg, 3-25 m/s, from every direction, at heights from the
     shins to above the head) hit the standing character; 0.3 s of each: every state is finite and
-    no contact sphere goes more than 1.5 cm into the ground at any step (1.31 cm measured, with
-    the ground's spring and damper implicit; 1.42 cm with the spring explicit; the issue's target
-    is 1 cm)."""
+    no contact sphere goes more than 1 cm (the issue's target) into the ground at any step (0.58 cm
+    measured on the 3e5 N/m ground; 0.83 cm on a 1e5 N/m one)."""
     _, _, model = humanoid
     q0 = _rest_q(model)
     q0[1] = -_lowest(model, q0)
@@ -335,7 +334,7 @@ def test_no_nan_in_1000_random_impacts(humanoid):
 
     ok, low, hit = jax.jit(jax.vmap(one))(start, direction * speed[:, None], radius, mass)
     assert bool(jnp.all(ok))
-    assert float(jnp.min(low)) > -0.015, float(jnp.min(low))
+    assert float(jnp.min(low)) > -0.01, float(jnp.min(low))
     assert float(jnp.mean(hit)) > 0.9  # they do hit
 
 

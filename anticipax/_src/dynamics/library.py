@@ -39,6 +39,10 @@ __all__ = ["MotionLibrary", "Match", "embedded_clip", "heading", "yaw_rotation",
 HEIGHT_SCALE_M = 0.1
 #: a velocity difference costs the pose difference it makes over this many seconds
 DEFAULT_VELOCITY_S = 0.1
+#: library frames whose costs differ by less than this (relative) tie in a search: a cycle's
+#: repeated frames differ by rounding alone (1e-14 relative in float64 between the dataset's
+#: batched search and a single response's), float32's rounding is about 1e-7
+TIE = 1e-6
 
 
 def heading(q):
@@ -252,7 +256,10 @@ class MotionLibrary(eqx.Module):
     def match(self, previous: Pose, current: Pose, dt, *, min_left_s: float = 0.0) -> Match:
         """The library frame nearest the state that went from ``previous`` to ``current`` in ``dt``
         seconds, among the frames with at least ``min_left_s`` seconds of their clip after them
-        (all frames where none has: the clips are too short).
+        (all frames where none has: the clips are too short). Frames within ``TIE`` (relative) of
+        the best cost tie, and the first of them is taken (the earliest frame of the first clip: of
+        a clip that repeats a cycle, the one with the most left to play), so that rounding does not
+        choose among a repeated cycle's copies of a frame.
 
         Arguments:
             previous: the pose ``dt`` before (root position, local rotations).
@@ -267,7 +274,9 @@ class MotionLibrary(eqx.Module):
         left = self.frames_left()
         ok = left >= min_left_s - 1e-9
         ok = jnp.where(jnp.any(ok), ok, left >= 0)
-        flat = jnp.argmin(jnp.where(ok, cost, jnp.inf).reshape(-1)).astype(jnp.int32)
+        masked = jnp.where(ok, cost, jnp.inf).reshape(-1)
+        best = jnp.min(masked)
+        flat = jnp.argmax(masked <= best + TIE * (1.0 + best)).astype(jnp.int32)
         T = self.rotations.shape[-3]
         c, f = flat // T, flat % T
         yaw = heading(current.rotations[0]) - heading(self.rotations[c, f, 0])

@@ -57,12 +57,15 @@ class SimParams(eqx.Module):
     PD servos: ``stiffness_per_s2`` is a joint's stiffness per unit of the inertia it drives
     (``kp = stiffness * gain_inertia``; its square root is the servo's natural frequency, rad/s), and
     ``damping_ratio`` gives ``kd = 2 damping_ratio sqrt(stiffness) gain_inertia``. The servos are
-    stable PD (Tan et al. 2011: implicit in the step), their torques clipped to the joints' limits. At the first
+    stable PD (Tan et al. 2011: implicit in the step), their torques clipped to the joints' limits
+    (one active-set iteration: a servo whose torque, implicit share included, passes its limit is
+    held at the limit in a second solve of the step). At the first
     contact with the ball the stiffness drops to ``impact_drop`` of itself for ``impact_hold_s``, then
     returns linearly over ``impact_restore_s`` (Zordan and Hodgins 2002). ``limit_stiffness`` is the
     joint-limit spring, as a multiple of the servo stiffness (0: no limits).
 
-    Ground: a spring (``ground_stiffness_npm``, N/m per contact point) and damper
+    Ground: a spring (``ground_stiffness_npm``, N/m per contact point; 3e5: at 1e6 a light segment
+    landing on it can go unstable) and damper
     (``ground_damping_nspm``) along the normal, both taken implicitly in the step while the contact
     pushes, and a tangential spring (the same stiffness) and damper (``friction_damping_nspm``) to
     an anchor that slides when the force passes ``friction`` times the normal force (static and
@@ -78,7 +81,7 @@ class SimParams(eqx.Module):
     impact_hold_s: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
     impact_restore_s: Float[Array, ""] = eqx.field(default=0.3, converter=jnp.asarray)
     limit_stiffness: Float[Array, ""] = eqx.field(default=4.0, converter=jnp.asarray)
-    ground_stiffness_npm: Float[Array, ""] = eqx.field(default=1.0e5, converter=jnp.asarray)
+    ground_stiffness_npm: Float[Array, ""] = eqx.field(default=3.0e5, converter=jnp.asarray)
     ground_damping_nspm: Float[Array, ""] = eqx.field(default=1000.0, converter=jnp.asarray)
     friction: Float[Array, ""] = eqx.field(default=0.9, converter=jnp.asarray)
     friction_damping_nspm: Float[Array, ""] = eqx.field(default=200.0, converter=jnp.asarray)
@@ -667,18 +670,13 @@ def _pd(model: Model, p: SimParams, q, qd, target_q, target_w, gain_scale):
     dt = p.dt_s
     kp = p.stiffness_per_s2 * gain_scale * gi
     kd = 2.0 * p.damping_ratio * jnp.sqrt(p.stiffness_per_s2 * gain_scale) * gi
-    lim = jnp.asarray(model.torque_limit, dtype)
     # stable PD (Tan, Liu and Turk 2011): the servo acts on the state at the end of the step, so
     # its explicit part is kp (e - dt qd) + kd (rate - qd) and dt kd + dt^2 kp joins the mass
-    # matrix's diagonal; a saturated servo is a constant torque at its limit
+    # matrix's diagonal (the step clips the torque this gives to the joint's limit)
     explicit = kp * (err - dt * qd) + kd * (rate - qd)
-    saturated = jnp.abs(explicit) >= lim
-    tau = jnp.clip(explicit, -lim, lim)
-    implicit = jnp.where(saturated, 0.0, dt * kd + dt * dt * kp)
     k_lim = p.limit_stiffness * p.stiffness_per_s2 * gi
     tau_limit = -k_lim * jnp.where(excess != 0, excess + dt * qd, 0.0)
-    implicit = implicit + jnp.where(excess != 0, dt * dt * k_lim, 0.0)
-    return tau, tau_limit, implicit
+    return explicit, dt * kd + dt * dt * kp, tau_limit, jnp.where(excess != 0, dt * dt * k_lim, 0.0)
 
 
 def _gain_scale(p: SimParams, t, hit_time):
@@ -759,7 +757,7 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
     q, qd = state.q, state.qd
     k = _kinematics(model, q, qd, target_q)
     scale = _gain_scale(params, state.t_s, state.hit_time_s)
-    tau_pd, tau_lim, implicit = _pd(model, params, q, qd, target_q, target_w, scale)
+    tau_explicit, pd_implicit, tau_lim, lim_implicit = _pd(model, params, q, qd, target_q, target_w, scale)
     damping = jnp.asarray(model.damping, dtype)
     bvel = state.ball_vel_mps
     if contact:
@@ -773,12 +771,24 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
         on_ball, hit, ball_damping = jnp.zeros(3, dtype), jnp.asarray(False), None
     M = _mass_matrix(model, k, W)
     C = _bias(model, k, qd, params.gravity_mps2, f_ext)
-    f = tau_pd + tau_lim - C - damping * qd
-    Md = M + jnp.diag(dt * damping + implicit)
-    if params.solver == "tree":
-        qdd = tree_solve(model, Md, f)
-    else:
-        qdd = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(Md, lower=True), f)
+    passive = tau_lim - C - damping * qd
+
+    def solve(tau, implicit):
+        Md = M + jnp.diag(dt * damping + lim_implicit + implicit)
+        if params.solver == "tree":
+            return tree_solve(model, Md, tau + passive)
+        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(Md, lower=True), tau + passive)
+
+    # the torque limits: the step is solved with every servo free, and the servos whose torque
+    # (their explicit part less the implicit part's share of the acceleration) passes the limit are
+    # then held at it, a constant torque, in a second solve (one active-set iteration: judged on
+    # the explicit part alone, a servo whose implicit part would keep it inside its limit was taken
+    # as saturated, and an ankle on a stiff ground chattered between the two)
+    lim = jnp.asarray(model.torque_limit, dtype)
+    free_tau = tau_explicit - pd_implicit * solve(tau_explicit, pd_implicit)
+    saturated = jnp.abs(free_tau) >= lim
+    tau_pd = jnp.where(saturated, jnp.clip(free_tau, -lim, lim), tau_explicit)
+    qdd = solve(tau_pd, jnp.where(saturated, 0.0, pd_implicit))
     qd_new = qd + dt * qdd
     q_new = integrate_positions(model, q, qd_new, dt)
     bvel_new = _ball_velocity(params, ball, state.ball_pos_m, bvel, on_ball, ball_damping)
