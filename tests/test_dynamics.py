@@ -165,6 +165,36 @@ def test_free_flight_matches_mujoco_and_conserves_momentum(humanoid, rng):
         assert np.abs(h[:, 3:] - h0[3:]).max() < 5e-3 * np.linalg.norm(h0[3:])  # linear
 
 
+def test_pushes_on_bodies_match_mujocos_xfrc_applied(humanoid, rng):
+    """0.5 s of free flight (no gravity, no contact) with constant world forces (20-60 N) at the
+    centres of mass of three bodies, one of them welded (a hand), and a push that starts halfway:
+    the joint trajectories agree with MuJoCo's, the same forces in ``xfrc_applied``, to 1e-7."""
+    character, _, model = humanoid
+    mm, md = _mj(dyn.to_mjcf(character, limits=False, ground=False, gravity_mps2=0.0))
+    q0, qd0 = _random_q(model, rng, height=5.0), 0.5 * rng.normal(size=model.nv)
+    dyn.to_mujoco_state(model, mm, md, q0, qd0)
+    n = int(round(0.5 / DT))
+    welded = [j for j, t in enumerate(model.joint_types) if t == "fixed"]
+    bodies = [2, int(rng.integers(3, model.num_joints)), welded[0]]
+    push = np.zeros((n, model.num_joints, 3))
+    for b in bodies:
+        push[:, b] = rng.normal(size=3) * rng.uniform(20.0, 60.0) / np.sqrt(3.0)
+    push[: n // 2, bodies[1]] = 0.0  # it starts halfway
+    ids = [mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_BODY, model.names[j]) for j in range(model.num_joints)]
+    out = []
+    for i in range(n):
+        md.xfrc_applied[:] = 0.0
+        md.xfrc_applied[ids, :3] = push[i]
+        mujoco.mj_step(mm, md)
+        out.append(dyn.from_mujoco_state(model, mm, md)[0])
+    params = dyn.SimParams(stiffness_per_s2=0.0, limit_stiffness=0.0, gravity_mps2=0.0)
+    tq, tw = _hold(model, q0, n)
+    s0 = dyn.initial_state(model, jnp.asarray(q0), jnp.asarray(qd0))
+    _, traj = jax.jit(lambda s, f: dyn.rollout(model, params, s, tq, tw, contact=False, push_n=f))(s0, jnp.asarray(push))
+    err = np.abs(np.asarray(traj.q) - np.array(out)).max()
+    assert err < 1e-7, err
+
+
 def _chain(links=4, length=0.3, mass=2.0, radius=0.04):
     """A pendulum of capsules hung from a fixed base: ball, hinge, ball, hinge joints."""
     from types import SimpleNamespace

@@ -163,8 +163,9 @@ def test_the_library_index_and_search_against_numpy(default_character):
 
 def test_the_second_simulation_holds_the_pelvis_up(struck):
     """Tracking the clip it returns to, the struck body does not sag: the pelvis stays within 8 cm
-    of its height at the start of the simulation (measured 3.5 and 1.0 cm, 4.9 and 4.4 on a floor at
-    y = 0 rather than the clip's; with the servos
+    of its height at the start of the simulation (measured 0.6 and 2.6 cm; 3.5 and 1.0 cm on the
+    softer ground before the torque limits' active set, 4.9 and 4.4 on a floor at y = 0 rather
+    than the clip's; with the servos
     tracking the kinematic response until the blend, before the library search, 15 and 9 cm)."""
     out = struck[3]
     for i in (0, 1):

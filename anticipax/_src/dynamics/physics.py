@@ -734,10 +734,12 @@ def no_ball(dtype=jnp.float32) -> Ball:
 
 
 def step(model: Model, params: SimParams, state: SimState, target_q, target_w, ball: Ball, *,
-         contact: bool = True) -> tuple[SimState, Forces]:
+         contact: bool = True, push_n=None) -> tuple[SimState, Forces]:
     """One time step of ``params.dt_s``: PD torques toward ``target_q (J, 4)`` (local rotations;
     welded joints take them as they are) at rates ``target_w (J, 3)``, ground and ball contact
-    (``contact=False``: neither, for free flight), gravity, joint damping and limits.
+    (``contact=False``: neither, for free flight), gravity, joint damping and limits, and
+    ``push_n (J, 3)``, world forces on the bodies at their centres of mass (MuJoCo's
+    ``xfrc_applied`` forces; a welded joint's goes to the body it is welded into).
 
     Arguments:
         model: the articulated-body :class:`Model` (:func:`make_model`).
@@ -747,6 +749,7 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
         target_w: their target rates ``(J, 3)``.
         ball: the :class:`Ball`.
         contact: include ground contact.
+        push_n: external forces ``(J, 3)``, newtons, at the bodies' centres of mass, or None.
 
     Returns:
         ``(state, forces)``: the next :class:`SimState` and the step's :class:`Forces`.
@@ -769,6 +772,10 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
     else:
         anchor, g_n, f_ext, W = state.anchor_m, jnp.zeros(len(model.point_joint), dtype), None, None
         on_ball, hit, ball_damping = jnp.zeros(3, dtype), jnp.asarray(False), None
+    if push_n is not None:
+        push_n = jnp.asarray(push_n, dtype)
+        f_push = jnp.concatenate([jnp.cross(k.com, push_n), push_n], -1)  # about the origin, as _on_bodies
+        f_ext = f_push if f_ext is None else f_ext + f_push
     M = _mass_matrix(model, k, W)
     C = _bias(model, k, qd, params.gravity_mps2, f_ext)
     passive = tau_lim - C - damping * qd
@@ -801,7 +808,7 @@ def step(model: Model, params: SimParams, state: SimState, target_q, target_w, b
 
 
 def rollout(model: Model, params: SimParams, state: SimState, target_q, target_w=None, ball: Ball | None = None,
-            *, contact: bool = True):
+            *, contact: bool = True, push_n=None):
     """``N`` steps under ``lax.scan``, with per-step targets ``target_q (N, J, 4)`` and rates
     ``target_w (N, J, 3)`` (default: the targets' own finite-difference rates). Returns the final
     state and the trajectory as a :class:`SimState` with a leading ``N`` axis (the state after each
@@ -815,6 +822,8 @@ def rollout(model: Model, params: SimParams, state: SimState, target_q, target_w
         target_w: per-step rates ``(N, J, 3)`` (default the targets' own).
         ball: the :class:`Ball` (default none).
         contact: include ground contact.
+        push_n: per-step external forces ``(N, J, 3)`` at the bodies' centres of mass
+            (:func:`step`), or None.
 
     Returns:
         ``(final state, trajectory)``: the :class:`SimState` after the last step, and the states
@@ -827,8 +836,9 @@ def rollout(model: Model, params: SimParams, state: SimState, target_q, target_w
     ball = no_ball(dtype) if ball is None else ball
 
     def body(s, xs):
-        tq, tw = xs
-        s2, _ = step(model, params, s, tq, tw, ball, contact=contact)
+        tq, tw, push = xs
+        s2, _ = step(model, params, s, tq, tw, ball, contact=contact, push_n=push)
         return s2, s2
 
-    return jax.lax.scan(body, state, (target_q, jnp.asarray(target_w, dtype)))
+    push = None if push_n is None else jnp.asarray(push_n, dtype)
+    return jax.lax.scan(body, state, (target_q, jnp.asarray(target_w, dtype), push))
