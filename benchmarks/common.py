@@ -65,6 +65,23 @@ def time_python(fn, *args, repeats: int = 7, min_time: float = 0.2) -> float:
     return _median_per_call(lambda: fn(*args), repeats, min_time)
 
 
+def time_mujoco_rollout(mj_model, init_states, nstep: int, threads: int = 2, repeats: int = 3) -> float:
+    """Median seconds of C MuJoCo's ``rollout`` of ``init_states (B, state size)`` (full-physics
+    states) over ``nstep`` steps on ``threads`` threads, after one warm-up."""
+    import mujoco
+    import numpy as np
+    from mujoco import rollout
+
+    datas = [mujoco.MjData(mj_model) for _ in range(threads)]
+    rollout.rollout(mj_model, datas, init_states, nstep=nstep)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        rollout.rollout(mj_model, datas, init_states, nstep=nstep)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def table(rows: list[dict], columns: list[str]) -> str:
     widths = {c: max(len(c), *(len(str(r.get(c, ""))) for r in rows)) for c in columns}
     out = ["| " + " | ".join(c.ljust(widths[c]) for c in columns) + " |",

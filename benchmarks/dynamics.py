@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -36,11 +35,10 @@ def main() -> None:
     import jax.numpy as jnp
     import mujoco
     import numpy as np
-    from mujoco import rollout
 
     import anticipax as ax
     from anticipax import dynamics as dyn
-    from common import header, table, time_compiled
+    from common import header, table, time_compiled, time_mujoco_rollout
 
     dtype = jnp.float64 if args.x64 else jnp.float32
     character, _ = ax.load_default()
@@ -108,15 +106,7 @@ def main() -> None:
         fn = jax.jit(run)
         t_c, t_r = time_compiled(fn, heights, repeats=3, min_time=0.5)
         ours = B * n / t_r
-        datas = [mujoco.MjData(mm) for _ in range(2)]
-        init = mj_states(np.asarray(heights, float))
-        rollout.rollout(mm, datas, init, nstep=n)  # warm
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            rollout.rollout(mm, datas, init, nstep=n)
-            times.append(time.perf_counter() - t0)
-        t_mj = float(np.median(times))
+        t_mj = time_mujoco_rollout(mm, mj_states(np.asarray(heights, float)), n)
         mj_rate = B * n / t_mj
         row = {"engine": "anticipax", "batch": B, "compile s": f"{t_c:.1f}", "run ms": f"{t_r * 1e3:,.1f}",
                "steps/s": f"{ours:,.0f}", "vs MuJoCo": f"{ours / mj_rate:.2f}x"}

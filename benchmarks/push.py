@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -39,23 +38,18 @@ def main() -> None:
     import jax.numpy as jnp
     import mujoco
     import numpy as np
-    from mujoco import rollout
 
     import anticipax as ax
     from anticipax import dynamics as dyn
-    from common import header, table, time_compiled
+    from common import header, table, time_compiled, time_mujoco_rollout
 
     dtype = jnp.float64 if args.x64 else jnp.float32
     character, _ = ax.load_default()
     model = dyn.make_model(character)
     chest = character.rig.spine[-1]
-    q0 = np.zeros(model.nq)
-    for j, t in enumerate(model.joint_types):
-        s = model.q_start[j]
-        if t == "free":
-            q0[s + 3] = 1.0
-        elif t == "ball":
-            q0[s] = 1.0
+    J = model.num_joints
+    rest = ax.Pose(jnp.zeros(3), jnp.tile(jnp.asarray([1.0, 0.0, 0.0, 0.0]), (J, 1)))  # the rest pose
+    q0 = np.array(dyn.pose_to_q(model, rest), float)
     q0[1] = -float(jnp.min(dyn.lowest_points(model, jnp.asarray(q0))))  # standing on the soles
     dt = dyn.DEFAULT_DT_S
     n = int(round(args.seconds / dt))
@@ -89,15 +83,7 @@ def main() -> None:
     d.qpos[qi] = q0
     s0 = np.empty(mujoco.mj_stateSize(mm, spec))
     mujoco.mj_getState(mm, d, s0, spec)
-    init = np.tile(s0, (len(F), 1))
-    datas = [mujoco.MjData(mm) for _ in range(2)]
-    rollout.rollout(mm, datas, init, nstep=n)
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        rollout.rollout(mm, datas, init, nstep=n)
-        times.append(time.perf_counter() - t0)
-    t_mj = float(np.median(times))
+    t_mj = time_mujoco_rollout(mm, np.tile(s0, (len(F), 1)), n)
 
     print(header("push: standing pushes on the chest, survived or not"))
     print(f"character humanoid3d, {model.total_mass_kg:.1f} kg, standing pelvis {q0[1]:.3f} m; pushes of "
