@@ -82,6 +82,20 @@ def time_mujoco_rollout(mj_model, init_states, nstep: int, threads: int = 2, rep
     return float(np.median(times))
 
 
+def standing_rest_q(model):
+    """Generalized coordinates ``(nq,)`` (numpy) of ``model`` in its rest pose, its lowest contact
+    point on the ground (y = 0)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from anticipax import Pose, dynamics as dyn
+
+    rest = Pose(jnp.zeros(3), jnp.tile(jnp.asarray([1.0, 0.0, 0.0, 0.0]), (model.num_joints, 1)))
+    q0 = np.array(dyn.pose_to_q(model, rest), float)
+    q0[1] = -float(jnp.min(dyn.lowest_points(model, jnp.asarray(q0))))
+    return q0
+
+
 def table(rows: list[dict], columns: list[str]) -> str:
     widths = {c: max(len(c), *(len(str(r.get(c, ""))) for r in rows)) for c in columns}
     out = ["| " + " | ".join(c.ljust(widths[c]) for c in columns) + " |",

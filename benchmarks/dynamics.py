@@ -38,19 +38,12 @@ def main() -> None:
 
     import anticipax as ax
     from anticipax import dynamics as dyn
-    from common import header, table, time_compiled, time_mujoco_rollout
+    from common import header, standing_rest_q, table, time_compiled, time_mujoco_rollout
 
     dtype = jnp.float64 if args.x64 else jnp.float32
     character, _ = ax.load_default()
     model = dyn.make_model(character)
-    q0 = np.zeros(model.nq)
-    for j, t in enumerate(model.joint_types):
-        s = model.q_start[j]
-        if t == "free":
-            q0[s + 3] = 1.0
-        elif t == "ball":
-            q0[s] = 1.0
-    q0[1] = 0.8814  # standing on the soles
+    q0 = standing_rest_q(model)
     n = args.steps
     tq = jnp.broadcast_to(dyn.local_pose(model, jnp.asarray(q0, dtype)).rotations, (n, model.num_joints, 4))
     tw = jnp.zeros((n, model.num_joints, 3), dtype)

@@ -41,16 +41,13 @@ def main() -> None:
 
     import anticipax as ax
     from anticipax import dynamics as dyn
-    from common import header, table, time_compiled, time_mujoco_rollout
+    from common import header, standing_rest_q, table, time_compiled, time_mujoco_rollout
 
     dtype = jnp.float64 if args.x64 else jnp.float32
     character, _ = ax.load_default()
     model = dyn.make_model(character)
     chest = character.rig.spine[-1]
-    J = model.num_joints
-    rest = ax.Pose(jnp.zeros(3), jnp.tile(jnp.asarray([1.0, 0.0, 0.0, 0.0]), (J, 1)))  # the rest pose
-    q0 = np.array(dyn.pose_to_q(model, rest), float)
-    q0[1] = -float(jnp.min(dyn.lowest_points(model, jnp.asarray(q0))))  # standing on the soles
+    q0 = standing_rest_q(model)
     dt = dyn.DEFAULT_DT_S
     n = int(round(args.seconds / dt))
     tq = jnp.broadcast_to(dyn.local_pose(model, jnp.asarray(q0, dtype)).rotations, (n, model.num_joints, 4))

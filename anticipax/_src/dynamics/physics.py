@@ -64,8 +64,8 @@ class SimParams(eqx.Module):
     returns linearly over ``impact_restore_s`` (Zordan and Hodgins 2002). ``limit_stiffness`` is the
     joint-limit spring, as a multiple of the servo stiffness (0: no limits).
 
-    Ground: a spring (``ground_stiffness_npm``, N/m per contact point; 3e5: at 1e6 a light segment
-    landing on it can go unstable) and damper
+    Ground: a spring (``ground_stiffness_npm``, N/m per contact point; 3e5: at 1e6 a falling body
+    can bounce into the air with most servos at their limits and go unstable) and damper
     (``ground_damping_nspm``) along the normal, both taken implicitly in the step while the contact
     pushes, and a tangential spring (the same stiffness) and damper (``friction_damping_nspm``) to
     an anchor that slides when the force passes ``friction`` times the normal force (static and
