@@ -79,8 +79,9 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     ``spikes`` (count outside the startle and the clip's own), ``spike_joints`` (their names),
     ``spikes_by_phase`` (``approach``: from the appearance to the sustained pose, outside the
     startle's frames; ``hold``; ``return``, and ``return_legs``: the return's in the thighs, shins
-    and feet; ``arms``: those in the upper arms and forearms, in any phase), ``pelvis_drop_m``
-    (the largest drop of the pelvis below the clip's height in the window), ``peak_speed_ratio`` (the response's fastest joint over the clip's fastest, in the window),
+    and feet; ``arms``: those in the upper arms and forearms, in any phase outside the startle),
+    ``pelvis_drop_m`` (the largest drop of the pelvis below the clip's height in the window),
+    ``peak_speed_ratio`` (the response's fastest joint over the clip's fastest, in the window),
     ``limit_excess_rad`` (the final motion's largest excursion past the limits widened by the clip's
     range of motion and its own pose at that frame), ``skate_cm``, ``flat_fraction`` (of the hold's frames with both feet
     flat), ``flat`` (every hold frame flat), ``head_off_line_m`` (at contact, the response's
@@ -132,17 +133,20 @@ def fidelity(character, clip, response, flat_tol_m: float = FLAT_TOL_M) -> dict:
     names = character.skeleton.names
     # spikes by phase: the startle's own frames and the approach (to the sustained pose), the hold
     # and the return; the return's in the legs apart (the steps back to the clip)
-    legs = np.zeros(s.shape[1], bool)
-    legs[[j for j in (*character.rig.thighs, *character.rig.shins, *character.rig.feet) if j >= 0]] = True
-    arms = np.zeros(s.shape[1], bool)
-    arms[[j for j in (*character.rig.upper_arms, *character.rig.forearms) if j >= 0]] = True
+    def mask(*groups):  # the rig's joints of these roles (-1: a role the rig lacks)
+        out = np.zeros(s.shape[1], bool)
+        out[[j for group in groups for j in group if j >= 0]] = True
+        return out
+
+    rig = character.rig
+    legs, arms = mask(rig.thighs, rig.shins, rig.feet), mask(rig.upper_arms, rig.forearms)
     phase = lambda a, b: (t + dt > float(a)) & (t < float(b))
     ret = phase(tl.release_s, tl.end_s)
     by_phase = {"approach": int(s[phase(tl.appear_s, tl.sustain_s)].sum()),
                 "hold": int(s[phase(tl.sustain_s, tl.release_s)].sum()), "return": int(s[ret].sum()),
                 "return_legs": int(s[ret][:, legs].sum()), "arms": int(s[:, arms].sum())}
     # the pelvis below the clip's (its height only: the response may stand elsewhere on the ground)
-    pelvis = character.rig.pelvis
+    pelvis = rig.pelvis
     drop = np.asarray(fk_fn(character, clip))[i0:i0 + W, pelvis, 1] - np.asarray(fk_fn(character, response.motion))[
         i0:i0 + W, pelvis, 1]
     # the final motion against the limits widened by the clip's own pose at each frame
