@@ -235,8 +235,10 @@ def test_every_term_gradient_matches_finite_differences(setup):
     1e-5. The balance term is a minimum over the frames with both feet held, whose first frame moves with
     ``plant_lookahead_s``: a step of 1e-4 straddles that frame's entry (its differences jump to
     2.2 against a derivative of -0.0125), 1e-5 does not. Each derivative agrees to 1 % of itself,
-    or 0.1 % of the term's largest derivative (the balance solves stop at 0.1 mm, so differences
-    carry that much noise); and where a difference is larger than that floor the signs agree."""
+    or 0.1 % of the term's largest derivative (the tuning program's balance solves stop at 1 um in
+    float64, ``tune.program.tuning_com_tol_m``, so differences carry that much noise; stopped at
+    the response's 0.1 mm, the damage's difference in ``head_follow`` was 2.8 % off the exact
+    derivative); and where a difference is larger than that floor the signs agree."""
     s = setup
     P = len(PARAM_NAMES)
     theta = np.zeros(P)

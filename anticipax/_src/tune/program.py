@@ -33,6 +33,24 @@ DEFAULT_FREE = ("startle_neck_deg", "startle_trunk_deg", "startle_clavicle_deg",
                 "block_hand_spacing_m", "brace_shift_m", "head_follow", "sustain_lead_s", "hold_s", "return_s")
 
 
+def tuning_com_tol_m(dtype) -> float:
+    """The balance's tolerance on the projected COM in the tuning program, metres: 1 um in
+    float64, the response's own 0.1 mm in float32 (whose COM carries about 1e-6 m of rounding).
+    The gradient is that of the exact balance (implicit differentiation at its solution); the
+    loss, of the search stopped at its tolerance. Stopped at 0.1 mm, the two parted by 2.8 % on
+    a derivative of the damage in ``head_follow`` (3.41e-4 against central differences of
+    3.32e-4), at 1 um by 0.12 % (3.4068e-4 against 3.4026e-4), and at 1e-9 m they agree to 1e-5
+    (float64, the tuning tests' four aimed threats).
+
+    Arguments:
+        dtype: the clip's floating dtype.
+
+    Returns:
+        The tolerance in metres.
+    """
+    return 1e-6 if jnp.dtype(dtype) == jnp.float64 else 1e-4
+
+
 #: Fields whose sum is the response window (:func:`anticipax.response_window_s`).
 WINDOW_FIELDS = ("lookahead_s", "startle_latency_s", "hold_s", "return_s")
 
@@ -67,7 +85,8 @@ def batch_terms(theta, base, scale, character, clip, threats, examples, objectiv
 
     def one(threat, example):
         # reverse mode only (batch_loss): the balance's smaller implicit derivative
-        r = respond(character, clip, threat, params, startle=startle, window_s=window_s, derivative="vjp")
+        r = respond(character, clip, threat, params, startle=startle, window_s=window_s, derivative="vjp",
+                    com_tol_m=tuning_com_tol_m(clip.rotations.dtype))
         return objective.terms(character, clip, r, example)
 
     return jax.vmap(one)(threats, examples)
