@@ -425,35 +425,53 @@ def test_a_joint_within_its_limits_on_either_rotation_vector_is_within_them():
 
 def test_arms_past_their_limits_ease_back_toward_the_blended_pose():
     """An arm solve that passes the arm's limits by ``e`` rad is slerped back toward the blended
-    pose, keeping ``exp(-(e / 0.2)^2)`` of the solve (numpy, here): nothing at all within the
-    limits, 78 % at 0.1 rad, 37 % at 0.2, 0.2 % at 0.5; the other joints are the solve's."""
+    pose by ``p = 1 - exp(-(e / 0.2)^2)`` (numpy, here): nothing at all within the limits, 22 % at
+    0.1 rad, 63 % at 0.2, 99.8 % at 0.5; the other joints are the solve's. Frames a second apart
+    take their own pull; at 30 fps the pull is spread over the frames around as the largest of
+    ``p_s exp(-((t - t_s) / 0.08)^2 / 2)`` (numpy): an elbow whose excess comes in one frame
+    (0.5 rad) is pulled back over the frames before it, by at most 0.26 of the way per frame,
+    instead of all of the way in that frame."""
     from anticipax import quaternion as quat
     from anticipax._src.respond import _arms_within_limits
 
     character, motion = ax.load_default()
     rig = character.rig
-    blended = np.asarray(motion.rotations[:4], np.float64)
     lo = np.asarray(character.limits.lo)
     elbow = rig.forearms[0]
     axis = int(np.argmax(np.abs(np.asarray(character.skeleton.hinge_axes)[elbow])))  # the elbow's hinge
-    solved = blended.copy()
+    run = jax.jit(lambda b, s, t: _arms_within_limits(character, b, s, t))
+
+    def case(over, times):
+        blended = np.asarray(motion.rotations[np.arange(len(over)) % motion.num_frames], np.float64)
+        solved = blended.copy()
+        rv = np.zeros((len(over), 3))
+        rv[:, axis] = lo[elbow, axis] - over
+        solved[:, elbow] = np.asarray(quat.from_rotvec(jnp.asarray(rv)))
+        solved[:, rig.thighs[0]] = np.asarray(quat.from_rotvec(jnp.asarray([0.3, 0.1, 0.0])))  # not an arm
+        out = np.asarray(run(jnp.asarray(blended), jnp.asarray(solved), jnp.asarray(times)))
+        # the blended pose's own elbow is inside, so the limits are not widened
+        assert np.all(np.asarray(quat.to_rotvec(jnp.asarray(blended[:, elbow])))[:, axis] >= lo[elbow, axis])
+        pull = 1.0 - np.exp(-np.square(np.maximum(over, 0.0) / 0.2))
+        spread = np.max(pull[None, :] * np.exp(-0.5 * np.square((times[:, None] - times[None, :]) / 0.08)), axis=1)
+        for k in range(len(over)):
+            for j in (rig.upper_arms[0], elbow):
+                want = np.asarray(quat.slerp(jnp.asarray(solved[k, j]), jnp.asarray(blended[k, j]), jnp.asarray(spread[k])))
+                assert min(np.abs(out[k, j] - want).max(), np.abs(out[k, j] + want).max()) < 1e-9, (k, j, spread[k])
+        others = [j for j in range(character.num_joints) if j not in (rig.upper_arms[0], elbow)]
+        np.testing.assert_allclose(out[:, others], solved[:, others], rtol=0, atol=1e-12)  # the other arm: slerp(., ., 0)
+        np.testing.assert_array_equal(out[:, rig.thighs[0]], solved[:, rig.thighs[0]])
+        return pull, spread
+
     over = np.array([-0.3, 0.1, 0.2, 0.5])  # -0.3: inside, 0.3 rad from the lower limit
-    rv = np.zeros((4, 3))
-    rv[:, axis] = lo[elbow, axis] - over
-    solved[:, elbow] = np.asarray(quat.from_rotvec(jnp.asarray(rv)))
-    solved[:, rig.thighs[0]] = np.asarray(quat.from_rotvec(jnp.asarray([0.3, 0.1, 0.0])))  # not an arm
-    out = np.asarray(jax.jit(lambda b, s: _arms_within_limits(character, b, s))(jnp.asarray(blended), jnp.asarray(solved)))
-    # the blended pose's own elbow is inside, so the limits are not widened
-    assert np.all(np.asarray(quat.to_rotvec(jnp.asarray(blended[:, elbow])))[:, axis] >= lo[elbow, axis])
-    keep = np.exp(-np.square(np.maximum(over, 0.0) / 0.2))
-    for k in range(4):
-        for j in (rig.upper_arms[0], elbow):
-            want = np.asarray(quat.slerp(jnp.asarray(blended[k, j]), jnp.asarray(solved[k, j]), jnp.asarray(keep[k])))
-            assert min(np.abs(out[k, j] - want).max(), np.abs(out[k, j] + want).max()) < 1e-9, (k, j, keep[k])
-    np.testing.assert_allclose(keep, [1.0, 0.7788, 0.3679, 0.0019], atol=1e-4)
-    others = [j for j in range(character.num_joints) if j not in (rig.upper_arms[0], elbow)]
-    np.testing.assert_allclose(out[:, others], solved[:, others], rtol=0, atol=1e-12)  # the other arm: slerp(., ., 1)
-    np.testing.assert_array_equal(out[:, rig.thighs[0]], solved[:, rig.thighs[0]])
+    pull, spread = case(over, np.arange(4.0))
+    np.testing.assert_allclose(pull, [0.0, 0.2212, 0.6321, 0.9981], atol=1e-4)
+    np.testing.assert_allclose(spread, pull, rtol=0, atol=1e-12)  # a second apart: each its own
+    # at 30 fps, an excess of 0.5 rad from frame 15 on
+    over = np.where(np.arange(30) < 15, -0.3, 0.5)
+    pull, spread = case(over, np.arange(30) / 30.0)
+    assert np.all(spread >= pull - 1e-15)
+    assert np.abs(np.diff(spread)).max() <= np.exp(-0.5) / 0.08 / 30.0 + 1e-12  # 0.253 per frame
+    assert 0.1 < spread[14] < 0.99 and spread[10] > 0.01  # pulled back ahead of the excess
 
 
 def test_key_poses_blend_on_a_straight_line_inside_the_limits():

@@ -46,6 +46,7 @@ from .solver import DERIVATIVES
 from .support import Support, desired_com, plant_feet
 from .threat import Threat, inert_unless_usable, usable
 from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_offsets, foot_paths, hand_paths,
+                       spread_in_time,
                        make_timeline, paced_progress, response_window_s, weights)
 from .rig import needs_roles
 
@@ -147,19 +148,26 @@ def _offsets(key: Pose, clip: Pose):
 
 
 _ARM_LIMIT_SOFTNESS_RAD = 0.2  # past-limit excess at which an arm is ~60 % back to its blended pose
+#: s: an arm's pull back toward its blended pose spreads this far (a Gaussian's width) before and after its excess
+_ARM_EASE_S = 0.08
 
 
-def _arms_within_limits(character, blended, solved):
-    """Arm rotations ``solved (W, J, 4)`` slerped back toward ``blended`` by ``exp(-(e/0.2)^2)``,
-    ``e`` the arm's excursion past its limits (rad; limits widened to include ``blended``)."""
+def _arms_within_limits(character, blended, solved, times_s):
+    """Arm rotations ``solved (W, J, 4)`` slerped back toward ``blended`` by ``1 - exp(-(e/0.2)^2)``,
+    ``e`` the arm's excursion past its limits (rad; limits widened to include ``blended``), that
+    pull spread over the frames around at frame times ``times_s (W,)``
+    (:func:`~anticipax._src.timeline.spread_in_time`, :data:`_ARM_EASE_S`): an excess that comes
+    in one frame pulls the arm back over the frames before and after it, not in that frame (an
+    elbow went from 1 to 19 rad/s and back in a frame as its pull came and went)."""
     rig = character.rig
     excess = jnp.sum(jax.vmap(lambda b, q: limit_excess(character, b, q))(blended, solved), -1)  # (W, J)
     out = solved
     for s in range(2):
         joints = jnp.asarray([rig.upper_arms[s], rig.forearms[s]])
         e = highest(excess[:, joints], axis=-1)  # (W,)
-        keep = jnp.exp(-jnp.square(e / _ARM_LIMIT_SOFTNESS_RAD))
-        mixed = quat.slerp(blended[:, joints], solved[:, joints], jnp.broadcast_to(keep[:, None], (keep.shape[0], 2)))
+        pull = spread_in_time(1.0 - jnp.exp(-jnp.square(e / _ARM_LIMIT_SOFTNESS_RAD)), times_s, _ARM_EASE_S)
+        keep = jnp.broadcast_to(1.0 - pull[:, None], (pull.shape[0], 2))
+        mixed = quat.slerp(blended[:, joints], solved[:, joints], keep)
         out = out.at[:, joints].set(mixed)
     return out
 
@@ -428,12 +436,10 @@ def plan_lowering(own, times_s, tl: Timeline):
     frame's lowering by the legs' reach, ``own (W,)``
     (:func:`~anticipax._src.balance.leg_lowering`), spread over time as the largest of the
     frames' around it, each weighted by a Gaussian of :data:`_LOWER_AHEAD_S` in their time apart
-    (a dilation: never less than the frame's own, and changing at most ``max(own) e^-1/2 /
-    _LOWER_AHEAD_S`` per second). It fades in from the appearance to the startle and out over as
+    (:func:`~anticipax._src.timeline.spread_in_time`). It fades in from the appearance to the startle and out over as
     long before the end (minimum-jerk), where the caps in balance take over, so the response
     still starts and ends on the clip."""
-    d = (times_s[:, None] - times_s[None, :]) / _LOWER_AHEAD_S
-    spread = highest(own[None, :] * jnp.exp(-0.5 * d * d).astype(own.dtype), axis=1)
+    spread = spread_in_time(own, times_s, _LOWER_AHEAD_S)
     lead = jnp.maximum(tl.startle_s - tl.appear_s, 1e-6)
     fade = minimum_jerk((times_s - tl.appear_s) / lead) * minimum_jerk((tl.end_s - times_s) / lead)
     return fade.astype(own.dtype) * spread
@@ -525,12 +531,13 @@ def _trunk_mask(character) -> np.ndarray:
     return m
 
 
-def finish(character, frames: Frames, solved: BalanceResult, feet: FeetPlan, w: Weights) -> tuple[Pose, BalanceResult]:
+def finish(character, frames: Frames, solved: BalanceResult, feet: FeetPlan, w: Weights,
+           times_s) -> tuple[Pose, BalanceResult]:
     """The response's frames: an arm the straight hand path would take past its joint limits goes
     back toward its blended (limit-respecting) pose, smoothly with the excess, the trunk (spine,
     neck, head, clavicles) is then clamped into its limits, and frames outside the response are
     the clip. Returns the frames and the balance outcomes with those rotations."""
-    arms = _despike(character, _arms_within_limits(character, frames.pose.rotations, solved.pose.rotations))
+    arms = _despike(character, _arms_within_limits(character, frames.pose.rotations, solved.pose.rotations, times_s))
     clip = feet.clip
     # no trunk joint past its limits (the character's, widened by the clip's range and pose)
     held = jax.vmap(lambda c, q: enforce_limits(character, c, q))(clip.rotations, arms)
@@ -598,7 +605,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
     frames = blend_frames(character, a, tl, w, feet, params, win.times_s)
     solved = balance_frames(character, frames, feet, params, solver=solver, max_steps=max_steps, com_tol_m=com_tol_m,
                             derivative=derivative)
-    final, solved = finish(character, frames, solved, feet, w)
+    final, solved = finish(character, frames, solved, feet, w, win.times_s)
     m = measure_response(character, win, feet, final, solved, a, tl, w, params)
     window = Motion(final.root_position, final.rotations, motion.frame_time_s, final.translations, None)
     return Response(window, given, params, tl, a, feet.planted, feet.shift_m, win.start, win.times_s, w, m.com_m,

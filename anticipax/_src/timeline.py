@@ -211,6 +211,21 @@ def _smoothed(t, x, width_s):
     return jnp.tensordot((k / jnp.sum(k, axis=1, keepdims=True)).astype(x.dtype), x, axes=1)
 
 
+def spread_in_time(x, times_s, width_s):
+    """``x (W,)`` at frame times ``times_s (W,)`` spread over the frames around each: at every
+    frame the largest of ``x[s] exp(-((t - t_s) / width_s)^2 / 2)`` over the frames ``s`` (a
+    dilation by a Gaussian). Never less than ``x``, and for ``x >= 0`` it changes by at most
+    ``max(x) e^-1/2 / width_s`` per second, so a value that comes in one frame is reached
+    smoothly over the frames before it and left over the frames after."""
+    d = (times_s[:, None] - times_s[None, :]) / width_s
+    candidates = x[None, :] * jnp.exp(-0.5 * d * d).astype(x.dtype)  # (W, W)
+    # the largest by its index, so that the derivative is the largest's own: near-ties (many
+    # frames a hair above zero) would share it among frames that are not the largest
+    # (maths.highest), and a pull that grows off zero got a derivative 3 % off its own
+    best = jnp.argmax(candidates, axis=1)
+    return jnp.take_along_axis(candidates, best[:, None], axis=1)[:, 0]
+
+
 def _gait_progress(t, release_s, end_s, back_foot_pos, slack_m):
     """How far ``(W, 2)`` each foot's return has come at frame times ``t (W,)`` (0 at the release,
     1 from the end of its clip foot's first swing after the release on, or of the return where
