@@ -103,16 +103,12 @@ def with_clip_range(character, clip_rotations):
     return dataclasses.replace(character, limits=dataclasses.replace(lim, lo=lo, hi=hi))
 
 
-def limit_violation(character, joints, q_local, margin_rad=0.0):
+def limit_violation(character, joints, q_local):
     """How far (rad, summed over components) local rotations ``q_local (..., n, 4)`` of
-    ``joints`` (static) lie outside their limits, each narrowed by ``margin_rad`` at both ends
-    (a range narrower than twice the margin to its middle)."""
+    ``joints`` (static) lie outside their limits."""
     rv = read_rotvec(character, q_local, joints)
     lo = take_rows(jnp.asarray(character.limits.lo, rv.dtype), joints)
     hi = take_rows(jnp.asarray(character.limits.hi, rv.dtype), joints)
-    if margin_rad:
-        wide = hi - lo > 2.0 * margin_rad
-        lo, hi = (jnp.where(wide, lo + margin_rad, 0.5 * (lo + hi)), jnp.where(wide, hi - margin_rad, 0.5 * (lo + hi)))
     return jnp.sum(jax.nn.relu(lo - rv) + jax.nn.relu(rv - hi), -1)
 
 

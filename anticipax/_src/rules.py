@@ -31,11 +31,6 @@ __all__ = ["lean", "turn", "recoil", "block", "startle", "BlockInfo"]
 
 
 _UP = (0.0, 1.0, 0.0)
-#: halvings of the grid's step in which a limb's swivel meets its limits (30 degrees / 2^12: 0.007)
-_SWIVEL_BISECTIONS = 12
-#: how far inside its limits (rad, each end) a swivelled limb is held, so that what later moves
-#: it a little (the blend, the balance) does not take it past them
-_SWIVEL_MARGIN_RAD = 0.05
 
 
 def _head_top(character, q, p):
@@ -68,14 +63,8 @@ def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weig
     :class:`~anticipax.ik.TwoBoneResult`).
 
     With the pose's local ``rotations`` given, each elbow (knee) swivels about the root-target
-    axis from its pole to the nearest swivel that keeps the root and middle joints inside their
-    limits, with :data:`_SWIVEL_MARGIN_RAD` to spare: on a grid of ``swivels`` steps around the axis, each side's first swivel within the
-    limits, moved back toward the pole to the limits' edge by bisection
-    (:data:`_SWIVEL_BISECTIONS` halvings of the step), and of the two sides the nearer. So the
-    arm turns with the limits' edge instead of jumping a step of the grid or to the other side
-    (0.87 rad of swivel on a Bandai block for a 1 mm move of the threat). The edge's derivative
-    is implicit (the violation held at zero there). The pole itself where it is within the
-    limits; where no swivel of the grid is, the least violating one (refined between neighbours).
+    axis to the first of ``swivels`` poles, in order of distance from its pole, that keeps the
+    root and middle joints inside their limits (or, failing that, the least violating one).
     """
     r, m, e = (tuple(int(c[k]) for c in chains) for k in range(3))
     n = len(chains)
@@ -84,67 +73,25 @@ def _limbs_ik(character, q_world, p_world, offsets, chains, targets, poles, weig
     ik = jax.vmap(two_bone_ik)
     if rotations is not None and swivels > 1:
         axis = safe_normalize(targets - P(p_world, r))  # (n, 3)
+        steps = [0.0] + [sg * k for k in range(1, swivels // 2 + 1) for sg in (1.0, -1.0)][: swivels - 1]
+        ang = jnp.asarray(steps, q_world.dtype) * (jnp.pi / (swivels // 2))  # (K,)
+        K = ang.shape[0]
+        spin = quat.from_axis_angle(jnp.broadcast_to(axis[:, None], (n, K, 3)), jnp.broadcast_to(ang, (n, K)))
+        cand_poles = quat.rotate(spin, jnp.broadcast_to(poles[:, None], (n, K, 3)))  # (n, K, 3)
+        tile = lambda x: jnp.broadcast_to(x[:, None], (n, K, *x.shape[1:]))
+        cands = jax.vmap(ik)(tile(P(p_world, r)), tile(P(p_world, m)), tile(P(p_world, e)), tile(targets), cand_poles,
+                             tile(hinge))
         q_par_m = parents_world(character, q_world, m)
         q_par_r = parents_world(character, q_world, r)
-
-        def at(ang, margin=_SWIVEL_MARGIN_RAD):
-            """The IK with each limb's pole swivelled by ``ang (n, K)``, and its violation (n, K)
-            of the limits narrowed by ``margin``."""
-            K = ang.shape[1]
-            tile = lambda x: jnp.broadcast_to(x[:, None], (n, K, *x.shape[1:]))
-            spin = quat.from_axis_angle(tile(axis), ang)
-            cands = jax.vmap(ik)(tile(P(p_world, r)), tile(P(p_world, m)), tile(P(p_world, e)), tile(targets),
-                                 quat.rotate(spin, tile(poles)), tile(hinge))
-            q_m = quat.multiply(quat.multiply(world_to_offset(tile(q_par_m), cands.delta_mid), tile(P(offsets, m))),
-                                tile(P(rotations, m)))
-            q_r = quat.multiply(quat.multiply(world_to_offset(tile(q_par_r), cands.delta_root), tile(P(offsets, r))),
-                                tile(P(rotations, r)))
-            viol = (jax.vmap(lambda q: limit_violation(character, r, q, margin), in_axes=1, out_axes=1)(q_r)
-                    + jax.vmap(lambda q: limit_violation(character, m, q, margin), in_axes=1, out_axes=1)(q_m))
-            return cands, viol
-
-        half = swivels // 2
-        step = jnp.pi / half
-        # the pole, then each side's swivels 1 .. half steps away (half steps: the same on both)
-        j = jnp.arange(1, half + 1, dtype=q_world.dtype)
-        grid = jnp.concatenate([jnp.zeros(1, q_world.dtype), step * j, -step * j])  # (1 + 2 half,)
-        _, viol = at(jnp.broadcast_to(grid, (n, grid.shape[0])))
-        ok = viol <= 1e-9
-        sides = jnp.stack([ok[:, 1:half + 1], ok[:, half + 1:]], axis=1)  # (n, 2, half)
-        first = jnp.argmax(sides, axis=2)  # (n, 2): each side's first swivel within the limits
-        has = jnp.any(sides, axis=2)
-        sign = jnp.asarray([[1.0, -1.0]], q_world.dtype)  # (1, 2)
-        hi0 = sign * step * (first + 1).astype(q_world.dtype)
-        inside = lambda ang: at(ang)[1] <= 1e-9
-
-        def halve(_, bracket):
-            lo, hi = bracket  # lo outside the limits, hi inside
-            mid = 0.5 * (lo + hi)
-            inn = inside(mid)
-            return jnp.where(inn, lo, mid), jnp.where(inn, mid, hi)
-
-        lo, hi = jax.lax.stop_gradient(jax.lax.fori_loop(0, _SWIVEL_BISECTIONS, halve, (hi0 - sign * step, hi0)))
-        # the edge's derivative, implicitly: d edge = -d violation / (d violation / d swivel) at
-        # the outer end
-        v_lo, slope = jax.jvp(lambda a: at(a)[1], (lo,), (jnp.ones_like(lo),))
-        slope = jax.lax.stop_gradient(slope)
-        fine = jnp.abs(slope) > 1e-9
-        edge = hi - jnp.where(fine, (v_lo - jax.lax.stop_gradient(v_lo)) / jnp.where(fine, slope, 1.0), 0.0)
-        # the nearer side's edge; the pole itself where it is within the limits; where no swivel
-        # of the grid is, the least violating one
-        near = jnp.where(has, jnp.abs(hi), jnp.inf)
-        pick = jnp.argmin(near, axis=1)
-        rows = jnp.arange(n)
-        # the least violating swivel: the grid's, in order around the axis, refined by a parabola
-        # through its neighbours (so a tie of two neighbours does not jump a step)
-        around = np.asarray(list(range(half + 1)) + [3 * half - j for j in range(half + 1, 2 * half)])  # (2 half,)
-        v_c = viol[:, around]
-        i = jnp.argmin(v_c, axis=1)
-        v_m, v_0, v_p = (v_c[rows, (i + o) % (2 * half)] for o in (-1, 0, 1))
-        curv = v_m - 2.0 * v_0 + v_p
-        least = grid[around][i] + jnp.clip(0.5 * (v_m - v_p) / jnp.maximum(curv, 1e-12), -0.5, 0.5) * step
-        swivel = jnp.where(ok[:, 0], 0.0, jnp.where(jnp.any(has, axis=1), edge[rows, pick], least))
-        res = jax.tree_util.tree_map(lambda x: x[:, 0], at(swivel[:, None])[0])
+        o_m = world_to_offset(tile(q_par_m), cands.delta_mid)
+        o_r = world_to_offset(tile(q_par_r), cands.delta_root)
+        q_m = quat.multiply(quat.multiply(o_m, tile(P(offsets, m))), tile(P(rotations, m)))
+        q_r = quat.multiply(quat.multiply(o_r, tile(P(offsets, r))), tile(P(rotations, r)))
+        viol = (jax.vmap(lambda q: limit_violation(character, r, q), in_axes=1, out_axes=1)(q_r)
+                + jax.vmap(lambda q: limit_violation(character, m, q), in_axes=1, out_axes=1)(q_m))  # (n, K)
+        # order of preference: the given pole first, then swivelling away from it
+        k = jnp.argmax(viol <= 1e-9 + jnp.min(viol, axis=1, keepdims=True), axis=1)  # (n,)
+        res = jax.tree_util.tree_map(lambda x: x[jnp.arange(n), k], cands)
     else:
         res = ik(P(p_world, r), P(p_world, m), P(p_world, e), targets, poles, hinge)
     ident = quat.identity((n,), q_world.dtype)
