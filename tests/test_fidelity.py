@@ -51,7 +51,8 @@ def judged(request):
     # the same threats, each moved 1 mm in a random direction (the same program: no compile)
     d = np.random.default_rng(2).normal(size=np.shape(threats.position_m))
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    moved = run(character, clip, eqx.tree_at(lambda t: t.position_m, threats, threats.position_m + jnp.asarray(1e-3 * d, threats.position_m.dtype)))
+    shifted = threats.position_m + jnp.asarray(1e-3 * d, threats.position_m.dtype)
+    moved = run(character, clip, eqx.tree_at(lambda t: t.position_m, threats, shifted))
     rows = []
     for i in range(N):
         r = jax.tree_util.tree_map(lambda x: x[i], out)

@@ -46,8 +46,7 @@ from .solver import DERIVATIVES
 from .support import Support, desired_com, plant_feet
 from .threat import Threat, inert_unless_usable, usable
 from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_offsets, foot_paths, hand_paths,
-                       spread_in_time,
-                       make_timeline, paced_progress, response_window_s, weights)
+                       make_timeline, paced_progress, response_window_s, spread_in_time, weights)
 from .rig import needs_roles
 
 __all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip", "resumed_clip",
@@ -154,8 +153,8 @@ _ARM_EASE_S = 0.08
 
 def _arms_within_limits(character, blended, solved, times_s):
     """Arm rotations ``solved (W, J, 4)`` slerped back toward ``blended`` by ``1 - exp(-(e/0.2)^2)``,
-    ``e`` the arm's excursion past its limits (rad; limits widened to include ``blended``), that
-    pull spread over the frames around at frame times ``times_s (W,)``
+    ``e`` the arm's excursion past its limits (rad; limits widened to include ``blended``), the
+    pull spread over the frames around each, at frame times ``times_s (W,)``
     (:func:`~anticipax._src.timeline.spread_in_time`, :data:`_ARM_EASE_S`): an excess that comes
     in one frame pulls the arm back over the frames before and after it, not in that frame (an
     elbow went from 1 to 19 rad/s and back in a frame as its pull came and went)."""
@@ -436,9 +435,9 @@ def plan_lowering(own, times_s, tl: Timeline):
     frame's lowering by the legs' reach, ``own (W,)``
     (:func:`~anticipax._src.balance.leg_lowering`), spread over time as the largest of the
     frames' around it, each weighted by a Gaussian of :data:`_LOWER_AHEAD_S` in their time apart
-    (:func:`~anticipax._src.timeline.spread_in_time`). It fades in from the appearance to the startle and out over as
-    long before the end (minimum-jerk), where the caps in balance take over, so the response
-    still starts and ends on the clip."""
+    (:func:`~anticipax._src.timeline.spread_in_time`). It fades in from the appearance to the
+    startle and out over as long before the end (minimum-jerk), where the caps in balance take
+    over, so the response still starts and ends on the clip."""
     spread = spread_in_time(own, times_s, _LOWER_AHEAD_S)
     lead = jnp.maximum(tl.startle_s - tl.appear_s, 1e-6)
     fade = minimum_jerk((times_s - tl.appear_s) / lead) * minimum_jerk((tl.end_s - times_s) / lead)
