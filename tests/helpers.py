@@ -85,3 +85,43 @@ def mirror_pose(character, pose: ax.Pose, pairs: list[tuple[int, int]], axis: in
     sign = jnp.asarray([1.0] + [1.0 if k == axis else -1.0 for k in range(3)], pose.rotations.dtype)
     r = pose.root_position.at[..., axis].multiply(-1.0)
     return ax.Pose(r, pose.rotations[..., jnp.asarray(perm), :] * jnp.broadcast_to(sign, pose.rotations.shape), None)
+
+
+def limits_rotvec(character, rotations, near=None):
+    """Rotation vectors ``(..., J, 3)`` of local rotations ``(..., J, 4)`` as the limits bound them,
+    by scipy: of the rotation from the limits' centre, ``c^-1 q`` (``q`` itself where there is no
+    centre), the shortest; or, with ``near (..., J, 3)``, the one of its two (``v`` and
+    ``v - 2 pi v/|v|``) nearest ``near``."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(rotations, np.float64)
+    r = Rotation.from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]])
+    if character.limits.centre is not None:
+        c = np.broadcast_to(np.asarray(character.limits.centre, np.float64), q.shape[:-1] + (3,))
+        r = Rotation.from_rotvec(c.reshape(-1, 3)).inv() * r
+    rv = r.as_rotvec().reshape(q.shape[:-1] + (3,))
+    if near is None:
+        return rv
+    other, has = other_rotvec(rv)
+    nearer = np.sum((other - near) ** 2, -1, keepdims=True) < np.sum((rv - near) ** 2, -1, keepdims=True)
+    return np.where(nearer & has, other, rv)
+
+
+def other_rotvec(rv):
+    """The same rotations one turn back, ``v - 2 pi v/|v|``, and whether there is one (not for no
+    rotation at all), in numpy."""
+    n = np.linalg.norm(rv, axis=-1, keepdims=True)
+    return rv - 2.0 * np.pi * rv / np.maximum(n, 1e-12), n > 1e-6
+
+
+def joint_limit_excess(character, rv, lo, hi):
+    """Each joint's largest excursion ``(..., J)`` of rotation vectors ``rv (..., J, 3)`` past
+    ``lo, hi`` (broadcasting against ``rv``), in numpy: on ``rv`` or on the same rotation's other
+    vector, one turn back, where that lies less outside (as the limits read it; ``rv`` on a tie);
+    zero for joints without limits (free and fixed)."""
+    other, has = other_rotvec(rv)
+    past = lambda v: np.maximum(lo - v, 0.0) + np.maximum(v - hi, 0.0)
+    e = np.where((np.sum(past(other), -1, keepdims=True) < np.sum(past(rv), -1, keepdims=True)) & has,
+                 past(other), past(rv))
+    limited = np.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])[:, None]
+    return np.max(np.where(limited, e, 0.0), -1)

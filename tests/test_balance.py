@@ -14,7 +14,7 @@ import anticipax as ax
 from anticipax._src.motion import sample
 from anticipax import RuleParams
 import reference
-from helpers import sweep_results as _sweep_results
+from helpers import joint_limit_excess, limits_rotvec, sweep_results as _sweep_results
 
 from anticipax._src import balance as B, support as S
 
@@ -71,17 +71,16 @@ def test_sweep_meets_the_targets(balanced):
 
 def test_sweep_keeps_joint_limits(balanced):
     """Joint limits (widened to include the rule pose, as the rules' are) hold for >= 99 % of
-    balanced poses at every joint whose rule pose is inside them, read as the limits read them (on
-    the branch nearest their centre, the reference pose's for the anatomical defaults of a BVH
-    rig). How far the others go on (a placed foot turns its ankle to the landing orientation) is
-    reported in ``limit_excess_rad``, checked here against an independent computation."""
+    balanced poses at every joint whose rule pose is inside them, read as the limits read them
+    (scipy, here: of the rotation from their centre, the reference pose's for the anatomical
+    defaults of a BVH rig). How far the others go on (a placed foot turns its ankle to the
+    landing orientation) is reported in ``limit_excess_rad``, checked here against an
+    independent computation."""
     character, motion, threats, ant, bal = balanced
-    from anticipax import quaternion as quat
-
     lo, hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
     for kind, rule_pose, res, _, _ in _kinds(ant, bal):
-        excess = np.asarray(jax.vmap(lambda q, r: _per_joint_excess(character, q, r))(res.pose.rotations, rule_pose.rotations))
-        ref = np.asarray(quat.to_rotvec_near(rule_pose.rotations, jnp.broadcast_to(_centre(character), rule_pose.rotations.shape[:-1] + (3,))))
+        excess = _per_joint_excess(character, res.pose.rotations, rule_pose.rotations)
+        ref = limits_rotvec(character, rule_pose.rotations)
         inside = np.all((ref >= lo - 1e-9) & (ref <= hi + 1e-9), -1)  # (N, J)
         worst = np.where(inside, excess, 0.0).max(-1)
         assert np.mean(worst <= 1e-6) >= 0.99, f"{kind}: limits broken in {np.mean(worst > 1e-6):.1%}"
@@ -90,28 +89,14 @@ def test_sweep_keeps_joint_limits(balanced):
         np.testing.assert_allclose(np.asarray(res.limit_excess_rad), excess.max(-1), atol=1e-9)
 
 
-def _centre(character):
-    """The rotation vectors the character's limits are measured about, ``(J, 3)``."""
-    c = character.limits.centre
-    return jnp.zeros_like(jnp.asarray(character.limits.lo)) if c is None else jnp.asarray(c)
-
-
 def _per_joint_excess(character, rotations, reference):
-    from anticipax import quaternion as quat
-
-    ref = quat.to_rotvec_near(reference, jnp.broadcast_to(_centre(character), reference.shape[:-1] + (3,)))
-    rv = quat.to_rotvec_near(rotations, ref)
-    lo = jnp.minimum(jnp.asarray(character.limits.lo), ref)
-    hi = jnp.maximum(jnp.asarray(character.limits.hi), ref)
-    # a rotation's other rotation vector, one turn back: the excess is the branch's that lies
-    # less outside the limits (the nearest one on a tie)
-    n = jnp.linalg.norm(rv, axis=-1, keepdims=True)
-    other = rv - 2.0 * jnp.pi * rv / jnp.maximum(n, 1e-12)
-    past = lambda v: jax.nn.relu(lo - v) + jax.nn.relu(v - hi)
-    e = jnp.where((jnp.sum(past(other), -1, keepdims=True) < jnp.sum(past(rv), -1, keepdims=True)) & (n > 1e-6),
-                  past(other), past(rv))
-    limited = jnp.asarray([t in ("ball", "hinge") for t in character.skeleton.joint_types])[:, None]
-    return jnp.max(jnp.where(limited, e, 0.0), -1)
+    """Each joint's largest excursion ``(..., J)`` past the limits widened to include
+    ``reference``, in numpy and scipy."""
+    ref = limits_rotvec(character, reference)
+    rv = limits_rotvec(character, rotations, near=ref)  # the nearest branch first, as on a tie
+    lo = np.minimum(np.asarray(character.limits.lo), ref)
+    hi = np.maximum(np.asarray(character.limits.hi), ref)
+    return joint_limit_excess(character, rv, lo, hi)
 
 
 def _sole_heights(character, pose):

@@ -445,6 +445,41 @@ def test_units_are_guessed_from_the_rest_pose(tmp_path, rng):
         np.testing.assert_allclose(ours, fk_m, atol=1e-6)
 
 
+def test_limits_about_the_reference_bound_the_rotation_from_it_even_near_a_half_turn():
+    """The anatomical limits bound the rotation from the reference pose's local rotation to the
+    joint's: on the iClone rig, whose thighs turn 3.07 rad at rest (near the half-turn shell, where
+    a rotation vector bends out of shape), a thigh turned from its reference by ``a`` rad about
+    each axis of its reference frame (scipy) lies past its 120 degrees by ``|a| - 120 deg`` on
+    that component and nowhere else (to 1e-9), the clamp brings it back to the box's face, and the
+    reference itself is the box's centre. Read on the local rotation's own rotation vector, as
+    before, a hip flexed 96 degrees (within the 120) was 0.18 rad past it (CMU 002_04)."""
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    from anticipax._src.limits import ANATOMICAL_LIMITS_DEG, enforce_limits, limit_excess, read_rotvec
+
+    character, motion = ax.load_bvh(shared_path("cmu-iclone", "002_04.bvh"))
+    thigh = character.rig.thighs[0]
+    centre = np.asarray(character.limits.centre)
+    assert np.linalg.norm(centre[thigh]) > 2.9  # near a half turn at rest
+    rest = Rotation.from_rotvec(centre).as_quat()[:, [3, 0, 1, 2]]  # the reference pose's local rotations
+    np.testing.assert_allclose(np.asarray(read_rotvec(character, jnp.asarray(rest))), 0.0, atol=1e-12)
+    half = np.deg2rad(ANATOMICAL_LIMITS_DEG["thigh"])
+    for axis in range(3):
+        for a in (-2.4, -1.9, -0.8, 0.6, 1.7, 2.2):
+            turn = np.zeros(3)
+            turn[axis] = a
+            pose = rest.copy()
+            pose[thigh] = (Rotation.from_rotvec(centre[thigh]) * Rotation.from_rotvec(turn)).as_quat()[[3, 0, 1, 2]]
+            excess = np.asarray(limit_excess(character, jnp.asarray(rest), jnp.asarray(pose)))
+            want = np.zeros_like(excess)
+            want[thigh, axis] = max(abs(a) - half, 0.0)
+            np.testing.assert_allclose(excess, want, rtol=0, atol=1e-9, err_msg=f"axis {axis}, {a} rad")
+            held = np.asarray(enforce_limits(character, jnp.asarray(rest), jnp.asarray(pose)))[thigh]
+            got = (Rotation.from_rotvec(centre[thigh]).inv() * Rotation.from_quat(held[[1, 2, 3, 0]])).as_rotvec()
+            np.testing.assert_allclose(got, np.clip(turn, -half, half), rtol=0, atol=1e-9)
+
+
 def test_reference_frame_sets_what_the_body_is_measured_in():
     """``reference_frame=k``: the anatomical limits are measured about that frame's pose (their
     centre is its rotations' rotation vectors, from scipy, to 1e-12) and the body's stature is

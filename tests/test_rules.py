@@ -12,7 +12,7 @@ from anticipax import quaternion as quat
 from anticipax import RuleParams
 from anticipax._src.rules import lean, recoil, turn
 from anticipax import anticipate
-from helpers import make_sweep, mirror_pose, sweep_results as _sweep_results
+from helpers import limits_rotvec, make_sweep, mirror_pose, other_rotvec, sweep_results as _sweep_results
 from anticipax._src.ik import apply_offsets
 from anticipax import Threat, threat_features
 from anticipax._src.body import REGIONS
@@ -92,19 +92,17 @@ def test_outputs_finite_and_limits_hold(sweep):
         assert np.all(np.isfinite(np.asarray(pose.rotations))) and np.all(np.isfinite(np.asarray(pose.root_position)))
     lim_lo, lim_hi = np.asarray(character.limits.lo), np.asarray(character.limits.hi)
     for pose, clip in ((res.startle, res.clip_startle), (res.sustained, res.clip_sustained)):
-        # measured as the limits read them: the clip's on the branch nearest the limits' centre (the
-        # reference pose's), the pose's on either of its two rotation vectors (the one nearest the
-        # clip's, or the same rotation one turn back: an arm overhead through the half turn)
-        centre = np.zeros_like(lim_lo) if character.limits.centre is None else np.asarray(character.limits.centre)
-        rv_clip_all = quat.to_rotvec_near(clip.rotations, jnp.broadcast_to(jnp.asarray(centre), clip.rotations.shape[:-1] + (3,)))
-        rv = np.asarray(quat.to_rotvec_near(pose.rotations, rv_clip_all))[:, 1:]
-        n = np.linalg.norm(rv, axis=-1, keepdims=True)
-        other = rv - 2 * np.pi * rv / np.maximum(n, 1e-12)
-        rv_clip = np.asarray(rv_clip_all)[:, 1:]
+        # measured as the limits read them (scipy, here): the clip's of the rotation from the limits'
+        # centre (the reference pose's), the pose's on either of its two rotation vectors (the one
+        # nearest the clip's, or the same rotation one turn back: an arm overhead through the half turn)
+        rv_clip_all = limits_rotvec(character, clip.rotations)
+        rv = limits_rotvec(character, pose.rotations, near=rv_clip_all)[:, 1:]
+        other, has = other_rotvec(rv)
+        rv_clip = rv_clip_all[:, 1:]
         lo = np.minimum(lim_lo[None, 1:], rv_clip) - 1e-9
         hi = np.maximum(lim_hi[None, 1:], rv_clip) + 1e-9
         inside = lambda v: np.all((v >= lo) & (v <= hi), axis=-1)
-        assert np.all(inside(rv) | (inside(other) & (n[..., 0] > 1e-6)))
+        assert np.all(inside(rv) | (inside(other) & has[..., 0]))
     assert np.mean(np.asarray(res.features.will_hit)) > 0.8
 
 

@@ -2,8 +2,10 @@
 defaults about the reference pose), and the checks and clamps every stage applies.
 
 Limits are on the local rotation vector (radians, the joint's frame), per component, ``lo, hi
-(J, 3)``, read on the branch nearest the limits' ``centre`` (the reference pose's, for anatomical
-limits about it); hinges use the component along their axis. A clip's own pose never counts as
+(J, 3)``: of the local rotation itself, or, where the limits have a ``centre`` (the reference
+pose's, for anatomical limits about it), of the rotation from the centre to it (``c^-1 q``), so
+that a box about the reference pose is the same box whatever rotation the rig's bones carry at
+rest; hinges use the component along their axis. A clip's own pose never counts as
 past a limit: the limits are widened to include the clip's range of motion
 (:func:`with_clip_range`) and each frame's own pose (:func:`widened_limits`).
 """
@@ -22,7 +24,8 @@ from .rig import Rig
 from .skeleton import Skeleton
 
 __all__ = ["JointLimits", "ANATOMICAL_LIMITS_DEG", "anatomical_limits", "widened_limits", "limit_excess",
-           "limit_violation", "enforce_limits", "rotvec_offsets", "blend_within_limits", "max_limit_excess", "read_rotvec", "with_clip_range"]
+           "limit_violation", "enforce_limits", "rotvec_offsets", "blend_within_limits", "max_limit_excess",
+           "read_rotvec", "from_centre", "to_local", "with_clip_range"]
 
 
 class JointLimits(eqx.Module):
@@ -36,9 +39,13 @@ class JointLimits(eqx.Module):
     hi: Float[Array, "J 3"]
     torque_nm: Float[Array, " J"]
     source: str = eqx.field(static=True)
-    #: the rotation vectors ``(J, 3)`` the limits are measured about (the reference pose's local
-    #: rotations, for limits about it): every rotation is read on the branch nearest them, so a
-    #: joint whose reference turns near a half turn does not wrap; None is the identity
+    #: the rotation vectors ``(J, 3)`` of the rotations the limits are measured about (the
+    #: reference pose's local rotations, for limits about it): ``lo, hi`` bound the rotation
+    #: vector of ``c^-1 q``, the rotation from the centre's ``c`` to a local rotation ``q``; None
+    #: is the identity (the limits bound ``q``'s own). Measured from the reference, a joint whose
+    #: bone turns near a half turn at rest (an iClone thigh, 3.07 rad) keeps the box its role's
+    #: range gives; read on the local rotation's own vector, near the half-turn shell, the same
+    #: box bent a hip flexed 96 degrees, within the thigh's 120, 0.18 rad past it
     centre: Float[Array, "J 3"] | None = None
 
 
@@ -72,21 +79,41 @@ def anatomical_limits(skeleton: Skeleton, rig: Rig, reference_rotations=None) ->
     if reference_rotations is None:
         return JointLimits(-rad, rad, np.full(J, np.nan), "anatomical defaults (anticipax.character.ANATOMICAL_LIMITS_DEG)")
     centre = quat.to_rotvec_np(reference_rotations)
-    return JointLimits(centre - rad, centre + rad, np.full(J, np.nan),
+    return JointLimits(-rad, rad, np.full(J, np.nan),
                        "anatomical defaults (anticipax.character.ANATOMICAL_LIMITS_DEG) about the reference pose", centre)
 
 
-def _centre(character, dtype):
+def _centre_rotations(character, shape, dtype, joints=None):
+    """The limits' centre as local rotations broadcast to ``shape (..., J or n, 4)``, or None."""
     c = character.limits.centre
-    return jnp.zeros(jnp.shape(character.limits.lo), dtype) if c is None else jnp.asarray(c, dtype)
+    if c is None:
+        return None
+    c = jnp.asarray(c, dtype)
+    c = c if joints is None else take_rows(c, joints)
+    return jnp.broadcast_to(quat.from_rotvec(c), shape)
+
+
+def from_centre(character, q_local, joints=None):
+    """The rotations ``c^-1 q`` from the limits' centre to local rotations ``q_local (..., J or
+    n, 4)`` (of ``joints``, static, when given): what the limits bound. ``q_local`` itself where
+    the limits have no centre."""
+    c = _centre_rotations(character, q_local.shape, q_local.dtype, joints)
+    return q_local if c is None else quat.multiply(quat.conjugate(c), q_local)
+
+
+def to_local(character, q_rel, joints=None):
+    """The local rotations ``c q`` of rotations ``q_rel`` from the limits' centre: the inverse of
+    :func:`from_centre`."""
+    c = _centre_rotations(character, q_rel.shape, q_rel.dtype, joints)
+    return q_rel if c is None else quat.normalize(quat.multiply(c, q_rel))
 
 
 def read_rotvec(character, q_local, joints=None):
     """The rotation vectors of local rotations ``q_local (..., J or n, 4)`` as the limits read
-    them: on the branch nearest the limits' centre (of ``joints``, static, when given)."""
-    c = _centre(character, q_local.dtype)
-    c = c if joints is None else take_rows(c, joints)
-    return quat.to_rotvec_near(q_local, jnp.broadcast_to(c, q_local.shape[:-1] + (3,)))
+    them (of ``joints``, static, when given): of the rotation from the limits' centre
+    (:func:`from_centre`), the shortest."""
+    q = from_centre(character, q_local, joints)
+    return quat.to_rotvec_near(q, jnp.zeros(q.shape[:-1] + (3,), q.dtype))
 
 
 def with_clip_range(character, clip_rotations):
@@ -121,7 +148,7 @@ def widened_limits(character, reference_rotations, rotations):
     the nearest branch would read it as a turn past them (and a clamp would move it there)."""
     rv_ref = read_rotvec(character, reference_rotations)
     lo, hi = _widened(character, rv_ref)
-    rv = quat.to_rotvec_near(rotations, rv_ref)
+    rv = quat.to_rotvec_near(from_centre(character, rotations), rv_ref)
     other, has = quat.other_rotvec(rv)
     outside = lambda v: jnp.sum(jax.nn.relu(lo - v) + jax.nn.relu(v - hi), -1, keepdims=True)
     return jnp.where((outside(other) < outside(rv)) & has, other, rv), lo, hi
@@ -148,7 +175,7 @@ def _within(character, rv, lo, hi, clip_rotations, free_rotations):
     axes = jnp.asarray(skel.hinge_axes, rv.dtype)
     is_hinge = jnp.asarray([t == "hinge" for t in skel.joint_types])[:, None]
     rv = jnp.where(is_hinge, jnp.sum(rv * axes, -1, keepdims=True) * axes, rv)
-    out = quat.from_rotvec(jnp.clip(rv, lo, hi))
+    out = to_local(character, quat.from_rotvec(jnp.clip(rv, lo, hi)))
     free = jnp.asarray([t == "free" for t in skel.joint_types])[:, None]
     fixed = jnp.asarray([t == "fixed" for t in skel.joint_types])[:, None]
     return jnp.where(free, free_rotations, jnp.where(fixed, clip_rotations, out))

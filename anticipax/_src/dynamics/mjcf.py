@@ -7,7 +7,8 @@ COMs, full inertias, armature, damping, collision shapes and time step, with Y u
 :func:`anticipax.dynamics.step`). Body shapes collide with the ground and the ball, not with each
 other; a massless moving body gets a nanogram (:data:`TINY_MASS_KG`), which MuJoCo requires. Joint
 limits are written when ``limits`` is set (a ball joint's as a cone of its largest
-rotation-vector limit). There are no actuators: drive it with ``qfrc_applied``.
+rotation-vector limit, widened by the angle of the limits' centre where they are measured from one:
+MuJoCo measures a ball joint's cone from its zero, at most a half turn). There are no actuators: drive it with ``qfrc_applied``.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ def to_mjcf(character, *, dt_s: float = DEFAULT_DT_S, gravity_mps2: float = 9.81
     arm = np.asarray(m.armature, float)
     damp = np.asarray(m.damping, float)
     lo, hi = np.asarray(m.limit_lo, float), np.asarray(m.limit_hi, float)
+    centre = np.zeros_like(lo) if m.limit_centre is None else np.asarray(m.limit_centre, float)
     sh = m.shapes
     sc, sa, ss = (np.asarray(x, float) for x in (sh.center_local_m, sh.axis_local, sh.size_m))
     children: dict[int, list[int]] = {}
@@ -93,7 +95,8 @@ def to_mjcf(character, *, dt_s: float = DEFAULT_DT_S, gravity_mps2: float = 9.81
                     w = a * a
                     attrs += f' range="{float(lo[j] @ w):.10g} {float(hi[j] @ w):.10g}"'
             elif limits:
-                attrs += f' range="0 {float(max(np.abs(lo[j]).max(), np.abs(hi[j]).max())):.10g}"'
+                cone = max(np.abs(lo[j]).max(), np.abs(hi[j]).max()) + float(np.linalg.norm(centre[j]))
+                attrs += f' range="0 {min(cone, np.pi):.10g}"'
             out.append(f"{pad}  <joint {attrs}/>")
         if mass[j] > 0:
             I = inertia[j]

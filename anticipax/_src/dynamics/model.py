@@ -44,8 +44,8 @@ class Model(eqx.Module):
     (N m s/rad), ``dof_inertia (nv,)`` (the rest-pose inertia of the subtree below a joint about the
     joint, kg m^2), ``gain_inertia (nv,)`` (the inertia that scales a joint's PD gains: the subtree's,
     and for the legs, which carry the body, the rest of the body's), ``torque_limit (nv,)`` (N m, ``inf`` unlimited),
-    ``limit_lo``/``limit_hi (J, 3)`` (rotation-vector limits, as :class:`~anticipax.JointLimits`,
-    read near ``limit_centre``),
+    ``limit_lo``/``limit_hi (J, 3)`` (rotation-vector limits, as :class:`~anticipax.JointLimits`:
+    of the rotation from ``limit_centre``'s where there is one),
     ``shapes``, and the contact points ``point_local_m (P, 3)`` with radii ``point_radius_m (P,)``.
     """
 
@@ -71,7 +71,8 @@ class Model(eqx.Module):
     dof_joint: tuple[int, ...] = eqx.field(static=True)
     point_joint: tuple[int, ...] = eqx.field(static=True)
     name: str = eqx.field(static=True, default="model")
-    #: the rotation vectors the limits are read near (:attr:`~anticipax.JointLimits.centre`), or None
+    #: the rotation vectors of the rotations the limits are measured from
+    #: (:attr:`~anticipax.JointLimits.centre`), or None
     limit_centre: Float[Array, "J 3"] | None = None
 
     @property

@@ -653,8 +653,9 @@ def _pd(model: Model, p: SimParams, q, qd, target_q, target_w, gain_scale):
         e = quat.to_rotvec(quat.multiply(quat.conjugate(qb), target_q[ball]))
         err = err.at[vi].set(e)
         rate = rate.at[vi].set(target_w[ball])
-        rv = quat.to_rotvec(qb) if model.limit_centre is None else \
-            quat.to_rotvec_near(qb, jnp.asarray(model.limit_centre, dtype)[ball])
+        if model.limit_centre is not None:  # the limits bound the rotation from their centre
+            qb = quat.multiply(quat.conjugate(quat.from_rotvec(jnp.asarray(model.limit_centre, dtype)[ball])), qb)
+        rv = quat.to_rotvec(qb)
         excess = excess.at[vi].set(jnp.maximum(rv - hi[ball], 0.0) + jnp.minimum(rv - lo[ball], 0.0))
     if len(hinge):
         ax = _unit_axes(model, dtype)[hinge]
