@@ -17,7 +17,7 @@ from anticipax import RuleParams
 from anticipax._src.maths import minimum_jerk
 from anticipax._src.timeline import make_timeline, weights
 import reference
-from helpers import bvhio_world_positions, make_sweep
+from helpers import bvhio_world_positions, joint_limit_excess, limits_rotvec, make_sweep
 
 N = {"humanoid3d": 96, "cmu": 48}
 WINDOW_S = 2.4  # covers the longest response of the default parameters (2.33 s)
@@ -147,6 +147,33 @@ def test_returning_feet_turn_with_the_feet_they_follow(sweep):
         assert off_arc.max() <= 1e-4, (i, off_arc.max())
         checked += ret.size
     assert checked > 100
+
+
+#: responses of the humanoid3d sweep whose arms end past their limits: one, an arm out through
+#: the half-turn shell, where the clamp would jump between the box's faces (12 before the clamp)
+ARMS_PAST_LIMITS = {"humanoid3d": 1, "cmu": 0}
+
+
+def test_the_arms_end_within_their_limits_and_the_metric_reads_the_final_motion(sweep):
+    """After the arms ease back from their limits, what the easing leaves is clamped away: arms
+    past their limits (read in numpy and scipy on the output motion, against the limits widened
+    by the clip's range of motion, 1e-3 rad) in at most :data:`ARMS_PAST_LIMITS` responses. And
+    ``Metrics.limit_excess_rad`` is the final motion's, not the balance solve's before the easing
+    (which read up to 1.15 rad on this sweep where the final motion is within its limits): it is
+    at most the excess read here (which widens the limits by less), to 1e-9."""
+    character, motion, threats, fn, params, r = sweep
+    rig = character.rig
+    lo, hi = np.asarray(character.limits.lo, np.float64), np.asarray(character.limits.hi, np.float64)
+    clip_rv = limits_rotvec(character, motion.rotations)
+    lo, hi = np.minimum(lo, clip_rv.min(0)), np.maximum(hi, clip_rv.max(0))
+    excess = joint_limit_excess(character, limits_rotvec(character, r.motion.rotations), lo, hi)  # (N, T, J)
+    arms = [*rig.upper_arms, *rig.forearms]
+    active = np.asarray(r.timeline.active)
+    over = excess[:, :, arms].max(axis=(1, 2))[active]
+    name = "humanoid3d" if character.name == "humanoid3d" else "cmu"
+    assert (over > 1e-3).sum() <= ARMS_PAST_LIMITS[name], np.sort(over)[-3:]
+    metric = np.asarray(r.metrics.limit_excess_rad)[active]
+    assert np.all(metric <= excess.max(axis=(1, 2))[active] + 1e-9), (metric.max(), excess.max())
 
 
 def test_per_frame_quantities_match_the_output_motion(sweep):

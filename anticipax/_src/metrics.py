@@ -6,6 +6,7 @@ jittable, vmappable and differentiable with it) and used by tests, datasets and 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -14,6 +15,7 @@ from . import quaternion as quat
 from .maths import safe_normalize
 from .ik import ARM_SOFT_REACH
 from .kinematics import ground
+from .limits import max_limit_excess
 from .threat import body_frame
 
 __all__ = ["Metrics", "measure", "touched_joints", "CONTACT_HEIGHT_M", "sole_contacts", "summary"]
@@ -56,7 +58,10 @@ class Metrics(eqx.Module):
       ``peak_jerk_rps3``, ``clip_peak_jerk_rps3``: the same for angular jerk.
     - ``untouched_deviation_rad``: the largest change the response makes to a joint that no rule and
       no solve touches (fingers, toes, wrists, head ...): zero up to rounding.
-    - ``limit_excess_rad``: the largest excursion past a joint limit in the response's frames.
+    - ``limit_excess_rad``: the largest excursion past a joint limit in the response's frames (the
+      final frames', against the character's limits widened by the clip's range of motion and its
+      pose at each frame; the balance solve's own, before the arms ease back and the clamps, is
+      each frame's ``outcomes.limit_excess_rad``).
     - ``converged_fraction``: share of the response's frames whose balance solve converged;
       ``max_steps``: the most solver steps a frame took.
     """
@@ -178,7 +183,10 @@ def measure(character, clip, final, times, tl, anticipation, w, planted, margin,
         else jnp.zeros((), dtype)
     n_eng = jnp.sum(engaged.astype(jnp.int32))
     conv = jnp.where(n_eng > 0, jnp.sum((outcomes.converged & engaged).astype(dtype)) / jnp.maximum(n_eng, 1).astype(dtype), 1.0)
-    excess = jnp.max(jnp.where(engaged, outcomes.limit_excess_rad, 0.0))
+    # the final frames' (after the arms' easing and the clamps), against the limits the response
+    # keeps: the character's widened by the clip's range and its pose at each frame
+    per_frame = jax.vmap(lambda q, c: max_limit_excess(character, q, c))(final.rotations, clip.rotations)
+    excess = jnp.max(jnp.where(engaged, per_frame, 0.0))
     steps = jnp.max(jnp.where(engaged, outcomes.steps, 0))
     return Metrics(min_margin, n_planted, skate, block_err, block.weights, reachable, face, clip_face, latency,
                    av, av_clip, jerk, jerk_clip, untouched_dev, excess, conv, steps)

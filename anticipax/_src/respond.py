@@ -521,13 +521,21 @@ def balance_frames(character, frames: Frames, feet: FeetPlan, params: RuleParams
 
 def _trunk_mask(character) -> np.ndarray:
     """Static mask ``(J,)`` of the joints above the hips but for the arms from the shoulder down
-    (the spine, neck, head, clavicles): those the final clamp holds to their limits. The legs are
-    the balance solve's (their feet are planted), the arms the limit easing's (a box clamp on a
-    blocking arm far past its limits snaps between faces)."""
+    (the spine, neck, head, clavicles): those the final clamp holds to their limits in full. The
+    legs are the balance solve's (their feet are planted), the arms the limit easing's and then
+    the gated clamp's (:func:`finish`)."""
     m = upper_body_mask(character)
     for j in character.rig.upper_arms:
         m[[j, *character.skeleton.descendants(j)]] = False
     return m
+
+
+#: rad: an arm's clamp into its limits after the easing applies in full up to this correction and
+#: fades out (smoothstep) by twice it. The easing leaves small excesses (at most 0.051 rad in the
+#: humanoid3d response sweep), which the clamp takes; a correction of many times that is an arm
+#: out through the half-turn shell, where the box's faces on the two rotation vectors lie apart
+#: (0.68 rad in one frame of that sweep, a shoulder at 58 rad/s) and the easing alone decides
+_ARM_CLAMP_RAD = 0.1
 
 
 def finish(character, frames: Frames, solved: BalanceResult, feet: FeetPlan, w: Weights,
@@ -535,12 +543,17 @@ def finish(character, frames: Frames, solved: BalanceResult, feet: FeetPlan, w: 
     """The response's frames: an arm the straight hand path would take past its joint limits goes
     back toward its blended (limit-respecting) pose, smoothly with the excess, the trunk (spine,
     neck, head, clavicles) is then clamped into its limits, and frames outside the response are
-    the clip. Returns the frames and the balance outcomes with those rotations."""
+    the clip. The arms are then clamped too where the clamp is small (:data:`_ARM_CLAMP_RAD`).
+    Returns the frames and the balance outcomes with those rotations."""
     arms = _despike(character, _arms_within_limits(character, frames.pose.rotations, solved.pose.rotations, times_s))
     clip = feet.clip
-    # no trunk joint past its limits (the character's, widened by the clip's range and pose)
+    # no trunk joint past its limits (the character's, widened by the clip's range and pose), and
+    # no arm joint where the easing left it a little past them
     held = jax.vmap(lambda c, q: enforce_limits(character, c, q))(clip.rotations, arms)
-    held = jnp.where(jnp.asarray(_trunk_mask(character))[:, None], held, arms)
+    gate = 1.0 - smoothstep(quat.angle_between(arms, held) / _ARM_CLAMP_RAD - 1.0)  # (W, J)
+    arm_held = quat.slerp(arms, held, gate)
+    upper = jnp.asarray(upper_body_mask(character))[:, None]
+    held = jnp.where(jnp.asarray(_trunk_mask(character))[:, None], held, jnp.where(upper, arm_held, arms))
     solved = eqx.tree_at(lambda o: o.pose.rotations, solved, held)
     pick = lambda x, y: jnp.where(jnp.reshape(w.engaged, w.engaged.shape + (1,) * (x.ndim - 1)), x, y)
     final = Pose(pick(solved.pose.root_position, clip.root_position), pick(solved.pose.rotations, clip.rotations),
