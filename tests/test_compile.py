@@ -18,6 +18,7 @@ import pytest
 import anticipax as ax
 from anticipax._src import programs
 from anticipax._src.respond import bucket_frames
+from anticipax.viz import make_scene
 
 
 class _Compiles:
@@ -44,6 +45,10 @@ class _Compiles:
     def __exit__(self, *exc):
         self.on = False
 
+    def compiled(self) -> int:
+        """How many programs compiled."""
+        return sum(step == "compile" for step, _, _ in self.seen)
+
     def assert_no_response_program(self, what):
         """The response program (``respond_window``) was neither traced nor lowered again (a
         persistent-cache hit would still trace it), and nothing compiled for anywhere near its
@@ -57,6 +62,7 @@ _COUNTER = _Compiles()
 
 
 def test_another_clip_of_the_rig_does_not_recompile(default_character):
+    """Nor does its scene compile more than one program per piece."""
     character, walk = default_character
     _, run = ax.load_default("run")
     a, b = ax.cycle(walk, 3.0), ax.cycle(run, 3.0)
@@ -65,10 +71,17 @@ def test_another_clip_of_the_rig_does_not_recompile(default_character):
     ta = ax.aimed_threat(character, a, "front-left", "head")
     tb = ax.aimed_threat(character, b, "right", "chest", speed_mps=10.0)
     ax.respond(character, a, ta)  # compiles (or loads) the program
+    make_scene(character, ax.respond(character, a, ta), a)
     with _COUNTER:
         r = ax.respond(character, b, tb)
     assert bool(r.timeline.active)
     _COUNTER.assert_no_response_program("another clip")
+    # outside the program, the clip assembled around its window is one program of the new length
+    # (its operations one at a time compiled 63)
+    assert _COUNTER.compiled() <= 2, _COUNTER.seen
+    with _COUNTER:
+        make_scene(character, r, b)  # what the pictures and the viewer draw
+    assert _COUNTER.compiled() <= 10, _COUNTER.seen  # 9 programs (51 operations one at a time)
 
 
 def test_a_parameter_set_to_a_number_does_not_recompile(default_character):

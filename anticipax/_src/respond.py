@@ -20,6 +20,7 @@ the whole clip. ``jit`` it, ``vmap`` it over threats or parameters, differentiat
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -625,6 +626,7 @@ def respond_window(character, motion: Motion, n_frames, threat: Threat, params: 
 
 
 _respond_program = eqx.filter_jit(respond_window)
+_assemble_program = eqx.filter_jit(assemble)
 
 
 @needs_roles
@@ -677,4 +679,10 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     static = dict(startle=bool(startle), W=W, solver=solver, max_steps=int(max_steps), com_tol_m=float(com_tol_m),
                   derivative=derivative)
     response = programs.run("respond", respond_window, args, static, _respond_program)
-    return assemble(motion, response)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(response)):
+        return assemble(motion, response)  # inside another program: traced inline with the rest
+    # outside one, compiled as one program (its operations one at a time would each compile their
+    # own, about 30 ms apiece on 2 cores); the Euler reference is the writer's, not the program's
+    bare = Motion(motion.root_positions, motion.rotations, motion.frame_time_s, motion.translations)
+    out = _assemble_program(bare, response)
+    return eqx.tree_at(lambda r: r.motion, out, dataclasses.replace(out.motion, euler_reference_deg=motion.euler_reference_deg))

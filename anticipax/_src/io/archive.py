@@ -29,7 +29,6 @@ import zipfile
 import zlib
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["CLASSES", "save_tree", "load_tree", "encode_tree", "npz_bytes", "write_bytes", "write_text", "write_npz", "sha256_file", "ArchiveError", "FORMAT"]
@@ -331,4 +330,6 @@ def load_tree(path, kind: str, extra: str | None = None):
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError, TypeError, AttributeError,
             IndexError, RecursionError, MemoryError) as e:
         raise ArchiveError(path, f"damaged or not written by anticipax ({type(e).__name__}: {e})") from None
-    return jax.tree_util.tree_map(jnp.asarray, tree)
+    # device_put, not jnp.asarray: the same arrays (the default precision's dtypes) without compiling
+    # a program per leaf's shape outside jit
+    return jax.tree_util.tree_map(jax.device_put, tree)

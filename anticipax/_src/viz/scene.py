@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,6 +25,20 @@ from ..body import body_capsules, capsule_segments
 from ..threat import threat_position
 
 __all__ = ["Phase", "Scene", "make_scene", "motion_scene", "phases", "convex_hull"]
+
+# A scene's arrays, each piece one compiled program: run one operation at a time outside jit,
+# every operation would compile a program of its own (about 150 for the demo's three scenes, 30 ms
+# apiece on 2 cores, each new process again)
+_capsules = eqx.filter_jit(capsule_segments)
+_radii = eqx.filter_jit(lambda character: body_capsules(character)[1])
+_played = eqx.filter_jit(played_clip)
+_offsets_deg = jax.jit(lambda a, b: jnp.degrees(angle_between(a, b)))
+_ball_path = eqx.filter_jit(threat_position)
+
+
+@eqx.filter_jit
+def _support_sdf(com_xz, soles, planted):
+    return signed_distance_to_support(com_xz, support_from_soles(soles, planted))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,14 +178,14 @@ def _sides(character) -> np.ndarray:
     rig = character.rig
     chains = [(rig.upper_arms[s], rig.forearms[s], rig.hands[s], rig.thighs[s], rig.shins[s], rig.feet[s])
               for s in range(2)]
-    ends, _, _ = body_capsules(character)
+    ends, _, _ = eqx.filter_eval_shape(body_capsules, character)  # the structure only
     return np.asarray([next((s for s in range(2) if e[0][0] in chains[s]), -1) for e in ends])
 
 
 def _ball(threat, times, tl, joints, floor, path=None) -> tuple[np.ndarray, np.ndarray]:
     """The object while it flies (on the threat's path, or on ``path``): from its appearance until
     it is as far from the body as it started, or goes below the ground, or the clip ends."""
-    ball = np.array(threat_position(threat, times) if path is None else path, float)
+    ball = np.array(_ball_path(threat, times) if path is None else path, float)
     appear = float(tl.appear_s)
     centre = joints.mean(axis=1)
     dist = np.linalg.norm(ball - centre, axis=-1)
@@ -188,14 +203,14 @@ def _one_dtype(tree):
     """Floating arrays in this session's default precision (an archive written in float32 drawn in
     a float64 session, or the other way round)."""
     dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
-    cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != dtype else x
     return jax.tree_util.tree_map(cast, tree)
 
 
 def played(clip, end_s, delay_s, shift_m):
     """The clip as a response plays it (:func:`~anticipax._src.respond.played_clip`), in this
     session's default precision: what a scene's offsets and ghost are measured against."""
-    return played_clip(*_one_dtype((clip, jnp.asarray(end_s), jnp.asarray(delay_s), jnp.asarray(shift_m))))
+    return _played(*_one_dtype((clip, jnp.asarray(end_s), jnp.asarray(delay_s), jnp.asarray(shift_m))))
 
 
 def make_scene(character, response, clip=None, label: str = "") -> Scene:
@@ -252,15 +267,15 @@ def motion_scene(character, motion, threat, timeline, window_start, planted, met
     q, p = fk_transforms(character, m)
     joints = np.asarray(p, float)
     ends = np.asarray(end_site_positions(character, m), float)
-    caps = np.asarray(capsule_segments(character, q, p), float)
-    _, radii, _ = body_capsules(character)
+    caps = np.asarray(_capsules(character, q, p), float)
+    radii = _radii(character)
 
     soles = np.asarray(foot_contact_points(character, m), float)  # (T, 2, P, 3)
     floor, on_ground = sole_contacts(soles)  # a foot outside the response bears weight where it touches
     planted_feet = on_ground.any(axis=-1)
     w0, held = int(window_start), np.asarray(planted, bool)
     planted_feet[w0:w0 + len(held)][held] = True  # the response holds both feet there
-    sdf = np.asarray(signed_distance_to_support(com_ground(character, m), support_from_soles(soles, planted_feet)))
+    sdf = np.asarray(_support_sdf(com_ground(character, m), soles, planted_feet))
     margin = np.where(np.isfinite(sdf), -sdf, np.nan)
     ground = soles[..., [0, 2]]
     hulls = [convex_hull(ground[t][planted_feet[t]].reshape(-1, 2)) for t in range(T)]
@@ -274,8 +289,8 @@ def motion_scene(character, motion, threat, timeline, window_start, planted, met
         if clip.rotations.shape != m.rotations.shape:
             raise ValueError(f"make_scene: the clip has shape {tuple(clip.rotations.shape)}, the response "
                              f"{tuple(m.rotations.shape)}: not the clip it was made from")
-        offsets = np.degrees(np.asarray(angle_between(m.rotations, clip.rotations), float))
-        ghost = np.asarray(capsule_segments(character, *fk_transforms(character, clip)), float)
+        offsets = np.asarray(_offsets_deg(m.rotations, clip.rotations), float)
+        ghost = np.asarray(_capsules(character, *fk_transforms(character, clip)), float)
     ball, after = _ball(threat, times, tl, joints, floor, ball_m)
     parents = np.asarray(character.skeleton.parents)
     end_parents = np.asarray(character.skeleton.end_site_parents, int)
