@@ -100,24 +100,29 @@ def filmstrip(scene: Scene, path, frames: list[int] | None = None) -> str:
     h_axis, v_axis = _view_axes(scene)
     stature = scene.stature_m
     gap = 0.75 * stature
+    from matplotlib.collections import LineCollection
+
     fig = _figure(1.25 * len(frames) + 1.0, 3.4)
     ax = fig.add_subplot()
+    on_screen = lambda x0, pts: np.stack([x0 + pts @ h_axis, pts @ v_axis - scene.floor_m], -1)
+    widths = np.maximum(1.5, 130 * np.asarray(scene.radii) / stature)
+    bones = np.flatnonzero(scene.bone_drawn)
     for i, f in enumerate(frames):
         colour = KEY_COLOURS[int(scene.key[f])]
         x0 = i * gap - scene.joints[f, scene.pelvis] @ h_axis
-        for c in range(scene.capsules.shape[1]):
-            seg = scene.capsules[f, c]
-            ax.plot(x0 + seg @ h_axis, seg @ v_axis - scene.floor_m, color=colour, lw=max(1.5, 130 * scene.radii[c] / stature),
-                    solid_capstyle="round", alpha=0.9)
-        for j in np.flatnonzero(scene.bone_drawn):
-            seg = scene.joints[f, [scene.parents[j], j]]
-            ax.plot(x0 + seg @ h_axis, seg @ v_axis - scene.floor_m, color="#333", lw=0.6, alpha=0.6)
+        # one collection per frame's capsules and one for its bones (drawn as the lines were, in
+        # order and above the object; an artist per line took most of the figure's time)
+        ax.add_collection(LineCollection(on_screen(x0, scene.capsules[f]), colors=colour, linewidths=widths,
+                                         capstyle="round", alpha=0.9, zorder=2))
+        ax.add_collection(LineCollection(on_screen(x0, scene.joints[f][np.stack([scene.parents[bones], bones], -1)]),
+                                         colors="#333", linewidths=0.6, alpha=0.6, zorder=2))
         b = scene.ball[f]
         if np.all(np.isfinite(b)):
             ax.add_patch(_circle((x0 + b @ h_axis, b @ v_axis - scene.floor_m), scene.ball_radius,
                                  alpha=0.35 if scene.after_contact[f] else 0.9))
         ax.text(i * gap, -0.12 * stature, f"{scene.times_s[f]:.2f} s", ha="center", va="top", fontsize=8, color=colour)
     ax.axhline(0.0, color="#999", lw=0.8)
+    ax.autoscale_view()
     ax.set_aspect("equal")
     ax.set_axis_off()
     ax.set_title(f"{scene.label}: clip frames (blue), interpolated frames (grey), pose at impact (orange)",
