@@ -3,6 +3,7 @@ the program (StableHLO lines), and whether a second process finds it in the pers
 compilation cache.
 
     python benchmarks/compile.py [--x64] [--quick] [--programs respond,batch,...] [--no-second]
+    python benchmarks/compile.py --census [--programs gradient] [--top 20]
 
 ``--quick`` compiles as the command line's ``demo`` and ``respond`` do, with LLVM's
 optimisation off (``anticipax._src.xla.quick_compile``); the ``run ms`` column (median of three
@@ -27,6 +28,14 @@ its compile seconds. A ``second clip`` row times ``respond`` again on another cl
 rig (the run clip instead of the walk), to show whether switching clip recompiles, and a last
 line times a new process's first response with a warm cache, with and without kept programs
 (:func:`anticipax.keep_traced_programs`, which skips tracing).
+
+``--census`` traces the programs only (no compile) and prints where their operations come from:
+the jaxpr equations, those of every nested program (loop bodies, branches, derivative rules)
+included, grouped by the innermost function of anticipax on their traceback. Equations a
+derivative rule makes when JAX transposes it carry the call site of the rule: the balance
+solver's reverse-mode rule counts under ``solver.py:solve``. JAX keeps only the innermost frames
+of each traceback (6-14 here): equations made deep inside JAX (batching rules, ``jnp``
+indexing) whose kept frames hold no anticipax function count under ``(jax)``.
 """
 
 from __future__ import annotations
@@ -151,6 +160,37 @@ def _measure(fn, args, options=None):
             "run ms": 1e3 * sorted(runs)[1]}
 
 
+def census(fn, args, top):
+    """``(total, [(count, where)])``: the program's jaxpr equations, nested ones included, by the
+    innermost anticipax function on each one's traceback (the ``top`` most)."""
+    import collections
+
+    import equinox as eqx
+    import jax
+    from jax._src import core
+
+    dyn_args, static = eqx.partition(args, eqx.is_array)
+    closed = jax.make_jaxpr(lambda d: fn(*eqx.combine(d, static)))(dyn_args)
+    counts = collections.Counter()
+    total = 0
+    todo = [closed.jaxpr]
+    while todo:
+        jaxpr = todo.pop()
+        for eqn in jaxpr.eqns:
+            total += 1
+            tb = eqn.source_info.traceback
+            ours = [f for f in (tb.frames if tb is not None else ()) if "/anticipax/" in f.file_name]
+            where = f"{ours[0].file_name.split('/anticipax/')[-1]}:{ours[0].function_name}" if ours else "(jax)"
+            counts[where] += 1
+            for p in eqn.params.values():
+                for sub in p if isinstance(p, (tuple, list)) else (p,):
+                    if isinstance(sub, core.ClosedJaxpr):
+                        todo.append(sub.jaxpr)
+                    elif isinstance(sub, core.Jaxpr):
+                        todo.append(sub)
+    return total, [(n, w) for w, n in counts.most_common(top)]
+
+
 def _hits():
     import jax
 
@@ -256,6 +296,9 @@ def main():
     ap.add_argument("--programs", default=",".join(PROGRAMS), help="comma-separated, of: " + ", ".join(PROGRAMS))
     ap.add_argument("--quick", action="store_true", help="LLVM's optimisation off, as the CLI's demo and respond")
     ap.add_argument("--no-second", action="store_true", help="skip the second process (cache check)")
+    ap.add_argument("--census", action="store_true",
+                    help="trace only, and print where each program's operations come from (by function)")
+    ap.add_argument("--top", type=int, default=20, help="with --census: how many functions to list")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     names = [n for n in args.programs.split(",") if n]
@@ -271,6 +314,18 @@ def main():
         return
     from common import header, table
 
+    if args.census:
+        import jax
+
+        jax.config.update("jax_enable_x64", args.x64)
+        print(header("where the programs' operations come from (jaxpr equations, nested ones included)"))
+        progs = _programs(names)
+        for name in names:
+            total, rows = census(*progs[name], args.top)
+            print(f"\n{name}: {total:,} equations")
+            print(table([{"equations": f"{n:,}", "share": f"{n / total:.1%}", "innermost anticipax function": w}
+                         for n, w in rows], ["equations", "share", "innermost anticipax function"]))
+        return
     print(header("compile time of the public programs"))
     cache = tempfile.mkdtemp(prefix="anticipax-compile-bench-")
     first = run(names, cache, args.x64)
