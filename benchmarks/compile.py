@@ -93,8 +93,7 @@ def _programs(names):
                            (character, clip, th, model))
     if "dataset" in names:
         from anticipax._src.dataset.program import record
-        from anticipax._src.motion import pad_clip
-        from anticipax._src.respond import window_frames
+        from anticipax._src.respond import pad_clip, window_frames
         from anticipax._src.sampler import Sampler
 
         sampler = Sampler(seed=0)

@@ -90,7 +90,7 @@ def main():
 
     import anticipax as ax
     from anticipax._src.fidelity import fidelity
-    from anticipax._src.motion import pad_clip
+    from anticipax._src.respond import pad_clip
 
     print(header(f"fidelity: {args.n} threats per clip, seed {args.seed}"))
     cols = ("clip", "joints", "engaged", "spikes %", "return leg spikes %", "spike joints", "peak x clip (med/max)",

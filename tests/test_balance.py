@@ -124,10 +124,9 @@ def test_plant_feet_holds_lands_and_levels(default_character):
     feet = list(character.rig.feet)
     assert np.asarray(sup.placed).tolist() == [True, False]
     pts = np.asarray(sup.contact_points(character))  # (2, P, 3)
-    # flat, on the floor: the clip's lowest sole point over its frames (the program's, from the
-    # clip padded to its length bucket, is the same)
+    # flat, on the floor (the program samples the clip for it: within 5 mm of the true lowest)
     assert np.ptp(pts[..., 1], axis=-1).max() < 1e-9
-    assert np.abs(pts[..., 1] - floor).max() < 1e-9, pts[..., 1] - floor
+    assert np.abs(pts[..., 1] - floor).max() < 0.005, pts[..., 1] - floor
     # the held foot: its lowest sole point in the clip stays put on the ground plane (1 mm)
     clip_pts = np.asarray(ax.foot_contact_points(character, sample(motion, t)))
     low = clip_pts[1, np.argmin(clip_pts[1, :, 1])]
@@ -141,7 +140,7 @@ def test_plant_feet_holds_lands_and_levels(default_character):
     # no look-ahead: levelled where it is and dropped
     sup0 = S.plant_feet(character, motion, t, eqx.tree_at(lambda r: r.plant_lookahead_s, params, jnp.asarray(0.0)))
     pts0 = np.asarray(sup0.contact_points(character))
-    assert np.abs(pts0[0, :, 1] - floor).max() < 1e-9
+    assert np.abs(pts0[0, :, 1] - floor).max() < 0.005
     p = np.asarray(ax.fk(character, sample(motion, t)))
     assert np.linalg.norm(np.asarray(sup0.positions_m[0])[[0, 2]] - p[feet[0]][[0, 2]]) < 0.03
 

@@ -17,7 +17,7 @@ import pytest
 
 import anticipax as ax
 from anticipax._src import programs
-from anticipax._src.motion import bucket_frames
+from anticipax._src.respond import bucket_frames
 from anticipax.viz import make_scene
 
 
@@ -82,37 +82,6 @@ def test_another_clip_of_the_rig_does_not_recompile(default_character):
     with _COUNTER:
         make_scene(character, r, b)  # what the pictures and the viewer draw
     assert _COUNTER.compiled() <= 10, _COUNTER.seen  # 9 programs (51 operations one at a time)
-
-
-def test_the_clip_taking_functions_serve_another_clip_of_the_bucket_with_the_same_answers(default_character):
-    """``anticipate``, ``threat_features``, ``plant_feet`` and ``aimed_threat`` (as every function
-    compiled with ``character.compiled``: ``balanced_poses`` too, left out here for its compile
-    time) pad the clip to its length bucket, so another clip of the bucket compiles nothing (each
-    compiled once per clip length before: 6 s for ``anticipate``); and the padded clip gives what
-    the clip itself does (their programs run on it unpadded, to 1e-9)."""
-    from anticipax._src.character import strip_metadata
-    from anticipax._src.threat import aim
-
-    character, walk = default_character
-    _, run = ax.load_default("run")
-    a, b = ax.cycle(walk, 3.0), ax.cycle(run, 3.0)
-    ta = ax.aimed_threat(character, a, "front-left", "head")
-    calls = {"anticipate": (ax.anticipate, lambda m, t: (m, t)),
-             "threat_features": (ax.threat_features, lambda m, t: (m, t)),
-             "plant_feet": (ax.plant_feet, lambda m, t: (m, jnp.asarray(0.9))),
-             "aim": (aim, lambda m, t: (m, *map(jnp.asarray, (30.0, 10.0, 1.5, 9.0, 0.5, 0.4, 0.0, 0.1, 0.4)),
-                                         jnp.asarray(0.3)))}
-    for fn, args in calls.values():
-        jax.block_until_ready(fn(character, *args(a, ta)))
-    with _COUNTER:
-        tb = ax.aimed_threat(character, b, "right", "chest", speed_mps=10.0)
-        out = {name: fn(character, *args(b, tb)) for name, (fn, args) in calls.items()}
-    assert _COUNTER.compiled() == 0, _COUNTER.seen
-    bare = strip_metadata(character)
-    for name, (fn, args) in calls.items():
-        unpadded = fn.jitted(bare, *args(b, tb))
-        for x, y in zip(jax.tree_util.tree_leaves(out[name]), jax.tree_util.tree_leaves(unpadded)):
-            np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), atol=1e-9, err_msg=name)
 
 
 def test_a_parameter_set_to_a_number_does_not_recompile(default_character):

@@ -7,7 +7,6 @@ import numpy as np
 
 from .body import Body, Reference, body_from_bones, body_from_de_leva
 from .limits import JointLimits, anatomical_limits
-from .motion import Motion, pad_clip
 from .params import RuleParams
 from .rig import Rig, RigError, detect_rig
 from .skeleton import Skeleton
@@ -61,19 +60,15 @@ def upper_body_mask(character) -> np.ndarray:
 
 def compiled(fn):
     """``fn(character, ...)`` compiled on its own (``eqx.filter_jit``: arrays are arguments,
-    everything else static), with the character's metadata stripped (:func:`strip_metadata`),
-    :class:`~anticipax.RuleParams` made arrays (:meth:`~anticipax.RuleParams.arrays`) and clips
-    padded to their length bucket (:func:`~anticipax._src.motion.pad_clip`, without their Euler
-    reference), so one program serves every character of a topology and every clip of a bucket,
-    and every call after the first costs a dispatch. For functions that only sample the clip
-    (through its last frame, held) and take its floor from its frames: the padding repeats the
-    last frame, so they read the same clip. Nested in another program it is traced inline once
-    per signature."""
+    everything else static), with the character's metadata stripped (:func:`strip_metadata`) and
+    :class:`~anticipax.RuleParams` made arrays (:meth:`~anticipax.RuleParams.arrays`), so
+    one program serves every character of a topology and every call after the first costs a
+    dispatch. Nested in another program it is traced inline once per signature."""
     import functools
 
     jitted = eqx.filter_jit(fn)
 
-    as_args = lambda a: a.arrays() if isinstance(a, RuleParams) else pad_clip(a) if isinstance(a, Motion) else a
+    as_args = lambda a: a.arrays() if isinstance(a, RuleParams) else a
 
     @functools.wraps(fn)
     def call(character, *args, **kwargs):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -12,7 +11,7 @@ from . import quaternion as quat
 from .kinematics import fk_transforms
 from .maths import minimum_jerk
 
-__all__ = ["Pose", "Motion", "bucket_frames", "pad_clip"]
+__all__ = ["Pose", "Motion"]
 
 
 class Pose(eqx.Module):
@@ -202,35 +201,6 @@ def travel_path(character, motion: Motion) -> Float[Array, "T 3"]:
     if pelvis <= 0:
         return root
     return fk_transforms(character, motion)[1][:, pelvis].astype(root.dtype)
-
-
-def bucket_frames(num_frames: int) -> int:
-    """The padded length of a clip of ``num_frames`` frames: the smallest power of two of at least
-    256 that holds it. Programs are compiled per bucket, so clips of similar lengths share one (the
-    program only samples the clip, so padding costs nothing per response)."""
-    n = 256
-    while n < num_frames:
-        n *= 2
-    return n
-
-
-def pad_clip(motion: Motion) -> Motion:
-    """``motion`` padded to :func:`bucket_frames` frames by repeating its last frame (sampling
-    past its end already holds the last frame, so nothing downstream sees the padding), without
-    its Euler reference (the writer's business, not the program's)."""
-    T = motion.num_frames
-    n = bucket_frames(T) - T
-    arrays = (motion.root_positions, motion.rotations, motion.translations)
-    concrete = all(x is None or not isinstance(x, jax.core.Tracer) for x in arrays)
-    xp = np if concrete else jnp
-
-    def pad(x):
-        if x is None:
-            return None
-        x = xp.asarray(x)
-        return xp.concatenate([x, xp.repeat(x[-1:], n, axis=0)], axis=0) if n else x
-
-    return Motion(pad(motion.root_positions), pad(motion.rotations), motion.frame_time_s, pad(motion.translations))
 
 
 def halt(character, motion: Motion, t_s, over_s) -> Motion:

@@ -41,7 +41,7 @@ from .maths import highest, lowest, minimum_jerk, safe_normalize, smooth_norm, s
 from .kinematics import (SupportPolygon, com_at, fk_transforms, ground, signed_distance_to_support, sole_points,
                          support_from_soles)
 from .metrics import Metrics, measure
-from .motion import Motion, Pose, halt, pad_clip, sample
+from .motion import Motion, Pose, halt, sample
 from .params import RuleParams
 from .solver import DERIVATIVES
 from .support import Support, desired_com, plant_feet
@@ -50,7 +50,7 @@ from .timeline import (Timeline, Weights, at_time, blend_offsets, blend_rotvec_o
                        make_timeline, paced_progress, response_window_s, spread_in_time, weights)
 from .rig import needs_roles
 
-__all__ = ["Response", "respond", "load_response", "window_frames", "resumed_clip",
+__all__ = ["Response", "respond", "load_response", "window_frames", "bucket_frames", "pad_clip", "resumed_clip",
            "played_clip", "resume_delay_s", "RESPONSE_SOLVER"]
 
 #: The per-frame balance search of a response (see :data:`anticipax.balance.SOLVERS`): every
@@ -202,6 +202,35 @@ def _predicted_shift(character, q, p, support: Support, target_xz, fraction):
     want = lowest(support.contact_points(character)[..., 1])
     dxz = (target_xz - ground(com_at(character, q, p))) / fraction
     return jnp.stack([dxz[0], want - have, dxz[1]])
+
+
+def bucket_frames(num_frames: int) -> int:
+    """The padded length of a clip of ``num_frames`` frames: the smallest power of two of at least
+    256 that holds it. Programs are compiled per bucket, so clips of similar lengths share one (the
+    program only samples the clip, so padding costs nothing per response)."""
+    n = 256
+    while n < num_frames:
+        n *= 2
+    return n
+
+
+def pad_clip(motion: Motion) -> Motion:
+    """``motion`` padded to :func:`bucket_frames` frames by repeating its last frame (sampling
+    past its end already holds the last frame, so nothing downstream sees the padding), without
+    its Euler reference (the writer's business, not the program's)."""
+    T = motion.num_frames
+    n = bucket_frames(T) - T
+    arrays = (motion.root_positions, motion.rotations, motion.translations)
+    concrete = all(x is None or not isinstance(x, jax.core.Tracer) for x in arrays)
+    xp = np if concrete else jnp
+
+    def pad(x):
+        if x is None:
+            return None
+        x = xp.asarray(x)
+        return xp.concatenate([x, xp.repeat(x[-1:], n, axis=0)], axis=0) if n else x
+
+    return Motion(pad(motion.root_positions), pad(motion.rotations), motion.frame_time_s, pad(motion.translations))
 
 
 def resumed_clip(clip: Motion, delay_s, shift_m) -> Motion:
@@ -614,7 +643,7 @@ def respond(character, motion: Motion, threat: Threat, params: RuleParams | None
     tuning program uses; the default ``"jvp"`` serves forward mode too). One threat: batch with
     ``jax.vmap``.
 
-    Compiled on its own: the character, the clip (padded to :func:`~anticipax._src.motion.bucket_frames`), the threat and
+    Compiled on its own: the character, the clip (padded to :func:`bucket_frames`), the threat and
     the parameters are arguments, so another clip of the same rig, frame rate and length bucket, or
     another threat, runs the same compiled program; a plain call costs milliseconds after the first.
 

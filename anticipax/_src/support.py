@@ -25,7 +25,7 @@ from .params import RuleParams
 from .threat import ThreatFeatures
 from .rig import needs_roles
 
-__all__ = ["Support", "plant_feet", "clip_floor", "desired_com", "ground_pose", "PLANT_SAMPLES"]
+__all__ = ["Support", "plant_feet", "clip_floor", "desired_com", "ground_pose", "PLANT_SAMPLES", "FLOOR_SAMPLES"]
 
 
 #: Number of clip samples in the foot-planting look-ahead (static).
@@ -56,11 +56,16 @@ def _sole_heights(character, q, p):
     return lowest(sole_points(character, q[..., feet, :], p[..., feet, :])[..., 1], axis=-1)
 
 
+#: Number of clip samples from which :func:`clip_floor` finds the clip's floor (static).
+FLOOR_SAMPLES = 64
+
+
 def clip_floor(character, motion: Motion):
-    """The clip's own floor: the lowest sole point over its frames (some clips stand a few
-    centimetres above or below ``y = 0``). The same for the clip padded by repeating its last
-    frame (:func:`~anticipax._src.motion.pad_clip`), as the compiled programs take it."""
-    q, p = fk_transforms(character, motion)
+    """The clip's own floor: the lowest sole point over :data:`FLOOR_SAMPLES` poses evenly
+    spaced through it (some clips stand a few centimetres above or below ``y = 0``)."""
+    dtype = jnp.result_type(motion.rotations)
+    ts = (motion.num_frames - 1) * motion.frame_time_s * jnp.linspace(0.0, 1.0, FLOOR_SAMPLES, dtype=dtype)
+    q, p = fk_transforms(character, sample(motion, ts))
     return lowest(_sole_heights(character, q, p))
 
 

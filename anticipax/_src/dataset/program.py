@@ -16,8 +16,7 @@ from ..character import strip_metadata
 from ..dynamics.model import make_model
 from ..dynamics.physics import SimParams
 from ..dynamics.transition import BLEND_S, LEAD_S, SEARCH_S, WINDOW_S, simulate_core
-from ..motion import pad_clip
-from ..respond import RESPONSE_SOLVER, assemble, respond_window, window_frames
+from ..respond import RESPONSE_SOLVER, assemble, pad_clip, respond_window, window_frames
 from ..sampler import Sampler, draw
 
 
@@ -62,7 +61,7 @@ def _simulated(character, clip, r, model, library) -> dict:
 
 def record(character, clip, n_frames, sampler: Sampler, startle: bool, W: int, index, sim=None) -> dict:
     """Everything a shard keeps of sample ``index`` (traced); ``clip`` padded past its
-    ``n_frames`` frames (:func:`~anticipax._src.motion.pad_clip`), ``W`` the response window's frames;
+    ``n_frames`` frames (:func:`~anticipax.respond.pad_clip`), ``W`` the response window's frames;
     ``sim``: ``(model, library)`` to simulate the impact with (:func:`_simulated`), or None."""
     threat, params, drawn = draw(sampler, character, clip, index)
     r = respond_window(character, clip, n_frames, threat, params, startle=startle, W=W, solver=RESPONSE_SOLVER,
